@@ -1,0 +1,103 @@
+"""The ``fpl-verify`` command line: one module per sub-command in ``commands/``.
+
+Every sub-command returns an exit code (see :mod:`fpl_verify.errors`). Errors
+of the toolkit become one line on stderr; no traceback reaches the user unless
+``FPL_VERIFY_DEBUG=1`` is set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+from . import __version__
+from .errors import EXIT_BAD_INPUT, EXIT_SOLVER_ERROR, FplError
+
+# Sub-commands, in the order --help lists them. Each module defines HELP,
+# configure(parser) and run(args) -> int, and imports heavy modules lazily.
+COMMANDS = [
+    "validate",
+    "simulate",
+    "falsify",
+    "demonstrate",
+    "learn",
+    "check",
+    "recheck",
+    "export_smt2",
+    "plot",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fpl-verify",
+        description="Learn simple feedback policies from an MPC demonstrator and prove them "
+        "correct. Exit codes: 0 ok/verified, 1 counterexample, 2 inconclusive, "
+        "3 bad input, 4 solver or internal error.",
+    )
+    parser.add_argument("--version", action="version", version=f"fpl-verify {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"fpl_verify.commands.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"fpl_verify.commands.{name}":
+                continue  # not built yet
+            raise
+        p = sub.add_parser(name.replace("_", "-"), help=module.HELP, description=module.HELP)
+        module.configure(p)
+        p.set_defaults(_module=module)
+    return parser
+
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse: usage errors are bad input
+        code = exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT
+        return EXIT_BAD_INPUT if code == 2 else code
+    if not getattr(args, "_module", None):
+        parser.print_help()
+        return EXIT_BAD_INPUT
+    debug = os.environ.get("FPL_VERIFY_DEBUG") == "1"
+    try:
+        return int(args._module.run(args))
+    except FplError as exc:
+        if debug:
+            raise
+        print(f"fpl-verify {args.command}: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"fpl-verify {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except RecursionError:
+        if debug:
+            raise
+        print(f"fpl-verify {args.command}: input is nested too deeply", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except MemoryError:
+        print(f"fpl-verify {args.command}: out of memory", file=sys.stderr)
+        return EXIT_SOLVER_ERROR
+    except Exception as exc:  # an internal error: one line, exit 4
+        if debug:
+            raise
+        where = ""
+        tb = exc.__traceback__
+        while tb is not None and tb.tb_next is not None:
+            tb = tb.tb_next
+        if tb is not None:
+            where = f" ({os.path.basename(tb.tb_frame.f_code.co_filename)}:{tb.tb_lineno})"
+        print(
+            f"fpl-verify {args.command}: internal error: {type(exc).__name__}: {exc}{where}"
+            " (set FPL_VERIFY_DEBUG=1 for a traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_SOLVER_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())

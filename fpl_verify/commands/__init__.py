@@ -1,0 +1,1 @@
+"""One module per ``fpl-verify`` sub-command: HELP, configure(parser), run(args) -> int."""

@@ -1,0 +1,350 @@
+"""The expression grammar of model and policy files, and its whitelist parser.
+
+Text from a file never reaches ``eval``, ``exec``, ``sympify`` or ``parse_expr``:
+it is tokenised and parsed here by recursive descent into sympy objects built
+from a fixed set of constructors.
+
+Grammar (``^`` and ``**`` both mean power and bind right to left)::
+
+    expr   := term (('+' | '-') term)*
+    term   := unary (('*' | '/') unary)*
+    unary  := ('+' | '-') unary | power
+    power  := atom (('^' | '**') unary)?
+    atom   := NUMBER | NAME | FUNC '(' expr (',' expr)* ')' | '(' expr ')'
+    NUMBER := digits ['.' digits] [('e' | 'E') ['+' | '-'] digits]
+    NAME   := a declared symbol, or the constant ``pi``
+    FUNC   := sin cos tan exp log sqrt abs tanh (one argument), min max (two or more)
+
+Decimal numbers are kept exact (``0.1`` is the rational 1/10) so that the
+backends can enclose them soundly. Limits keep a hostile file from exhausting
+memory or the stack: length, nesting depth, node count and exponent size.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Callable, Mapping
+
+import sympy as sp
+
+from .errors import BadInput
+
+MAX_TEXT_LENGTH = 20_000
+MAX_DEPTH = 60
+MAX_NODES = 20_000
+MAX_INT_EXPONENT = 64
+MAX_DECIMAL_EXPONENT = 300
+
+UNARY_FUNCTIONS: dict[str, Callable[[sp.Expr], sp.Expr]] = {
+    "sin": sp.sin,
+    "cos": sp.cos,
+    "tan": sp.tan,
+    "exp": sp.exp,
+    "log": sp.log,
+    "sqrt": sp.sqrt,
+    "abs": sp.Abs,
+    "tanh": sp.tanh,
+}
+VARIADIC_FUNCTIONS: dict[str, Callable[..., sp.Expr]] = {"min": sp.Min, "max": sp.Max}
+CONSTANTS = {"pi": sp.pi}
+RESERVED = set(UNARY_FUNCTIONS) | set(VARIADIC_FUNCTIONS) | set(CONSTANTS)
+
+_TOKEN = re.compile(
+    r"\s*(?:(?P<num>(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)"
+    r"|(?P<name>[A-Za-z_][A-Za-z0-9_]*)"
+    r"|(?P<op>\*\*|[-+*/^(),]))"
+)
+NAME_PATTERN = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")
+
+
+def check_name(name: object, what: str = "symbol") -> str:
+    """A declarable symbol name: an identifier that is not a function or constant."""
+    if not isinstance(name, str) or not NAME_PATTERN.match(name):
+        raise BadInput(f"{what} name {name!r} is not an identifier (letters, digits, _)")
+    if name in RESERVED:
+        raise BadInput(f"{what} name {name!r} is reserved (a function or constant)")
+    return name
+
+
+def _tokenize(text: str) -> list[tuple[str, str, int]]:
+    tokens = []
+    pos = 0
+    text = text.rstrip()
+    while pos < len(text):
+        m = _TOKEN.match(text, pos)
+        if not m or m.end() == pos:
+            bad = text[pos:].lstrip()[:1]
+            raise BadInput(f"unexpected character {bad!r} at column {pos + 1}")
+        kind = m.lastgroup
+        tokens.append((kind, m.group(kind), m.start(kind)))
+        pos = m.end()
+    tokens.append(("end", "", len(text)))
+    return tokens
+
+
+def _number(text: str) -> sp.Rational:
+    mantissa, _, exponent = text.lower().partition("e")
+    if exponent and abs(int(exponent)) > MAX_DECIMAL_EXPONENT:
+        raise BadInput(f"number {text!r} is out of range")
+    if len(mantissa) > 40:
+        raise BadInput(f"number {text!r} has too many digits")
+    return sp.Rational(text)
+
+
+def _bounded(e: sp.Expr, col: int) -> sp.Expr:
+    """Refuse numeric sub-results outside the range of a double (no giant integers)."""
+    if e.is_Number and e != 0 and not (LIMIT_SMALL <= abs(e) <= LIMIT_LARGE):
+        raise BadInput(f"constant near column {col + 1} is out of range")
+    return e
+
+
+LIMIT_LARGE = sp.Integer(10) ** 300
+LIMIT_SMALL = sp.Rational(1, 10**300)
+
+
+class _Parser:
+    def __init__(self, text: str, symbols: Mapping[str, sp.Expr]):
+        self.tokens = _tokenize(text)
+        self.i = 0
+        self.symbols = symbols
+        self.depth = 0
+        self.nodes = 0
+
+    def peek(self) -> tuple[str, str, int]:
+        return self.tokens[self.i]
+
+    def take(self) -> tuple[str, str, int]:
+        tok = self.tokens[self.i]
+        self.i += 1
+        self.nodes += 1
+        if self.nodes > MAX_NODES:
+            raise BadInput(f"expression has more than {MAX_NODES} tokens")
+        return tok
+
+    def expect(self, op: str) -> None:
+        kind, value, col = self.take()
+        if value != op or kind != "op":
+            found = value or "end of text"
+            raise BadInput(f"expected {op!r} at column {col + 1}, found {found!r}")
+
+    def enter(self) -> None:
+        self.depth += 1
+        if self.depth > MAX_DEPTH:
+            raise BadInput(f"expression is nested deeper than {MAX_DEPTH}")
+
+    def parse(self) -> sp.Expr:
+        e = self.expr()
+        kind, value, col = self.peek()
+        if kind != "end":
+            raise BadInput(f"unexpected {value!r} at column {col + 1}")
+        return e
+
+    def expr(self) -> sp.Expr:
+        self.enter()
+        e = self.term()
+        while self.peek()[1] in ("+", "-") and self.peek()[0] == "op":
+            op = self.take()[1]
+            rhs = self.term()
+            e = _bounded(e + rhs if op == "+" else e - rhs, self.peek()[2])
+        self.depth -= 1
+        return e
+
+    def term(self) -> sp.Expr:
+        e = self.unary()
+        while self.peek()[1] in ("*", "/") and self.peek()[0] == "op":
+            op = self.take()[1]
+            rhs = self.unary()
+            if op == "/" and rhs == 0:
+                raise BadInput("division by the constant zero")
+            e = _bounded(e * rhs if op == "*" else e / rhs, self.peek()[2])
+        return e
+
+    def unary(self) -> sp.Expr:
+        kind, value, _ = self.peek()
+        if kind == "op" and value in ("+", "-"):
+            self.take()
+            self.enter()
+            e = self.unary()
+            self.depth -= 1
+            return -e if value == "-" else e
+        return self.power()
+
+    def power(self) -> sp.Expr:
+        base = self.atom()
+        kind, value, col = self.peek()
+        if kind == "op" and value in ("^", "**"):
+            self.take()
+            self.enter()
+            exponent = self.unary()
+            self.depth -= 1
+            if exponent.is_Integer and abs(int(exponent)) > MAX_INT_EXPONENT:
+                raise BadInput(
+                    f"integer exponent {exponent} at column {col + 1} exceeds {MAX_INT_EXPONENT}"
+                )
+            if base == 0 and exponent.is_Number and exponent <= 0:
+                raise BadInput(f"0 raised to a non-positive power at column {col + 1}")
+            if base.is_Number and exponent.is_Number and base != 0:
+                if abs(float(exponent) * math.log(abs(float(base)))) > 690:
+                    raise BadInput(f"power at column {col + 1} is out of range")
+            return _bounded(sp.Pow(base, exponent), col)
+        return base
+
+    def atom(self) -> sp.Expr:
+        kind, value, col = self.take()
+        if kind == "num":
+            return _number(value)
+        if kind == "name":
+            if value in UNARY_FUNCTIONS or value in VARIADIC_FUNCTIONS:
+                return self.call(value, col)
+            if value in CONSTANTS:
+                return CONSTANTS[value]
+            if value not in self.symbols:
+                raise BadInput(f"unknown symbol {value!r} at column {col + 1}")
+            return self.symbols[value]
+        if kind == "op" and value == "(":
+            e = self.expr()
+            self.expect(")")
+            return e
+        found = value or "end of text"
+        raise BadInput(f"expected a number, a symbol or '(' at column {col + 1}, found {found!r}")
+
+    def call(self, name: str, col: int) -> sp.Expr:
+        self.expect("(")
+        args = [self.expr()]
+        while self.peek()[1] == ",":
+            self.take()
+            args.append(self.expr())
+        self.expect(")")
+        if name in UNARY_FUNCTIONS:
+            if len(args) != 1:
+                raise BadInput(f"{name} takes one argument, got {len(args)} at column {col + 1}")
+            if name in ("log", "sqrt") and args[0].is_Number and args[0] <= 0:
+                if not (name == "sqrt" and args[0] == 0):
+                    raise BadInput(f"{name} of a non-positive constant at column {col + 1}")
+            return UNARY_FUNCTIONS[name](args[0])
+        if len(args) < 2:
+            raise BadInput(f"{name} takes two or more arguments at column {col + 1}")
+        return VARIADIC_FUNCTIONS[name](*args)
+
+
+def parse(text: object, symbols: Mapping[str, sp.Expr]) -> sp.Expr:
+    """Parse one expression of the grammar; ``symbols`` maps the declared names.
+
+    Raises :class:`BadInput` (without a file or path; callers add them).
+    """
+    if not isinstance(text, str):
+        if isinstance(text, bool) or not isinstance(text, (int, float)):
+            raise BadInput(f"expected an expression string or a number, got {type(text).__name__}")
+        if text != text or text in (float("inf"), float("-inf")):
+            raise BadInput("number is not finite")
+        return sp.Rational(repr(text)) if isinstance(text, float) else sp.Integer(text)
+    if len(text) > MAX_TEXT_LENGTH:
+        raise BadInput(f"expression is longer than {MAX_TEXT_LENGTH} characters")
+    if not text.strip():
+        raise BadInput("expression is empty")
+    e = _Parser(text, symbols).parse()
+    if e.has(sp.zoo, sp.oo, -sp.oo, sp.nan):
+        raise BadInput("expression evaluates to an infinity or NaN")
+    return e
+
+
+# --- printing back into the grammar ------------------------------------------------
+
+_PRINT_NAMES = {
+    sp.sin: "sin",
+    sp.cos: "cos",
+    sp.tan: "tan",
+    sp.exp: "exp",
+    sp.log: "log",
+    sp.Abs: "abs",
+    sp.tanh: "tanh",
+    sp.Min: "min",
+    sp.Max: "max",
+}
+
+
+def to_text(e: sp.Expr) -> str:
+    """Print a sympy expression in the file grammar (round-trips through :func:`parse`)."""
+    e = sp.sympify(e)  # trusted: an object already built by the toolkit, never file text
+    if e.is_Symbol:
+        return e.name
+    if e is sp.pi:
+        return "pi"
+    if e.is_Integer:
+        return str(int(e))
+    if e.is_Rational:
+        return f"({int(e.p)}/{int(e.q)})"
+    if e.is_Float:
+        return repr(float(e))
+    if e.is_Add:
+        return "(" + " + ".join(to_text(a) for a in e.args) + ")"
+    if e.is_Mul:
+        return "(" + "*".join(to_text(a) for a in e.args) + ")"
+    if e.is_Pow:
+        base, exponent = e.args
+        if exponent == sp.Rational(1, 2):
+            return f"sqrt({to_text(base)})"
+        return f"({to_text(base)})^({to_text(exponent)})"
+    for cls, name in _PRINT_NAMES.items():
+        if isinstance(e, cls):
+            return f"{name}(" + ", ".join(to_text(a) for a in e.args) + ")"
+    raise ValueError(f"expression {e} is outside the file grammar")
+
+
+# --- folding a sympy tree into another algebra (casadi, codac, z3, ...) -------------
+
+
+def fold(
+    e: sp.Expr,
+    symbol: Callable[[sp.Symbol], object],
+    number: Callable[[sp.Rational | sp.Float], object],
+    ops: Mapping[str, Callable[..., object]],
+) -> object:
+    """Rebuild ``e`` bottom-up with the given leaf and operator callbacks.
+
+    ``ops`` keys: add, mul, pow (base, integer or rational exponent as a sympy
+    number), sin, cos, tan, exp, log, sqrt, abs, tanh, min, max (two args),
+    and optionally ``pi`` (a leaf). Shared sub-trees are built once.
+    """
+    cache: dict[sp.Expr, object] = {}
+
+    def go(x: sp.Expr) -> object:
+        hit = cache.get(x)
+        if hit is not None:
+            return hit
+        if x.is_Symbol:
+            r = symbol(x)
+        elif x is sp.pi:
+            r = ops["pi"]() if "pi" in ops else number(sp.Float(sp.pi, 30))
+        elif x.is_Number:
+            r = number(x)
+        elif x.is_Add:
+            r = ops["add"](*[go(a) for a in x.args])
+        elif x.is_Mul:
+            r = ops["mul"](*[go(a) for a in x.args])
+        elif x.is_Pow:
+            base, exponent = x.args
+            if exponent == sp.Rational(1, 2) and "sqrt" in ops:
+                r = ops["sqrt"](go(base))
+            elif exponent.is_Number:
+                r = ops["pow"](go(base), exponent)
+            else:  # b^e = exp(e log b)
+                r = ops["exp"](ops["mul"](go(exponent), ops["log"](go(base))))
+        elif isinstance(x, (sp.Min, sp.Max)):
+            name = "min" if isinstance(x, sp.Min) else "max"
+            args = [go(a) for a in x.args]
+            r = args[0]
+            for a in args[1:]:
+                r = ops[name](r, a)
+        else:
+            for cls, name in _PRINT_NAMES.items():
+                if isinstance(x, cls) and name not in ("min", "max"):
+                    r = ops[name](go(x.args[0]))
+                    break
+            else:
+                raise ValueError(f"operation {type(x).__name__} is outside the grammar")
+        cache[x] = r
+        return r
+
+    return go(sp.sympify(e))

@@ -1,0 +1,46 @@
+"""Sympy trees folded into the algebras of casadi and numba-compiled numpy code."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import sympy as sp
+
+from .expr import fold
+
+
+def to_casadi(e: sp.Expr, env: Mapping[sp.Symbol, object]):
+    """A casadi SX/MX expression for ``e``; ``env`` maps each symbol to its casadi term."""
+    import casadi as ca
+
+    def power(base, exponent):
+        if exponent.is_Integer:
+            k = int(exponent)
+            return ca.constpow(base, k) if k >= 0 else 1 / ca.constpow(base, -k)
+        return ca.power(base, float(exponent))
+
+    ops = {
+        "add": lambda *a: _reduce(lambda p, q: p + q, a),
+        "mul": lambda *a: _reduce(lambda p, q: p * q, a),
+        "pow": power,
+        "sin": ca.sin,
+        "cos": ca.cos,
+        "tan": ca.tan,
+        "exp": ca.exp,
+        "log": ca.log,
+        "sqrt": ca.sqrt,
+        "abs": ca.fabs,
+        "tanh": ca.tanh,
+        "min": ca.fmin,
+        "max": ca.fmax,
+        "pi": lambda: math.pi,
+    }
+    return fold(e, lambda s: env[s], lambda c: float(c), ops)
+
+
+def _reduce(op, args):
+    acc = args[0]
+    for a in args[1:]:
+        acc = op(acc, a)
+    return acc

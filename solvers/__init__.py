@@ -1,0 +1,1 @@
+"""Verification backends behind one small interface (installed as ``fpl_verify.solvers``)."""
