@@ -180,6 +180,9 @@ def validate_schema(obj: object, kind: str, file: str | None = None) -> None:
         e = min(errors, key=lambda e: (len(e.path), list(map(str, e.path))))
         best = _deepest(e)
         msg = best.message
+        shown = repr(best.instance)
+        if len(shown) > 60:  # keep the line short: elide the offending value, keep the reason
+            msg = msg.replace(shown, shown[:40] + "...")
         if len(msg) > 200:
             msg = msg[:200] + "..."
         raise BadInput(f"schema: {msg}", file=file, path=best.json_path)
