@@ -15,7 +15,6 @@ from fpl_verify.basis import Basis, Policy
 from fpl_verify.errors import BadInput
 from fpl_verify.files import (
     load_policy,
-    load_problem,
     policy_to_dict,
     problem_from_dict,
     problem_to_dict,
