@@ -1,0 +1,358 @@
+"""The counterexample-guided loop (the paper's "Formal Learning Framework").
+
+Iteration i (the paper's steps 1-4):
+
+1. the learner proposes theta_i, the MVE centre of Theta_{i-1} (Theorem 2);
+2. a verifier accepts pi_i or returns counterexample states (a real trace from
+   the falsifier, or abstract points from the formal verifier);
+3. witness generation walks the trace at the demonstrator's step and returns
+   the first state x with pi_i(x) not in U_lambda(x) (eq. U-extraction);
+4. the learner adds (x, U_lambda(x)): rows A Phi(x) theta <= b (Theorem 1).
+
+Outcomes: SUCCESS (the verifier found nothing), FAIL (no K-ball of radius
+delta fits in Theta_i: the basis cannot express a compatible policy), or
+BUDGET (iterations, seconds, or counterexamples without a witness). The state
+of the loop is checkpointed atomically after every iteration; ``resume``
+continues from it with the same samples.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from .basis import Basis, Policy
+from .errors import BadInput, DemonstratorFailure
+from .files import provenance, read_json, sha256_json, write_json_atomic
+
+SUCCESS, FAIL, BUDGET = "SUCCESS", "FAIL", "BUDGET"
+CHECKPOINT_FORMAT = "fpl-verify/checkpoint/1"
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One demonstration (x_j, U_j) with U_j = {u : A u <= b}."""
+
+    x: tuple[float, ...]
+    A: tuple[tuple[float, ...], ...]
+    b: tuple[float, ...]
+    u_star: tuple[float, ...]
+    value: float
+    source: str  # "initial-trace", "witness", "abstract"
+
+    @classmethod
+    def from_demonstration(cls, d, source: str) -> Sample:
+        return cls(
+            tuple(map(float, d.x)),
+            tuple(tuple(map(float, row)) for row in np.atleast_2d(d.A)),
+            tuple(map(float, d.b)),
+            tuple(map(float, d.u_star)),
+            float(d.value),
+            source,
+        )
+
+    def contains(self, u: np.ndarray, tol: float = 1e-9) -> bool:
+        return bool(np.all(np.array(self.A) @ np.asarray(u) <= np.array(self.b) + tol))
+
+
+@dataclass(frozen=True)
+class IterationStats:
+    index: int
+    samples: int
+    rows: int
+    radius: float  # Chebyshev radius of Theta_{i-1}
+    log_volume: float  # log det of the MVE of Theta_{i-1}
+    seconds_learner: float
+    seconds_verifier: float
+    seconds_witness: float
+    outcome: str  # "counterexample", "accepted", "no-candidate", "no-witness"
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class VerifierVerdict:
+    """What a verifier says about a candidate: accepted, or states to look for a witness in.
+
+    ``traces`` is a list of state sequences (each (T, n), in time order); a real
+    counterexample trace from the falsifier, or single abstract points (1, n).
+    """
+
+    accepted: bool
+    summary: str
+    traces: tuple[np.ndarray, ...] = ()
+    kind: str = "trace"  # "trace" or "abstract"
+    seconds: float = 0.0
+    detail: dict = field(default_factory=dict)
+
+
+class Verifier(Protocol):
+    name: str
+
+    def __call__(self, policy: Policy, *, seed: int) -> VerifierVerdict: ...
+
+
+class FalsifierVerifier:
+    """The paper's falsifier (random + adversarial simulation) as the loop's verifier."""
+
+    name = "falsifier"
+
+    def __init__(self, samples: int = 10**6, searches: int = 8, iterations: int = 1000,
+                 max_counterexamples: int = 1, progress: bool = False):
+        self.samples, self.searches, self.iterations = samples, searches, iterations
+        self.progress = progress
+
+    def __call__(self, policy: Policy, *, seed: int) -> VerifierVerdict:
+        from .falsifier import falsify
+
+        t0 = time.perf_counter()
+        r = falsify(policy, samples=self.samples, searches=self.searches,
+                    iterations=self.iterations, seed=seed, progress=self.progress)
+        seconds = time.perf_counter() - t0
+        if not r.found:
+            return VerifierVerdict(True, r.summary(), seconds=seconds, detail=r.to_json())
+        cx = r.counterexample
+        return VerifierVerdict(False, r.summary(), (np.asarray(cx.trace.states),), "trace", seconds,
+                               {"x0": [float(v) for v in cx.x0], "reason": cx.reason,
+                                "source": cx.source})
+
+
+@dataclass(frozen=True)
+class LoopResult:
+    outcome: str  # SUCCESS, FAIL or BUDGET
+    reason: str
+    policy: Policy | None  # the last candidate (the accepted one on SUCCESS)
+    samples: tuple[Sample, ...]
+    iterations: tuple[IterationStats, ...]
+    seconds: float
+
+    def totals(self) -> dict[str, float]:
+        keys = ("seconds_learner", "seconds_verifier", "seconds_witness")
+        return {k: float(sum(getattr(s, k) for s in self.iterations)) for k in keys}
+
+
+# --- witness generation ----------------------------------------------------------------
+
+
+def trace_at_step(states: np.ndarray, trace_step: float, step: float) -> np.ndarray:
+    """Sub-sample a trace recorded every ``trace_step`` seconds at the demonstrator's step."""
+    stride = max(1, int(round(step / trace_step)))
+    return np.asarray(states)[::stride]
+
+
+def find_witness(policy: Policy, demonstrator, states: np.ndarray, *,
+                 max_queries: int = 200) -> tuple[object | None, str]:
+    """The first state along ``states`` where pi(x) is not in U_lambda(x) (paper, witness
+    state generation). Returns (Demonstration or None, note). States inside G and states
+    where the demonstrator fails (solve failure, or D2 violated) are skipped and counted."""
+    problem = policy.problem
+    goal = problem.goal_set
+    skipped_goal = failures = 0
+    last_failure = ""
+    for k, x in enumerate(np.asarray(states)[:max_queries]):
+        if not np.all(np.isfinite(x)) or not problem.domain.contains(x):
+            break  # the model is not meant to be used outside X
+        if goal.contains(x, tol=-1e-12):  # interior of G: no demonstration is needed there
+            skipped_goal += 1
+            continue
+        try:
+            d = demonstrator.query(x)
+        except DemonstratorFailure as exc:
+            failures += 1
+            last_failure = str(exc)
+            continue
+        u = policy(x[None, :])[0]
+        if not d.contains(u):
+            return d, f"witness at step {k} of the trace"
+    note = f"no witness on the trace ({skipped_goal} states in G"
+    note += f", {failures} demonstrator failures: {last_failure})" if failures else ")"
+    return None, note
+
+
+# --- checkpoints -----------------------------------------------------------------------
+
+
+def _problem_hash(problem) -> str:
+    from .files import problem_to_dict
+
+    return sha256_json(problem_to_dict(problem))
+
+
+def _basis_key(basis: Basis) -> dict:
+    from .expr import to_text
+
+    return {"terms": [to_text(t) for t in basis.terms], "degree": basis.degree,
+            "constant": basis.constant}
+
+
+def save_checkpoint(path: Path, *, problem, basis: Basis, seed: int, samples: Sequence[Sample],
+                    iterations: Sequence[IterationStats], settings: dict) -> None:
+    write_json_atomic(path, {
+        "format": CHECKPOINT_FORMAT,
+        "problem_sha256": _problem_hash(problem),
+        "basis": _basis_key(basis),
+        "seed": seed,
+        "settings": settings,
+        "samples": [asdict(s) for s in samples],
+        "iterations": [asdict(s) for s in iterations],
+        "provenance": provenance(),
+    })
+
+
+def load_checkpoint(path: Path, *, problem, basis: Basis, seed: int):
+    d = read_json(path)
+    where = str(path)
+    if not isinstance(d, dict) or d.get("format") != CHECKPOINT_FORMAT:
+        raise BadInput("not a learning checkpoint", file=where, path="$.format")
+    if d.get("problem_sha256") != _problem_hash(problem):
+        raise BadInput("the checkpoint was made for a different problem", file=where,
+                       path="$.problem_sha256")
+    if d.get("basis") != _basis_key(basis):
+        raise BadInput("the checkpoint was made for a different basis", file=where, path="$.basis")
+    if d.get("seed") != seed:
+        raise BadInput(f"the checkpoint was made with seed {d.get('seed')}, not {seed}", file=where,
+                       path="$.seed")
+    try:
+        samples = [Sample(tuple(s["x"]), tuple(map(tuple, s["A"])), tuple(s["b"]),
+                          tuple(s["u_star"]), float(s["value"]), str(s["source"]))
+                   for s in d["samples"]]
+        iterations = [IterationStats(**s) for s in d["iterations"]]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise BadInput(f"malformed checkpoint ({exc})", file=where, path="$.samples") from None
+    n, m = problem.n, problem.m
+    for i, s in enumerate(samples):
+        if len(s.x) != n or any(len(r) != m for r in s.A) or len(s.A) != len(s.b):
+            raise BadInput("sample has the wrong dimensions", file=where, path=f"$.samples[{i}]")
+    return samples, iterations
+
+
+# --- the loop --------------------------------------------------------------------------
+
+
+def initial_samples(problem, demonstrator, rng: np.random.Generator) -> list[Sample]:
+    """Demonstrations along one MPC trace from a random state of I (the paper's start)."""
+    x0 = problem.initial_set.sample(rng, 1)[0]
+    trace = demonstrator.trajectory(x0)
+    out = []
+    for x in np.asarray(trace.states):
+        if problem.goal_set.contains(x, tol=-1e-12):
+            continue
+        try:
+            out.append(Sample.from_demonstration(demonstrator.query(x), "initial-trace"))
+        except DemonstratorFailure:
+            continue
+    return out
+
+
+def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int = 0,
+          max_iterations: int = 200, max_seconds: float = math.inf, max_no_witness: int = 3,
+          checkpoint: Path | None = None, resume: bool = False, learner_method: str = "native",
+          report: Callable[[str], None] | None = None, settings: dict | None = None) -> LoopResult:
+    """Run the counterexample-guided loop; see the module docstring for the outcomes."""
+    from .learner import Learner, NoCandidate, sample_constraints
+
+    say = report or (lambda _msg: None)
+    t_start = time.perf_counter()
+    m, K = problem.m, basis.size
+    learner = Learner(m * K, theta_bound=problem.learning.theta_bound,
+                      min_radius=problem.learning.min_radius, method=learner_method)
+    samples: list[Sample] = []
+    iterations: list[IterationStats] = []
+    if resume and checkpoint is not None and Path(checkpoint).exists():
+        samples, iterations = load_checkpoint(Path(checkpoint), problem=problem, basis=basis,
+                                              seed=seed)
+        say(f"resumed from {checkpoint}: {len(samples)} samples, {len(iterations)} iterations")
+    else:
+        rng = np.random.default_rng(seed)
+        samples = initial_samples(problem, demonstrator, rng)
+        say(f"initial MPC trace: {len(samples)} demonstrations")
+    for s in samples:
+        learner.add(*sample_constraints(np.array(s.A), np.array(s.b),
+                                        basis.block_features(np.array(s.x), m)))
+
+    def checkpoint_now():
+        if checkpoint is not None:
+            save_checkpoint(Path(checkpoint), problem=problem, basis=basis, seed=seed,
+                            samples=samples, iterations=iterations, settings=settings or {})
+
+    checkpoint_now()
+    template = Policy(problem, basis, np.zeros((m, K)), provenance(seed=seed, method="cegis"))
+    policy = None
+    no_witness = 0
+
+    def result(outcome, reason):
+        return LoopResult(outcome, reason, policy, tuple(samples), tuple(iterations),
+                          time.perf_counter() - t_start)
+
+    while True:
+        index = len(iterations) + 1
+        if index > max_iterations:
+            return result(BUDGET, f"stopped after {max_iterations} iterations")
+        if time.perf_counter() - t_start > max_seconds:
+            return result(BUDGET, f"stopped after {max_seconds:.0f} s")
+        t0 = time.perf_counter()
+        try:
+            cand = learner.candidate()
+        except NoCandidate as exc:
+            iterations.append(IterationStats(index, len(samples), learner.rows, exc.radius,
+                                             -math.inf, time.perf_counter() - t0, 0.0, 0.0,
+                                             "no-candidate"))
+            checkpoint_now()
+            return result(FAIL, f"no candidate: the Chebyshev radius of Theta_{index - 1} is "
+                                f"{exc.radius:.3g} < delta = {problem.learning.min_radius:g}")
+        t_learn = time.perf_counter() - t0
+        policy = template.with_theta(cand.theta)
+        verdict = verifier(policy, seed=seed * 100_003 + index)
+        t0 = time.perf_counter()
+        if verdict.accepted:
+            iterations.append(IterationStats(index, len(samples), learner.rows, cand.radius,
+                                             cand.log_volume, t_learn, verdict.seconds, 0.0,
+                                             "accepted", verdict.summary))
+            checkpoint_now()
+            say(_line(iterations[-1]))
+            return result(SUCCESS, verdict.summary)
+        witness, note = None, "no states"
+        for states in verdict.traces:
+            walk = states if verdict.kind == "abstract" else trace_at_step(
+                states, _trace_step(problem), problem.mpc.step)
+            witness, note = find_witness(policy, demonstrator, walk)
+            if witness is not None:
+                break
+        t_wit = time.perf_counter() - t0
+        if witness is None:
+            no_witness += 1
+            iterations.append(IterationStats(index, len(samples), learner.rows, cand.radius,
+                                             cand.log_volume, t_learn, verdict.seconds, t_wit,
+                                             "no-witness", f"{verdict.summary}; {note}"))
+            checkpoint_now()
+            say(_line(iterations[-1]))
+            if no_witness >= max_no_witness:
+                return result(BUDGET, f"{no_witness} counterexamples without a witness state: "
+                                      "the demonstrator accepts the failing traces (is D2 violated?)")
+            continue
+        s = Sample.from_demonstration(witness, "abstract" if verdict.kind == "abstract" else "witness")
+        samples.append(s)
+        learner.add(*sample_constraints(np.array(s.A), np.array(s.b),
+                                        basis.block_features(np.array(s.x), m)))
+        iterations.append(IterationStats(index, len(samples), learner.rows, cand.radius,
+                                         cand.log_volume, t_learn, verdict.seconds, t_wit,
+                                         "counterexample", f"{verdict.summary}; {note}"))
+        checkpoint_now()
+        say(_line(iterations[-1]))
+
+
+def _trace_step(problem) -> float:
+    from .simulate import default_step
+
+    return default_step(problem)
+
+
+def _line(s: IterationStats) -> str:
+    return (f"iter {s.index:3d}: samples {s.samples:4d}  rows {s.rows:5d}  radius {s.radius:9.3g}  "
+            f"logvol {s.log_volume:9.2f}  learner {s.seconds_learner:6.2f}s  "
+            f"verifier {s.seconds_verifier:6.2f}s  witness {s.seconds_witness:6.2f}s  {s.outcome}")
