@@ -1,0 +1,263 @@
+"""fpl-verify demonstrate PROBLEM: query the MPC demonstrator, or check it.
+
+``--x0 X1 X2 ...`` prints u*, V*, grad V* and U_lambda(x) = {u : A u <= b} at one state.
+``--check`` is the paper's step 2 of the demonstrator design: the closed-loop MPC from
+the corners of I and ``--samples`` random states of I must reach G within the horizon
+with V* strictly decreasing along every run (sampled at the MPC step). Beside it: the LQR
+with the same weights, saturated, from the same states, designed at the MPC's sampling
+(ZOH), in continuous time, and the continuous gain held at the MPC step.
+Exit 0 if the MPC passes, 2 if it does not, 4 if a solve fails outright.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+HELP = ("query the MPC demonstrator at a state (--x0) or check it in closed loop from I "
+        "against an LQR with the same weights (--check)")
+
+
+def configure(p) -> None:
+    p.add_argument("problem", help="a problem JSON file")
+    p.add_argument("--check", action="store_true", help="closed-loop health check from I")
+    p.add_argument("--x0", nargs="+", metavar="X", help="one state (working coordinates): "
+                   "n numbers, separated by spaces or commas")
+    p.add_argument("--samples", type=int, default=100,
+                   help="random states of I besides its corners (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--lam", type=float, default=None,
+                   help="lambda of U_lambda (default: the problem's learning.lambda)")
+    p.add_argument("--solver", default="auto", choices=["auto", "fatrop", "ipopt", "sqpmethod"],
+                   help="NLP solver (default auto: fatrop, falling back to ipopt)")
+    p.add_argument("--json", action="store_true", help="print a machine-readable result")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _floats(values, n: int):
+    from ..errors import BadInput
+
+    parts = [t for v in values for t in str(v).replace(",", " ").split()]
+    try:
+        x = [float(t) for t in parts]
+    except ValueError:
+        raise BadInput(f"--x0 expects numbers, got {' '.join(parts)!r}") from None
+    if len(x) != n:
+        raise BadInput(f"--x0 needs {n} numbers (one per state), got {len(x)}")
+    if not all(math.isfinite(v) for v in x):
+        raise BadInput("--x0 must be finite")
+    return x
+
+
+def run(args) -> int:
+    from ..errors import EXIT_INCONCLUSIVE, EXIT_OK, BadInput
+    from ..files import load_problem
+
+    problem = load_problem(args.problem)
+    if args.check == (args.x0 is not None):
+        raise BadInput("give exactly one of --check or --x0")
+    if args.samples < 0 or args.samples > 100_000:
+        raise BadInput("--samples must lie between 0 and 100000")
+    if args.x0 is not None:
+        return _query(args, problem)
+    report = health_check(problem, samples=args.samples, seed=args.seed, lam=args.lam,
+                          solver=args.solver, progress=not (args.quiet or args.json))
+    if args.json:
+        print(json.dumps(report, indent=1))
+    else:
+        print(format_report(report))
+    return EXIT_OK if report["passed"] else EXIT_INCONCLUSIVE
+
+
+def _query(args, problem) -> int:
+    import numpy as np
+
+    from ..demonstrator import Demonstrator, NoDecrease
+    from ..errors import EXIT_INCONCLUSIVE, EXIT_OK
+
+    x = np.array(_floats(args.x0, problem.n))
+    dem = Demonstrator(problem, lam=args.lam, solver=args.solver)
+    try:
+        d = dem.query(x)
+    except NoDecrease as exc:
+        out = {"x": x.tolist(), "u_star": exc.u_star.tolist(), "value": exc.value,
+               "grad": exc.grad.tolist(), "vdot": exc.vdot, "d2": False, "message": str(exc)}
+        print(json.dumps(out) if args.json else
+              f"{exc}\nu* = {_v(exc.u_star)}\nV* = {exc.value:.10g}\ngrad V* = {_v(exc.grad)}\n"
+              "no U_lambda: the MPC does not decrease V* here")
+        return EXIT_INCONCLUSIVE
+    if args.json:
+        print(json.dumps({"x": x.tolist(), "u_star": d.u_star.tolist(), "value": d.value,
+                          "grad": d.grad.tolist(), "vdot": d.vdot, "d2": True,
+                          "A": d.A.tolist(), "b": d.b.tolist(), "lambda": d.lam,
+                          "solver": d.solver, "status": d.status}))
+        return EXIT_OK
+    names = [s.name for s in problem.inputs]
+    print(f"x = {_v(x)}  (solver {d.solver}: {d.status})")
+    print(f"u* = {_v(d.u_star)}")
+    print(f"V* = {d.value:.10g}")
+    print(f"grad V* = {_v(d.grad)}")
+    print(f"gradV*.F(x, u*) = {d.vdot:.6g}")
+    print(f"U_lambda (lambda = {d.lam}): A u <= b over u = [{', '.join(names)}]")
+    for row, bi in zip(d.A, d.b):
+        print(f"  {_v(row)} . u <= {bi:.10g}")
+    return EXIT_OK
+
+
+def _v(x) -> str:
+    return "[" + ", ".join(f"{v:.6g}" for v in x) + "]"
+
+
+def health_check(problem, *, samples: int = 100, seed: int = 0, lam=None, solver: str = "auto",
+                 progress: bool = False) -> dict:
+    """The closed-loop check; a JSON-ready dict (see format_report)."""
+    import time
+
+    import numpy as np
+
+    from ..demonstrator import Demonstrator, check_points
+    from ..lqr import lqr_design, lqr_policy, simulate_policy
+    from ..progress import Progress
+
+    dem = Demonstrator(problem, lam=lam, solver=solver)
+    X, labels = check_points(problem, samples, seed)
+    G, dom, h = problem.goal_set, problem.domain, problem.mpc.step
+    t0 = time.perf_counter()
+    traces = []
+    chunk = 32
+    with Progress(len(X), "MPC runs", enabled=progress) as bar:
+        for i in range(0, len(X), chunk):
+            traces += dem.trajectories(X[i:i + chunk])
+            bar.update(len(X[i:i + chunk]))
+    seconds = time.perf_counter() - t0
+    runs, d2_states, states_out_of_g = [], 0, 0
+    for label, x0, tr in zip(labels, X, traces):
+        r = {"label": label, "x0": x0.tolist()}
+        if isinstance(tr, Exception):
+            r.update(error=str(tr), reached=False, decreasing=False)
+            runs.append(r)
+            continue
+        outside = ~G.contains(tr.states)
+        viol = np.flatnonzero(outside & (tr.vdots >= 0))
+        d2_states += int(viol.size)
+        states_out_of_g += int(outside.sum())
+        ratios = tr.values[1:] / np.maximum(tr.values[:-1], 1e-300)
+        k = tr.first_increase
+        r.update(
+            reached=tr.reached_goal,
+            time=len(tr.inputs) * h if tr.reached_goal else None,
+            decreasing=tr.decreasing,
+            max_value_ratio=float(ratios.max()) if ratios.size else None,
+            first_increase=None if k is None else {
+                "step": k, "state": tr.states[k].tolist(),
+                "values": [float(tr.values[k]), float(tr.values[k + 1])]},
+            d2_violations=int(viol.size),
+            first_d2_violation=None if not viol.size else {
+                "step": int(viol[0]), "state": tr.states[viol[0]].tolist(),
+                "vdot": float(tr.vdots[viol[0]])},
+            left_domain=tr.left_domain,
+            max_abs_state=np.abs(tr.states).max(axis=0).tolist(),
+            final=tr.states[-1].tolist(),
+            stop=tr.stop,
+        )
+        runs.append(r)
+    ok = [r for r in runs if "error" not in r]
+    reached = sum(r["reached"] for r in runs)
+    decreasing = sum(r["decreasing"] for r in runs)
+    excursion = np.max([r["max_abs_state"] for r in ok], axis=0) if ok else np.zeros(problem.n)
+    lqr = []
+    for name, step, hold in (("LQR, discrete at the MPC step (ZOH)", h, h),
+                             ("LQR, continuous", None, None),
+                             ("LQR, continuous gain held for the MPC step", None, h)):
+        design = lqr_design(problem, discrete_step=step)
+        pr = simulate_policy(lqr_policy(problem, K=design.K), X, sample=h, hold=hold,
+                             horizon=problem.horizon)
+        fails = [labels[i] for i in np.flatnonzero(~pr.reached)]
+        lqr.append({"name": name, "reached": int(pr.reached.sum()), "runs": len(X),
+                    "left_domain": int(pr.left_domain.sum()), "failures": fails[:10],
+                    "failed_states": [X[i].tolist() for i in np.flatnonzero(~pr.reached)[:5]],
+                    "gain": design.K.tolist(), "are_residual": design.residual,
+                    "stable_linearisation": design.stable})
+    worst_time = sorted((r for r in ok if r["reached"]), key=lambda r: -r["time"])[:3]
+    worst_ratio = sorted((r for r in ok if r["max_value_ratio"] is not None),
+                         key=lambda r: -r["max_value_ratio"])[:3]
+    return {
+        "problem": problem.name,
+        "runs": len(runs),
+        "corners": sum(lab.startswith("corner") for lab in labels),
+        "samples": samples,
+        "seed": seed,
+        "solver": dem.solver,
+        "horizon": problem.horizon,
+        "step": h,
+        "mpc_reached": reached,
+        "mpc_decreasing": decreasing,
+        "mpc_errors": [r for r in runs if "error" in r],
+        "mpc_failures": [r for r in runs if not (r["reached"] and r["decreasing"])],
+        "mpc_left_domain": [r["label"] for r in ok if r["left_domain"]],
+        "max_abs_state": excursion.tolist(),
+        "domain_hi": list(dom.hi),
+        "domain_lo": list(dom.lo),
+        "d2_violations": d2_states,
+        "states_outside_goal": states_out_of_g,
+        "runs_with_d2_violations": sum(1 for r in ok if r["d2_violations"]),
+        "worst_time": worst_time,
+        "worst_value_ratio": worst_ratio,
+        "lqr": lqr,
+        "seconds": seconds,
+        "passed": reached == len(runs) and decreasing == len(runs),
+        "run_details": runs,
+    }
+
+
+def format_report(rep: dict) -> str:
+    lines = []
+    N = rep["runs"]
+    lines.append(f"{rep['problem']}: closed-loop MPC from {rep['corners']} corners of I and "
+                 f"{rep['samples']} random states (seed {rep['seed']}), horizon "
+                 f"{rep['horizon']} s, MPC step {rep['step']} s, solver {rep['solver']}, "
+                 f"{rep['seconds']:.1f} s")
+    lines.append(f"  MPC reaches G:            {rep['mpc_reached']}/{N}")
+    lines.append(f"  V* strictly decreasing:   {rep['mpc_decreasing']}/{N}")
+    for r in rep["mpc_failures"][:10]:
+        if "error" in r:
+            lines.append(f"    {r['label']} {_v(r['x0'])}: solve failed: {r['error']}")
+            continue
+        why = []
+        if not r["reached"]:
+            why.append(f"does not reach G (stops: {r['stop']}, final {_v(r['final'])})")
+        if r["first_increase"]:
+            fi = r["first_increase"]
+            why.append(f"V* rises at step {fi['step']} ({fi['values'][0]:.6g} -> "
+                       f"{fi['values'][1]:.6g}) at {_v(fi['state'])}")
+        lines.append(f"    {r['label']} {_v(r['x0'])}: " + "; ".join(why))
+    if len(rep["mpc_failures"]) > 10:
+        lines.append(f"    ... and {len(rep['mpc_failures']) - 10} more")
+    for r in rep["worst_value_ratio"]:
+        lines.append(f"  worst V* ratio V(k+1)/V(k) = {r['max_value_ratio']:.4f} from "
+                     f"{r['label']} {_v(r['x0'])}")
+    for r in rep["worst_time"]:
+        lines.append(f"  slowest: {r['time']:.1f} s to G from {r['label']} {_v(r['x0'])}")
+    lines.append(f"  D2 (gradV*.F(x, u*) < 0) fails at {rep['d2_violations']} of "
+                 f"{rep['states_outside_goal']} states outside G on "
+                 f"{rep['runs_with_d2_violations']} runs (no U_lambda there)")
+    first = [r for r in rep["run_details"] if r.get("first_d2_violation")][:3]
+    for r in first:
+        v = r["first_d2_violation"]
+        lines.append(f"    e.g. {_v(v['state'])}: gradV*.F = {v['vdot']:.4g} ({r['label']})")
+    if rep["mpc_left_domain"]:
+        over = [f"{i}: {m:.3g}" for i, (m, lo, hi) in enumerate(
+            zip(rep["max_abs_state"], rep["domain_lo"], rep["domain_hi"]))
+            if m > min(-lo, hi)]
+        lines.append(f"  WARNING: {len(rep['mpc_left_domain'])} MPC runs leave the domain X "
+                     f"(largest |x_i| beyond X: {', '.join(over)}; X is "
+                     f"{_v(rep['domain_lo'])} .. {_v(rep['domain_hi'])})")
+    for L in rep["lqr"]:
+        more = f", fails from {', '.join(L['failures'][:5])}" if L["failures"] else ""
+        if len(L["failures"]) > 5:
+            more += ", ..."
+        lines.append(f"  {L['name']}: reaches G {L['reached']}/{L['runs']}, leaves X "
+                     f"{L['left_domain']}{more}")
+    lines.append("PASSED: the MPC reaches G from every state with V* decreasing" if rep["passed"]
+                 else "NOT PASSED: adjust the MPC weights (the paper's design step 2) and rerun")
+    return "\n".join(lines)

@@ -1,0 +1,598 @@
+"""The MPC based demonstrator (the paper's section "MPC Based Demonstrator").
+
+For a state x the finite-horizon problem of eq. (opt-demonstrator)
+
+    V*(x) = min_{u_0..u_{N-1} in U}  sum_j [u_j; x_j]' diag(Q') [u_j; x_j] + x_N' diag(H') x_N
+            s.t. x_0 = x,  x_{j+1} = F_delta(x_j, u_j)
+
+(F_delta: one RK4 or Euler step of length delta of the working dynamics) is solved
+in casadi by multiple shooting, the initial state being the NLP parameter p. The
+demonstrator returns u* = u_0, V*(x), grad V*(x) = -lam_p (the parameter multiplier:
+dV*/dp by the envelope theorem) and the polyhedron of eq. (U-extraction)
+
+    U_lambda(x) = {u in U : gradV . F(x, u) <= lambda gradV . F(x, u*)}
+
+with F the continuous-time dynamics. F is affine in u, F(x, u) = F(x, 0) + B(x) u, so
+U_lambda(x) is one row a.u <= beta plus the 2m rows of the box U.
+
+Solvers (measured, benchmarks/demonstrator.py): fatrop is 3-5x faster than ipopt with
+the same solutions on the car and the ducted fan; sqpmethod+qrqp is as fast on the car
+but fails on a sixth of the ducted fan's states. Every solve's ``stats()['success']`` is
+checked; a failure falls back to ipopt, then to ipopt cold-started from several initial
+guesses (the cheapest local optimum wins), and only then raises.
+
+Warm starts: started from the shifted previous solution, the MPC turns the car round
+from some corners of I (it settles at heading +-pi, an equilibrium outside G), and the
+cold solve (from the equilibrium guess) is both the better optimum there and barely
+slower (0.48 against 0.41 ms on the car). So every solve of :meth:`Demonstrator.query`
+and :meth:`Demonstrator.trajectory` is cold unless a warm start is asked for: V* is
+then a function of the state alone, not of the history of the run.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import BadInput, DemonstratorFailure
+from .problem import Problem
+
+SOLVERS = ("auto", "fatrop", "ipopt", "sqpmethod")
+_MULTISTART = 6  # initial guesses tried by the last fallback
+_DIVERGED = 1e6  # a closed-loop run stops when a state component exceeds this
+
+
+class SolveFailure(DemonstratorFailure):
+    """The MPC did not converge at a state (no U_lambda is built from it)."""
+
+    kind = "solve"
+
+
+class NoDecrease(DemonstratorFailure):
+    """gradV.F(x, u*) >= 0: the MPC does not decrease its own cost-to-go (D2 fails at x)."""
+
+    kind = "no_decrease"
+
+    def __init__(self, message: str, state=None, status: str | None = None, *,
+                 u_star=None, value: float = math.nan, grad=None, vdot: float = math.nan):
+        super().__init__(message, state=state, status=status)
+        self.u_star, self.value, self.grad, self.vdot = u_star, value, grad, vdot
+
+
+def _fmt(x) -> str:
+    return "[" + ", ".join(f"{v:.6g}" for v in np.asarray(x, float).ravel()) + "]"
+
+
+@dataclass(frozen=True)
+class Demonstration:
+    """One answer of the demonstrator at a state x (working coordinates).
+
+    Shapes: x (n,), u_star (m,), grad (n,), A (r, m), b (r,) with r = 2m + 1: the
+    decrease row of eq. (U-extraction), scaled to a unit normal, then the box rows
+    ``u <= hi`` and ``-u <= -lo``.
+    """
+
+    x: np.ndarray
+    u_star: np.ndarray
+    value: float  # V*(x)
+    grad: np.ndarray  # grad V*(x) = -lam_p
+    A: np.ndarray
+    b: np.ndarray
+    lam: float
+    solver: str
+    status: str
+    vdot: float = math.nan  # gradV . F(x, u*) < 0 (assumption D2)
+    w: np.ndarray | None = field(default=None, repr=False, compare=False)  # NLP primal
+
+    def contains(self, u, tol: float = 1e-9) -> bool:
+        """u (m,) in U_lambda(x), up to ``tol`` on every row."""
+        u = np.asarray(u, float).ravel()
+        return bool(np.all(self.A @ u <= self.b + tol))
+
+
+@dataclass(frozen=True)
+class MPCTrace:
+    """A closed-loop MPC run sampled at the MPC step delta.
+
+    states (k+1, n), inputs (k, m) (u* held for delta), values (k+1,) V* at each state,
+    grads (k+1, n) grad V*, vdots (k+1,) gradV . F(x, u*) at each state.
+    ``stop`` is "goal" (a state in G), "steps" (the step budget) or "diverged".
+    ``left_domain``: some state of the run lies outside X (the run goes on: the MPC does
+    not know X, and whether leaving X matters is the caller's question).
+    """
+
+    states: np.ndarray
+    inputs: np.ndarray
+    values: np.ndarray
+    reached_goal: bool
+    grads: np.ndarray
+    vdots: np.ndarray
+    stop: str
+    step: float
+    left_domain: bool = False
+
+    @property
+    def decreasing(self) -> bool:
+        """V* strictly decreasing along the run."""
+        return bool(np.all(np.diff(self.values) < 0))
+
+    @property
+    def first_increase(self) -> int | None:
+        """The first k with V*(x_{k+1}) >= V*(x_k), or None."""
+        bad = np.flatnonzero(np.diff(self.values) >= 0)
+        return int(bad[0]) if bad.size else None
+
+
+@dataclass(frozen=True)
+class MPCSolution:
+    """The solved finite-horizon problem at x: the plan and V*, no U_lambda.
+
+    w is the NLP primal [x_0, u_0, x_1, ..., u_{N-1}, x_N] of length N(n+m)+n;
+    lam_p (n,) the multiplier of the parameter p = x, so grad V*(x) = -lam_p.
+    """
+
+    x: np.ndarray
+    w: np.ndarray
+    value: float
+    lam_p: np.ndarray
+    solver: str
+    status: str
+    n: int
+    m: int
+
+    @property
+    def grad(self) -> np.ndarray:
+        return -self.lam_p
+
+    @property
+    def u_star(self) -> np.ndarray:
+        return self.w[self.n:self.n + self.m].copy()
+
+    @property
+    def inputs(self) -> np.ndarray:
+        """The planned inputs, (N, m)."""
+        k = self.n + self.m
+        return self.w[:-self.n].reshape(-1, k)[:, self.n:]
+
+    @property
+    def states(self) -> np.ndarray:
+        """The planned states, (N+1, n)."""
+        k = self.n + self.m
+        return np.vstack([self.w[:-self.n].reshape(-1, k)[:, :self.n], self.w[None, -self.n:]])
+
+    def at_bound(self, box, tol: float = 1e-6) -> np.ndarray:
+        """(N, m, 2) bool: planned input at its lower / upper bound of U (within tol)."""
+        u = self.inputs
+        return np.stack([u <= box.lower + tol, u >= box.upper - tol], axis=-1)
+
+
+class Demonstrator:
+    """The MPC demonstrator of a :class:`Problem` (dynamics affine in the inputs).
+
+    ``solver``: "auto" (fatrop, then ipopt, then ipopt multi-start), "fatrop", "ipopt"
+    or "sqpmethod" (qrqp, eigen-clipped Hessian); each falls back as "auto" does.
+    """
+
+    def __init__(self, problem: Problem, *, lam: float | None = None, solver: str = "auto"):
+        if problem.not_input_affine is not None:
+            raise BadInput(
+                f"the demonstrator needs dynamics affine in the inputs (so that U_lambda is a "
+                f"polyhedron): {problem.not_input_affine}", path="$.dynamics")
+        if solver not in SOLVERS:
+            raise BadInput(f"unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
+        lam = problem.learning.lam if lam is None else float(lam)
+        if not (0 < lam <= 1):
+            raise BadInput(f"lambda must lie in (0, 1], got {lam}", path="$.learning.lambda")
+        self.problem = problem
+        self.lam = lam
+        self.solver = solver
+        self.n, self.m = problem.n, problem.m
+        self.N, self.delta = problem.mpc.horizon, problem.mpc.step
+        self._build()
+        self._solvers: dict[str, object] = {}
+        self._maps: dict[int, object] = {}
+        self._kkt = None
+
+    # --- construction -------------------------------------------------------------------
+    def _build(self) -> None:
+        import casadi as ca
+
+        p, n, m, N, h = self.problem, self.n, self.m, self.N, self.delta
+        F = p.casadi_rhs
+        x = ca.SX.sym("x", n)
+        u = ca.SX.sym("u", m)
+        if p.mpc.integrator == "rk4":
+            k1 = F(x, u)
+            k2 = F(x + h / 2 * k1, u)
+            k3 = F(x + h / 2 * k2, u)
+            k4 = F(x + h * k3, u)
+            step = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        else:
+            step = x + h * F(x, u)
+        Fd = ca.Function("Fd", [x, u], [step])
+        # The plant for closed-loop runs: the continuous dynamics, RK4 at delta/4.
+        hs, xs = h / 4, x
+        for _ in range(4):
+            k1 = F(xs, u)
+            k2 = F(xs + hs / 2 * k1, u)
+            k3 = F(xs + hs / 2 * k2, u)
+            k4 = F(xs + hs * k3, u)
+            xs = xs + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        self._plant = ca.Function("plant", [x, u], [xs])
+        # F(x, u) = F(x, 0) + B(x) u (affine in u, checked above).
+        Fx = F(x, u)
+        self._affine = ca.Function("affine", [x], [ca.substitute(Fx, u, ca.DM.zeros(m)),
+                                                   ca.substitute(ca.jacobian(Fx, u), u,
+                                                                 ca.DM.zeros(m))])
+        # Multiple shooting, w = [x_0, u_0, x_1, u_1, ..., u_{N-1}, x_N] (stage order, as
+        # fatrop's structure detection wants), g = [x_0 - p; x_{j+1} - F_delta(x_j, u_j)].
+        Qp = np.array(p.mpc.stage_weights)
+        Hp = np.array(p.mpc.terminal_weights)
+        par = ca.SX.sym("p", n)
+        xk = ca.SX.sym("x0", n)
+        w, g, lbw, ubw = [xk], [xk - par], [-np.inf] * n, [np.inf] * n
+        J = 0
+        for j in range(N):
+            uk = ca.SX.sym(f"u{j}", m)
+            w.append(uk)
+            lbw += list(p.input_box.lo)
+            ubw += list(p.input_box.hi)
+            J += ca.dot(Qp[:m] * uk, uk) + ca.dot(Qp[m:] * xk, xk)
+            xn = ca.SX.sym(f"x{j + 1}", n)
+            w.append(xn)
+            lbw += [-np.inf] * n
+            ubw += [np.inf] * n
+            g.append(xn - Fd(xk, uk))
+            xk = xn
+        J += ca.dot(Hp * xk, xk)
+        self._nlp = {"x": ca.vertcat(*w), "p": par, "f": J, "g": ca.vertcat(*g)}
+        self._lbw, self._ubw = np.array(lbw), np.array(ubw)
+        self._nw = len(lbw)
+        self._ng = n * (N + 1)
+        # The cold guess: the equilibrium at every stage (a deterministic function of x).
+        blk = np.concatenate([p.equilibrium_state, p.equilibrium_input])
+        self._cold = np.concatenate([np.tile(blk, N), p.equilibrium_state])
+        self._Fd = Fd
+
+    def _nlpsol(self, name: str):
+        s = self._solvers.get(name)
+        if s is not None:
+            return s
+        import casadi as ca
+
+        common = {"expand": True, "print_time": False}
+        if name == "fatrop":
+            opts = common | {"structure_detection": "auto", "equality": [True] * self._ng,
+                             "fatrop.print_level": 0, "fatrop.tol": 1e-10}
+            s = ca.nlpsol("mpc_fatrop", "fatrop", self._nlp, opts)
+        elif name == "ipopt":
+            opts = common | {"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.tol": 1e-10,
+                             "ipopt.max_iter": 1000}
+            s = ca.nlpsol("mpc_ipopt", "ipopt", self._nlp, opts)
+        elif name == "sqpmethod":
+            opts = common | {"qpsol": "qrqp", "convexify_strategy": "eigen-clip",
+                             "print_header": False, "print_iteration": False,
+                             "print_status": False, "tol_du": 1e-10, "tol_pr": 1e-10,
+                             "qpsol_options": {"print_iter": False, "print_header": False,
+                                               "error_on_fail": False}}
+            s = ca.nlpsol("mpc_sqp", "sqpmethod", self._nlp, opts)
+        else:  # pragma: no cover - guarded in __init__
+            raise ValueError(name)
+        self._solvers[name] = s
+        return s
+
+    @property
+    def primary(self) -> str:
+        """The first solver tried."""
+        return "fatrop" if self.solver == "auto" else self.solver
+
+    # --- solving ------------------------------------------------------------------------
+    def _try(self, name: str, x: np.ndarray, guess: np.ndarray) -> MPCSolution | str:
+        """One solve; the solution or the solver's status string."""
+        s = self._nlpsol(name)
+        try:
+            r = s(x0=guess, p=x, lbx=self._lbw, ubx=self._ubw, lbg=0, ubg=0)
+            st = s.stats()
+        except RuntimeError as exc:  # the plugin threw (e.g. a factorisation failure)
+            return f"exception: {str(exc).splitlines()[-1][:120]}"
+        status = str(st.get("return_status", "unknown"))
+        if not st.get("success", False):
+            return status
+        w = np.array(r["x"], float).ravel()
+        f = float(r["f"])
+        lam_p = np.array(r["lam_p"], float).ravel()
+        if not (math.isfinite(f) and np.all(np.isfinite(w)) and np.all(np.isfinite(lam_p))):
+            return status + " (non-finite output)"
+        return MPCSolution(x.copy(), w, f, lam_p, name, status, self.n, self.m)
+
+    def _guesses(self, x: np.ndarray) -> list[np.ndarray]:
+        """Initial guesses of the multi-start fallback: rollouts of F_delta from x under
+        constant inputs (the equilibrium input, then the corners of U), deterministic."""
+        U = self.problem.input_box
+        rng = np.random.default_rng(12345)
+        inputs = [np.array(self.problem.equilibrium_input)]
+        inputs += list(rng.uniform(U.lower, U.upper, size=(_MULTISTART - 1, self.m)))
+        out = []
+        for uc in inputs:
+            xs, w = x, [x]
+            for _ in range(self.N):
+                xs = np.array(self._Fd(xs, uc), float).ravel()
+                if not np.all(np.isfinite(xs)) or np.abs(xs).max() > 1e6:
+                    xs = np.array(w[-1])
+                w += [uc, xs]
+            out.append(np.concatenate(w))
+        return out
+
+    def _solve(self, x: np.ndarray, guess: np.ndarray | None = None) -> MPCSolution:
+        guess = self._cold if guess is None else guess
+        tried = []
+        for name in dict.fromkeys([self.primary, "ipopt"]):
+            sol = self._try(name, x, guess)
+            if isinstance(sol, MPCSolution):
+                return sol
+            tried.append(f"{name}: {sol}")
+        best = None
+        for g in [self._cold] + self._guesses(x):
+            sol = self._try("ipopt", x, g)
+            if isinstance(sol, MPCSolution) and (best is None or sol.value < best.value):
+                best = sol
+        if best is not None:
+            return MPCSolution(x.copy(), best.w, best.value, best.lam_p, "ipopt-multistart",
+                               best.status, self.n, self.m)
+        tried.append(f"ipopt multi-start ({_MULTISTART + 1} guesses): no convergence")
+        raise SolveFailure(f"the MPC did not converge at x = {_fmt(x)} ({'; '.join(tried)})",
+                           state=x.copy(), status=tried[0])
+
+    def _state(self, x) -> np.ndarray:
+        x = np.asarray(x, float).ravel()
+        if x.shape != (self.n,):
+            raise BadInput(f"a state needs {self.n} entries, got {x.size}")
+        if not np.all(np.isfinite(x)):
+            raise BadInput(f"the state {_fmt(x)} is not finite")
+        return x
+
+    def _vdot(self, x: np.ndarray, grad: np.ndarray, u: np.ndarray):
+        """(gradV . F(x, u), a, c) with gradV . F(x, v) = c + a . v for every v (F affine)."""
+        f0, B = (np.array(v, float) for v in self._affine(x))
+        a = grad @ B  # (m,)
+        c = float(grad @ f0.ravel())
+        return c + float(a @ u), a, c
+
+    def _demonstration(self, sol: MPCSolution) -> Demonstration:
+        x, m = sol.x, self.m
+        u_star, grad = sol.u_star, sol.grad
+        vdot, a, c = self._vdot(x, grad, u_star)
+        if not vdot < 0:
+            where = " (x is in G)" if self.problem.goal_set.contains(x) else ""
+            raise NoDecrease(
+                f"assumption D2 fails at x = {_fmt(x)}{where}: gradV*.F(x, u*) = {vdot:.3g} >= 0"
+                f" (V* = {sol.value:.6g}, solver {sol.solver})", state=x.copy(),
+                status=sol.status, u_star=u_star, value=sol.value, grad=grad, vdot=vdot)
+        # The row a.u <= lambda vdot - c of eq. (U-extraction), scaled to a unit normal.
+        beta = self.lam * vdot - c
+        scale = float(np.linalg.norm(a))
+        if scale > 0:
+            a, beta = a / scale, beta / scale
+        U = self.problem.input_box
+        A = np.vstack([a[None, :], np.eye(m), -np.eye(m)])
+        b = np.concatenate([[beta], U.upper, -U.lower])
+        x = x.copy()
+        for arr in (x, u_star, grad, A, b):
+            arr.setflags(write=False)
+        return Demonstration(x, u_star, sol.value, grad, A, b, self.lam, sol.solver,
+                             sol.status, vdot, sol.w)
+
+    def _shift(self, w: np.ndarray) -> np.ndarray:
+        """A solution shifted by one stage (the last input and state repeated)."""
+        blk = self.n + self.m
+        return np.concatenate([w[blk:], w[-blk:]])
+
+    def _guess(self, warm) -> np.ndarray | None:
+        if warm is None:
+            return None
+        if isinstance(warm, (Demonstration, MPCSolution)):
+            return None if warm.w is None else self._shift(warm.w)
+        guess = np.asarray(warm, float).ravel()
+        if guess.shape != (self._nw,) or not np.all(np.isfinite(guess)):
+            raise BadInput(f"a warm start needs {self._nw} finite entries, got {guess.size}")
+        return guess
+
+    # --- public API ---------------------------------------------------------------------
+    def solve(self, x, *, warm=None) -> MPCSolution:
+        """The MPC at x (n,): plan, V*(x) and grad V*(x), no D2 check. Raises SolveFailure."""
+        return self._solve(self._state(x), self._guess(warm))
+
+    def query(self, x, *, warm=None) -> Demonstration:
+        """u*, V*, grad V* and U_lambda(x) at a state x (n,).
+
+        ``warm``: a Demonstration or MPCSolution at the previous state of a run (its plan
+        is shifted by one stage), or a full primal guess (nw,); cold (the equilibrium
+        guess at every stage) if None. Raises :class:`SolveFailure` if the MPC does not
+        converge, :class:`NoDecrease` if gradV.F(x, u*) >= 0 (both DemonstratorFailure).
+        """
+        return self._demonstration(self.solve(x, warm=warm))
+
+    def optimal_inputs(self, x) -> tuple[np.ndarray, float]:
+        """(u* (m,), V*(x)) without U_lambda (no D2 check): the regression baseline's path."""
+        sol = self.solve(x)
+        return sol.u_star, sol.value
+
+    def solve_batch(self, X) -> list[MPCSolution | SolveFailure]:
+        """solve() at every row of X (B, n), cold; failures are returned, not raised.
+
+        With fatrop the solves of 4 or more states run through casadi's
+        ``Function.map(B, 'thread', 2)`` (measured about 1.9x on 2 cores); a mapped
+        answer is accepted only if its KKT residual is below 1e-6, else that state is
+        solved again alone, with the fallbacks.
+        """
+        X = np.atleast_2d(np.asarray(X, float))
+        if X.ndim != 2 or X.shape[1] != self.n:
+            raise BadInput(f"states need {self.n} columns, got shape {X.shape}")
+        for x in X:
+            self._state(x)
+        mapped = self._map_solve(X) if self.primary == "fatrop" and len(X) >= 4 else None
+        out: list[MPCSolution | SolveFailure] = []
+        for i, x in enumerate(X):
+            if mapped is not None and mapped[i] is not None:
+                out.append(mapped[i])
+                continue
+            try:
+                out.append(self._solve(x.copy()))
+            except SolveFailure as exc:
+                out.append(exc)
+        return out
+
+    def query_batch(self, X) -> list[Demonstration | DemonstratorFailure]:
+        """query() at every row of X (B, n), cold, through :meth:`solve_batch`."""
+        out: list[Demonstration | DemonstratorFailure] = []
+        for sol in self.solve_batch(X):
+            if isinstance(sol, DemonstratorFailure):
+                out.append(sol)
+                continue
+            try:
+                out.append(self._demonstration(sol))
+            except NoDecrease as exc:
+                out.append(exc)
+        return out
+
+    def _map_solve(self, X: np.ndarray) -> list[MPCSolution | None]:
+        B = len(X)
+        fm = self._maps.get(B)
+        if fm is None:
+            if len(self._maps) > 16:
+                self._maps.clear()
+            fm = self._nlpsol("fatrop").map(B, "thread", 2)
+            self._maps[B] = fm
+        if self._kkt is None:
+            self._kkt = self._kkt_function()
+        try:
+            r = fm(x0=np.tile(self._cold[:, None], B), p=X.T, lbx=np.tile(self._lbw[:, None], B),
+                   ubx=np.tile(self._ubw[:, None], B), lbg=0, ubg=0)
+        except RuntimeError:
+            return [None] * B
+        W = np.array(r["x"], float)
+        F = np.array(r["f"], float).ravel()
+        LP = np.array(r["lam_p"], float)
+        res = np.array(self._kkt.map(B)(W, X.T, r["lam_g"], r["lam_x"]), float).ravel()
+        out: list[MPCSolution | None] = []
+        for i in range(B):
+            ok = (res[i] < 1e-6 and math.isfinite(F[i]) and np.all(np.isfinite(W[:, i]))
+                  and np.all(np.isfinite(LP[:, i])))
+            out.append(MPCSolution(X[i].copy(), W[:, i].copy(), float(F[i]), LP[:, i].copy(),
+                                   "fatrop", f"Solve_Succeeded (mapped, KKT residual "
+                                   f"{res[i]:.1e})", self.n, self.m) if ok else None)
+        return out
+
+    def _kkt_function(self):
+        """The KKT residual of a candidate (w, lam_g, lam_x) at p: primal feasibility,
+        stationarity of the Lagrangian, sign and complementarity of the bound multipliers
+        (casadi's convention: lam_x > 0 at an upper bound, < 0 at a lower bound)."""
+        import casadi as ca
+
+        w, p, g, f = self._nlp["x"], self._nlp["p"], self._nlp["g"], self._nlp["f"]
+        lg = ca.SX.sym("lg", self._ng)
+        lx = ca.SX.sym("lx", self._nw)
+        stat = ca.gradient(f + ca.dot(lg, g), w) + lx
+        lb = ca.DM(np.where(np.isfinite(self._lbw), self._lbw, -1e20))
+        ub = ca.DM(np.where(np.isfinite(self._ubw), self._ubw, 1e20))
+        comp = ca.fmax(lx, 0) * ca.fmin(ub - w, 1) + ca.fmax(-lx, 0) * ca.fmin(w - lb, 1)
+        scale = 1 + ca.norm_inf(ca.gradient(f, w))
+        res = ca.fmax(ca.norm_inf(g), (ca.norm_inf(stat) + ca.norm_inf(comp)) / scale)
+        res = ca.fmax(res, ca.norm_inf(ca.fmax(lb - w, 0) + ca.fmax(w - ub, 0)))
+        return ca.Function("kkt", [w, p, lg, lx], [res])
+
+    @property
+    def default_steps(self) -> int:
+        """MPC steps within the problem's horizon T: ceil(T / delta)."""
+        return int(math.ceil(self.problem.horizon / self.delta - 1e-9))
+
+    def trajectory(self, x0, *, steps: int | None = None, until_goal: bool = True,
+                   warm: bool = False) -> MPCTrace:
+        """The closed-loop MPC run from x0 (n,): u* held for delta on the continuous plant
+        (RK4 at delta/4), for ``steps`` MPC steps (default ceil(T / delta)), stopping at a
+        state in G (if ``until_goal``); leaving X is recorded, not a stop. V* is solved at every state of the
+        run, the last included. Cold solves unless ``warm`` (see the module note: warm
+        starts turned the car round from corners of I). Raises SolveFailure if a solve
+        fails; a state where D2 fails is recorded (vdots >= 0), not raised."""
+        run = self._runs(np.asarray(x0, float)[None, :], steps, until_goal, warm)[0]
+        if isinstance(run, SolveFailure):
+            raise run
+        return run
+
+    def trajectories(self, X0, *, steps: int | None = None,
+                     until_goal: bool = True) -> list[MPCTrace | SolveFailure]:
+        """trajectory() from every row of X0 (B, n), cold. The runs advance in lock-step so
+        that each step's solves go through :meth:`solve_batch` (threaded). A run whose
+        solve fails is returned as its SolveFailure."""
+        return self._runs(np.atleast_2d(np.asarray(X0, float)), steps, until_goal, False)
+
+    def _runs(self, X0, steps, until_goal, warm) -> list[MPCTrace | SolveFailure]:
+        steps = self.default_steps if steps is None else int(steps)
+        if steps < 0:
+            raise BadInput("steps must be non-negative")
+        P = self.problem
+        runs = [{"xs": [self._state(x)], "us": [], "vs": [], "gs": [], "ds": [], "stop": None,
+                 "err": None, "w": None} for x in X0]
+        active = list(range(len(runs)))
+        while active:
+            X = np.array([runs[i]["xs"][-1] for i in active])
+            if warm:
+                sols = []
+                for i, x in zip(active, X):
+                    prev = runs[i]["w"]
+                    try:
+                        sols.append(self._solve(x, None if prev is None else self._shift(prev)))
+                    except SolveFailure as exc:
+                        sols.append(exc)
+            else:
+                sols = self.solve_batch(X)
+            nxt = []
+            for i, x, sol in zip(active, X, sols):
+                r = runs[i]
+                if isinstance(sol, SolveFailure):
+                    r["err"] = sol
+                    continue
+                u = sol.u_star
+                r["w"] = sol.w
+                r["vs"].append(sol.value)
+                r["gs"].append(sol.grad)
+                r["ds"].append(self._vdot(x, sol.grad, u)[0])
+                if until_goal and P.goal_set.contains(x):
+                    r["stop"] = "goal"
+                elif not np.all(np.abs(x) < _DIVERGED):
+                    r["stop"] = "diverged"
+                elif len(r["us"]) >= steps:
+                    r["stop"] = "steps"
+                else:
+                    r["us"].append(u)
+                    r["xs"].append(np.array(self._plant(x, u), float).ravel())
+                    nxt.append(i)
+            active = nxt
+        out: list[MPCTrace | SolveFailure] = []
+        for r in runs:
+            if r["err"] is not None:
+                out.append(r["err"])
+                continue
+            xs = np.array(r["xs"])
+            out.append(MPCTrace(xs, np.array(r["us"], float).reshape(-1, self.m),
+                                np.array(r["vs"]), bool(P.goal_set.contains(xs[-1])),
+                                np.array(r["gs"]), np.array(r["ds"]), r["stop"], self.delta,
+                                bool(not np.all(P.domain.contains(xs)))))
+        return out
+
+
+def check_points(problem: Problem, samples: int, seed: int) -> tuple[np.ndarray, list[str]]:
+    """The health check's initial states: the 2^n corners of I (warm starts failed there),
+    then ``samples`` uniform states of I. Returns (X (2^n + samples, n), labels)."""
+    I = problem.initial_set
+    corners = I.corners() if problem.n <= 12 else np.empty((0, problem.n))
+    X = np.vstack([corners, I.sample(np.random.default_rng(seed), samples)])
+    labels = [f"corner {i}" for i in range(len(corners))] + [f"random {i}" for i in range(samples)]
+    return X, labels
+
+
+__all__: Sequence[str] = ("Demonstration", "Demonstrator", "MPCSolution", "MPCTrace",
+                          "NoDecrease", "SolveFailure", "check_points")
