@@ -1,0 +1,483 @@
+"""Lyapunov-style reachability certificates: the data, the file format, the obligations.
+
+A certificate for the closed loop ``f(x) = F(x, sat_U(pi(x)))`` (DESIGN.md section 3)
+is a function V, a box B inside the domain X, levels ``0 < c_in < c_out`` and a
+margin ``eps > 0``. With ``S = {x in B : V(x) <= c_out}`` the four obligations are
+
+* start:    I is inside S (``I within B`` on the bounds, and no x in I has V > c_out);
+* wall:     no x on a face of B has V <= c_out (and B lies inside X, on the bounds);
+* goal:     no x in B with V <= c_in lies outside G (one query per face of G);
+* decrease: no x in B with c_in <= V <= c_out has ``grad V(x) . f(x) > -eps``.
+
+Each is a list of conjunctive :class:`~fpl_verify.solvers.query.Query` objects that
+must all be unsat. Together: a trace from I cannot leave S through a face of B
+(wall) or through V = c_out (decrease), V falls at rate at least eps while
+c_in <= V, so it reaches ``{V <= c_in} within S``, which lies in G (goal), within
+``(c_out - c_in) / eps`` time units.
+
+Numbers: every number of the file is the double it spells. The levels, eps and
+the box bounds enter the queries as the exact rational value of that double;
+V is the file's text parsed by the whitelist grammar (decimals exact). So a
+re-check proves exactly what the file says.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+import sympy as sp
+
+from . import __version__
+from .errors import BadInput
+from .expr import parse, to_text
+from .problem import Box, Problem
+from .solvers.query import CANDIDATE, UNSAT, Constraint, Query
+
+CERTIFICATE_FORMAT = "fpl-verify/certificate/1"
+KINDS = ("start", "wall", "goal", "decrease")
+EXACT = "exact"  # the "backend" of obligations decided on the bounds, without a solver
+
+VERIFIED = "VERIFIED"
+NOT_VERIFIED = "NOT VERIFIED"  # an obligation has a (possibly abstract) counterexample
+UNKNOWN_VERDICT = "UNKNOWN"  # a query was not decided (timeout, refused, unknown)
+
+
+def exact_number(value: float) -> sp.Rational:
+    """The exact rational value of a double (sound: no decimal rounding involved)."""
+    p, q = Fraction(float(value)).as_integer_ratio()
+    return sp.Rational(p, q)
+
+
+# --- obligations -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Obligation:
+    """One query of one obligation, or a condition decided exactly on the bounds.
+
+    ``query`` is None when ``decided`` holds the answer ('unsat' or 'candidate',
+    with ``witness`` the violating point)."""
+
+    kind: str
+    name: str
+    query: Query | None = None
+    decided: str | None = None
+    witness: tuple[float, ...] | None = None
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class ObligationResult:
+    """A backend's answer to one obligation query.
+
+    ``point`` is the (abstract) counterexample for a candidate; ``values`` the
+    constraint expressions evaluated there in floating point; ``real`` whether the
+    point violates the obligation in floating point (a real violation of the
+    certificate, not necessarily a real trace of the closed loop)."""
+
+    kind: str
+    name: str
+    status: str  # UNSAT, CANDIDATE or UNKNOWN
+    backend: str
+    seconds: float = 0.0
+    reason: str = ""
+    point: tuple[float, ...] | None = None
+    values: tuple[float, ...] | None = None
+    real: bool | None = None
+    stats: Mapping = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        d = {"kind": self.kind, "name": self.name, "answer": self.status,
+             "backend": self.backend, "seconds": round(float(self.seconds), 6)}
+        if self.reason:
+            d["reason"] = self.reason[:2000]
+        if self.point is not None:
+            d["point"] = [float(v) for v in self.point]
+        if self.values is not None:
+            d["values"] = [float(v) if np.isfinite(v) else None for v in self.values]
+        if self.real is not None:
+            d["real"] = bool(self.real)
+        stats = {}
+        for k, v in dict(self.stats).items():  # scalars only, finite
+            if isinstance(v, (bool, np.bool_)):
+                stats[str(k)] = bool(v)
+            elif isinstance(v, (int, np.integer)):
+                stats[str(k)] = int(v)
+            elif isinstance(v, (float, np.floating)) and np.isfinite(v):
+                stats[str(k)] = float(v)
+            elif isinstance(v, str):
+                stats[str(k)] = v[:200]
+        if stats:
+            d["stats"] = stats
+        return d
+
+    @classmethod
+    def from_json(cls, d: Mapping) -> ObligationResult:
+        return cls(d["kind"], d["name"], d["answer"], d["backend"], float(d["seconds"]),
+                   d.get("reason", ""), tuple(d["point"]) if "point" in d else None,
+                   tuple(np.nan if v is None else v for v in d["values"])
+                   if "values" in d else None, d.get("real"), d.get("stats", {}))
+
+    def describe(self) -> str:
+        """One line: name, answer, where."""
+        text = f"{self.name}: {self.status} ({self.backend}, {self.seconds:.2f}s)"
+        if self.point is not None:
+            pt = ", ".join(f"{v:.4g}" for v in self.point)
+            text += f" at x = [{pt}]"
+            if self.real is not None:
+                text += " (violated in floating point)" if self.real else \
+                    " (not violated in floating point: a delta-artefact)"
+        if self.reason:
+            text += f": {self.reason}"
+        return text
+
+
+# --- the certificate -------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Certificate:
+    """V, B, c_in < c_out, eps; after a check also the backend, delta and every answer.
+
+    ``P`` (n, n) and ``center`` (n,) are set when V is the quadratic
+    ``(x - center)' P (x - center)``; V itself is the ground truth."""
+
+    states: tuple[sp.Symbol, ...]
+    V: sp.Expr
+    box: Box
+    c_in: float
+    c_out: float
+    eps: float
+    P: np.ndarray | None = None
+    center: tuple[float, ...] | None = None
+    origin: str = ""  # how V was found: "lyapunov(Q=...)", "sdp", "user", ...
+    backend: str = ""
+    backend_version: str = ""
+    delta: float = 0.0
+    timeout: float = 0.0
+    results: tuple[ObligationResult, ...] = ()
+    policy_path: str | None = None  # as written in the file (relative to the certificate)
+    policy_sha256: str | None = None
+    problem_sha256: str | None = None
+    provenance: Mapping = field(default_factory=dict)
+
+    def __post_init__(self):
+        for name in ("c_in", "c_out", "eps"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v)):
+                raise BadInput(f"{name} must be a finite number", path=f"$.{name}")
+            object.__setattr__(self, name, float(v))
+        if not 0 < self.c_in < self.c_out:
+            raise BadInput(f"the levels must satisfy 0 < c_in < c_out (c_in = {self.c_in}, "
+                           f"c_out = {self.c_out})", path="$.c_in")
+        if not self.eps > 0:
+            raise BadInput(f"eps must be positive, got {self.eps}", path="$.eps")
+        if self.box.dim != len(self.states):
+            raise BadInput(f"box has dimension {self.box.dim}, expected {len(self.states)}",
+                           path="$.box")
+        extra = sp.sympify(self.V).free_symbols - set(self.states)
+        if extra:
+            raise BadInput(f"V uses undeclared symbol(s) {sorted(map(str, extra))}", path="$.V")
+        if self.P is not None:
+            P = np.array(self.P, dtype=float)
+            n = len(self.states)
+            if P.shape != (n, n) or not np.all(np.isfinite(P)):
+                raise BadInput(f"P must be a finite {n} x {n} matrix", path="$.V.P")
+            P.setflags(write=False)
+            object.__setattr__(self, "P", P)
+
+    # --- construction ---
+    @classmethod
+    def quadratic(cls, states: Sequence[sp.Symbol], P: np.ndarray, center: Sequence[float],
+                  box: Box, c_in: float, c_out: float, eps: float, origin: str = "") -> Certificate:
+        """V = (x - center)' P (x - center), its text canonical (it round-trips the file)."""
+        P = 0.5 * (np.asarray(P, float) + np.asarray(P, float).T)
+        center = tuple(float(c) for c in center)
+        V = quadratic_form(states, P, center)
+        return cls(tuple(states), V, box, c_in, c_out, eps, P, center, origin)
+
+    def with_results(self, results: Sequence[ObligationResult], *, backend: str,
+                     backend_version: str, delta: float, timeout: float) -> Certificate:
+        return replace(self, results=tuple(results), backend=backend,
+                       backend_version=backend_version, delta=float(delta),
+                       timeout=float(timeout),
+                       provenance={"tool": f"fpl-verify {__version__}", "date": _now()})
+
+    def bound_to(self, policy_path: str | None, policy_sha256: str | None,
+                 problem_sha256: str | None) -> Certificate:
+        return replace(self, policy_path=policy_path, policy_sha256=policy_sha256,
+                       problem_sha256=problem_sha256)
+
+    # --- facts ---
+    @property
+    def kind(self) -> str:
+        return "quadratic" if self.P is not None else "polynomial"
+
+    @property
+    def reach_time(self) -> float:
+        """The bound (c_out - c_in) / eps on the time to reach {V <= c_in} within G."""
+        return (self.c_out - self.c_in) / self.eps
+
+    @property
+    def verdict(self) -> str:
+        return verdict_of(self.results)
+
+    @property
+    def seconds(self) -> float:
+        return float(sum(r.seconds for r in self.results))
+
+    def failures(self) -> tuple[ObligationResult, ...]:
+        return tuple(r for r in self.results if r.status != UNSAT)
+
+    def value(self, X: np.ndarray) -> np.ndarray:
+        """V at points X (B, n) -> (B,)."""
+        return _lambdified(self.V, self.states)(np.atleast_2d(np.asarray(X, float)))
+
+    # --- file form ---
+    def to_dict(self) -> dict:
+        d = {
+            "format": CERTIFICATE_FORMAT,
+            "policy": {"path": self.policy_path, "sha256": self.policy_sha256},
+            "problem": {"sha256": self.problem_sha256},
+            "states": [s.name for s in self.states],
+            "V": {"kind": self.kind, "text": to_text(self.V), "origin": self.origin},
+            "box": {"lo": list(self.box.lo), "hi": list(self.box.hi)},
+            "c_in": self.c_in,
+            "c_out": self.c_out,
+            "eps": self.eps,
+            "reach_time": self.reach_time,
+            "solver": {"backend": self.backend, "version": self.backend_version,
+                       "delta": self.delta, "timeout": self.timeout},
+            "obligations": [r.to_json() for r in self.results],
+            "verdict": self.verdict,
+            "seconds": round(self.seconds, 6),
+            "provenance": dict(self.provenance) or {"tool": f"fpl-verify {__version__}",
+                                                    "date": _now()},
+        }
+        if self.P is not None:
+            d["V"]["P"] = [[float(v) for v in row] for row in self.P]
+            d["V"]["center"] = list(self.center)
+        if self.policy_path is None:
+            del d["policy"]["path"]
+        if self.policy_sha256 is None:
+            del d["policy"]["sha256"]
+        if self.problem_sha256 is None:
+            del d["problem"]["sha256"]
+        return d
+
+    def save(self, path: str | os.PathLike) -> None:
+        from .files import write_json_atomic
+
+        write_json_atomic(path, self.to_dict())
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
+
+
+def verdict_of(results: Sequence[ObligationResult]) -> str:
+    if not results:
+        return UNKNOWN_VERDICT
+    if any(r.status == CANDIDATE for r in results):
+        return NOT_VERIFIED
+    if all(r.status == UNSAT for r in results):
+        return VERIFIED
+    return UNKNOWN_VERDICT
+
+
+def quadratic_form(states: Sequence[sp.Symbol], P: np.ndarray, center: Sequence[float]) -> sp.Expr:
+    """``(x - c)' P (x - c)`` with the entries written as decimal text, then parsed back,
+    so that the expression is exactly the one a certificate file spells."""
+    n = len(states)
+    d = [s - sp.Rational(repr(float(c))) if c != 0 else s for s, c in zip(states, center)]
+    terms = []
+    for i in range(n):
+        for j in range(i, n):
+            coef = float(P[i, j]) * (1 if i == j else 2)
+            if coef != 0.0:
+                terms.append(sp.Rational(repr(coef)) * d[i] * d[j])
+    V = sp.Add(*terms)
+    return parse(to_text(V), {s.name: s for s in states})
+
+
+_LAMBDA_CACHE: dict = {}
+
+
+def _lambdified(expr: sp.Expr, states: Sequence[sp.Symbol]):
+    key = (sp.srepr(expr), tuple(s.name for s in states))
+    fn = _LAMBDA_CACHE.get(key)
+    if fn is None:
+        # lambdify generates code from a sympy tree built by the whitelist parser.
+        raw = sp.lambdify((tuple(states),), expr, modules="numpy")
+
+        def fn(X, raw=raw):
+            out = raw(tuple(X.T))
+            return np.broadcast_to(np.asarray(out, float), (X.shape[0],)).copy()
+
+        if len(_LAMBDA_CACHE) > 64:
+            _LAMBDA_CACHE.clear()
+        _LAMBDA_CACHE[key] = fn
+    return fn
+
+
+# --- the four obligations as queries ------------------------------------------------------
+
+
+def derivative(V: sp.Expr, states: Sequence[sp.Symbol], f: Sequence[sp.Expr]) -> sp.Expr:
+    """The Lie derivative ``grad V(x) . f(x)``."""
+    return sp.Add(*[sp.diff(V, x) * fx for x, fx in zip(states, f) if sp.diff(V, x) != 0])
+
+
+def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr]) -> list[Obligation]:
+    """Every query of the four obligations for the closed loop ``f`` (sympy, over the
+    states), in the order start, wall, goal, decrease. All must be unsat."""
+    xs = tuple(problem.states)
+    if tuple(s.name for s in cert.states) != tuple(s.name for s in xs):
+        raise BadInput("the certificate's states " + str([s.name for s in cert.states])
+                       + " are not the problem's " + str([s.name for s in xs]), path="$.states")
+    V = cert.V.xreplace(dict(zip(cert.states, xs)))
+    n = len(xs)
+    B, I, G, X = cert.box, problem.initial_set, problem.goal_set, problem.domain
+    c_in, c_out, eps = map(exact_number, (cert.c_in, cert.c_out, cert.eps))
+    out: list[Obligation] = []
+
+    # start: I within B (exact), and no x in I with V(x) > c_out.
+    outside = [i for i in range(n) if I.lo[i] < B.lo[i] or I.hi[i] > B.hi[i]]
+    if outside:
+        i = outside[0]
+        corner = np.clip(B.center, I.lower, I.upper)
+        corner[i] = I.lo[i] if I.lo[i] < B.lo[i] else I.hi[i]
+        out.append(Obligation("start", "start[I in B]", decided=CANDIDATE,
+                              witness=tuple(map(float, corner)),
+                              note=f"I leaves B in {xs[i].name}"))
+    else:
+        out.append(Obligation("start", "start[I in B]", decided=UNSAT,
+                              note="I lies inside B (compared on the bounds)"))
+    out.append(Obligation("start", "start", Query(xs, I.lo, I.hi,
+                                                  (Constraint(V - c_out, ">"),), "start")))
+
+    # wall: B inside X (exact), and no x on a face of B with V <= c_out.
+    outside = [i for i in range(n) if B.lo[i] < X.lo[i] or B.hi[i] > X.hi[i]]
+    if outside:
+        i = outside[0]
+        point = np.clip(X.center, B.lower, B.upper)
+        point[i] = B.lo[i] if B.lo[i] < X.lo[i] else B.hi[i]
+        out.append(Obligation("wall", "wall[B in X]", decided=CANDIDATE,
+                              witness=tuple(map(float, point)),
+                              note=f"B leaves the domain X in {xs[i].name}"))
+    else:
+        out.append(Obligation("wall", "wall[B in X]", decided=UNSAT,
+                              note="B lies inside the domain X (compared on the bounds)"))
+    for i in range(n):
+        for side, bound in (("lo", B.lo[i]), ("hi", B.hi[i])):
+            lo, hi = list(B.lo), list(B.hi)
+            lo[i] = hi[i] = bound
+            face_V = V.xreplace({xs[i]: exact_number(bound)})
+            name = f"wall[{xs[i].name}={side}]"
+            out.append(Obligation("wall", name, Query(xs, tuple(lo), tuple(hi),
+                                                      (Constraint(face_V - c_out, "<="),), name)))
+
+    # goal: no x in B with V <= c_in outside G, one half-space at a time.
+    for i in range(n):
+        for side in ("hi", "lo"):
+            name = f"goal[{xs[i].name}{'>' if side == 'hi' else '<'}{side}]"
+            lo, hi = list(B.lo), list(B.hi)
+            if side == "hi":
+                g = G.hi[i]
+                if g >= B.hi[i]:
+                    out.append(Obligation("goal", name, decided=UNSAT,
+                                          note=f"G covers B above in {xs[i].name}"))
+                    continue
+                lo[i] = max(lo[i], g)
+                rel = Constraint(xs[i] - exact_number(g), ">")
+            else:
+                g = G.lo[i]
+                if g <= B.lo[i]:
+                    out.append(Obligation("goal", name, decided=UNSAT,
+                                          note=f"G covers B below in {xs[i].name}"))
+                    continue
+                hi[i] = min(hi[i], g)
+                rel = Constraint(exact_number(g) - xs[i], ">")
+            out.append(Obligation("goal", name, Query(
+                xs, tuple(lo), tuple(hi), (rel, Constraint(V - c_in, "<=")), name)))
+
+    # decrease: no x in B with c_in <= V <= c_out and grad V . f > -eps.
+    Vdot = derivative(V, xs, f)
+    out.append(Obligation("decrease", "decrease", Query(xs, B.lo, B.hi, (
+        Constraint(c_in - V, "<="), Constraint(V - c_out, "<="),
+        Constraint(Vdot + eps, ">")), "decrease")))
+    return out
+
+
+# --- reading a certificate file -----------------------------------------------------------
+
+
+def certificate_from_dict(d: Mapping, file: str | None = None) -> Certificate:
+    """Build a Certificate from its file form (schema-checked; V by the whitelist parser)."""
+    from .files import validate_schema
+
+    validate_schema(d, "certificate", file)
+    try:
+        names = d["states"]
+        if len(set(names)) != len(names):
+            raise BadInput("state names must be distinct", path="$.states")
+        from .expr import check_name
+
+        for k in names:
+            check_name(k, "state")
+        states = tuple(sp.Symbol(k, real=True) for k in names)
+        try:
+            V = parse(d["V"]["text"], {s.name: s for s in states})
+        except BadInput as exc:
+            raise exc.located(path_prefix="$.V.text") from None
+        try:
+            box = Box(tuple(d["box"]["lo"]), tuple(d["box"]["hi"]))
+        except BadInput as exc:
+            raise BadInput(exc.problem, path="$.box") from None
+        P = center = None
+        if "P" in d["V"]:
+            if "center" not in d["V"]:
+                raise BadInput("a quadratic V needs its center", path="$.V.center")
+            P = np.array(d["V"]["P"], dtype=float)
+            center = tuple(float(c) for c in d["V"]["center"])
+            n = len(states)
+            if P.shape != (n, n) or len(center) != n:
+                raise BadInput(f"P must be {n} x {n} and center of length {n}", path="$.V.P")
+            if not np.allclose(P, P.T, rtol=0, atol=0):
+                raise BadInput("P must be symmetric", path="$.V.P")
+            if sp.expand(V - quadratic_form(states, P, center)) != 0:
+                raise BadInput("V's text is not the quadratic form of P about the center",
+                               path="$.V.text")
+        solver = d["solver"]
+        results = tuple(ObligationResult.from_json(r) for r in d["obligations"])
+        return Certificate(
+            states, V, box, d["c_in"], d["c_out"], d["eps"], P, center, d["V"].get("origin", ""),
+            solver["backend"], solver["version"], float(solver["delta"]),
+            float(solver["timeout"]), results, d["policy"].get("path"),
+            d["policy"].get("sha256"), d["problem"].get("sha256"), d.get("provenance", {}))
+    except BadInput as exc:
+        raise exc.located(file=file) from None
+
+
+def load_certificate(path: str | os.PathLike) -> Certificate:
+    from .files import read_json
+
+    obj = read_json(path)
+    if not isinstance(obj, dict):
+        raise BadInput("expected a JSON object", file=str(path), path="$")
+    return certificate_from_dict(obj, str(path))
+
+
+def resolve_policy_path(cert: Certificate, cert_path: str | os.PathLike) -> Path:
+    """The policy file a certificate names, relative to the certificate's directory."""
+    if not cert.policy_path:
+        raise BadInput("the certificate names no policy file", file=str(cert_path),
+                       path="$.policy.path")
+    p = Path(cert.policy_path)
+    return p if p.is_absolute() else Path(cert_path).resolve().parent / p

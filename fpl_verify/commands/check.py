@@ -1,0 +1,133 @@
+"""fpl-verify check POLICY: the falsifier, then the formal verifier (a Lyapunov certificate).
+
+``fpl-verify check --certificate proof.json`` (no POLICY) re-checks a certificate file
+from the files alone, like ``fpl-verify recheck``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+HELP = ("falsify, then prove a policy with a Lyapunov certificate (exit 0 VERIFIED, "
+        "1 FALSIFIED, 2 LIKELY CORRECT/UNKNOWN, 3 bad input, 4 solver error)")
+
+
+def configure(p) -> None:
+    p.add_argument("policy", nargs="?", help="policy JSON file (omit to re-check --certificate)")
+    p.add_argument("--backend", default="codac", choices=["codac", "z3", "cvc5", "dreal"],
+                   help="formal backend (default codac)")
+    p.add_argument("--delta", type=float, default=1e-3,
+                   help="box width of the interval search / dReal's delta (default 1e-3)")
+    p.add_argument("--timeout", type=float, default=300.0,
+                   help="seconds per solver query (default 300)")
+    p.add_argument("--certificate", default=None,
+                   help="with POLICY: write the certificate here when VERIFIED; "
+                        "without: re-check this certificate file")
+    p.add_argument("--lyapunov", default=None, metavar="EXPR",
+                   help="use this V (file grammar, over the states) instead of synthesis")
+    p.add_argument("--samples", type=int, default=10**5,
+                   help="falsifier random simulations (default 10^5; 0 with --searches 0 "
+                        "skips the falsifier)")
+    p.add_argument("--searches", type=int, default=8, help="falsifier adversarial searches")
+    p.add_argument("--iterations", type=int, default=1000,
+                   help="falsifier adversarial iterations in total")
+    p.add_argument("--rounds", type=int, default=4,
+                   help="candidate certificates sent to the backend at most (default 4)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
+def _check_args(args) -> None:
+    import math
+
+    from ..errors import BadInput
+
+    if not (args.delta > 0 and math.isfinite(args.delta)):
+        raise BadInput(f"--delta must be a positive number, got {args.delta}")
+    if not (args.timeout > 0 and math.isfinite(args.timeout)):
+        raise BadInput(f"--timeout must be a positive number, got {args.timeout}")
+    if args.rounds < 1:
+        raise BadInput("--rounds must be at least 1")
+    if args.samples < 0 or args.searches < 0 or args.iterations < 0 or args.seed < 0:
+        raise BadInput("--samples, --searches, --iterations and --seed must be non-negative")
+
+
+def run(args) -> int:
+    from ..errors import EXIT_COUNTEREXAMPLE, EXIT_INCONCLUSIVE, EXIT_OK, BadInput
+
+    _check_args(args)
+    if args.policy is None:
+        if not args.certificate:
+            raise BadInput("give a POLICY file, or --certificate FILE to re-check a proof")
+        from .recheck import report
+
+        return report([args.certificate], json_out=args.json)
+
+    from pathlib import Path
+
+    from ..files import load_policy
+    from ..verifier import VERIFIED, verify
+
+    policy = load_policy(args.policy)
+    say = (lambda s: None) if (args.quiet or args.json) else \
+        (lambda s: print(s, file=sys.stderr, flush=True))
+    out: dict = {"policy": args.policy}
+
+    falsified = None
+    if args.samples or args.searches:
+        from ..falsifier import falsify
+
+        say(f"falsifier: {args.samples} simulations, {args.searches} searches")
+        fr = falsify(policy, samples=args.samples, searches=args.searches,
+                     iterations=args.iterations, seed=args.seed,
+                     progress=not (args.quiet or args.json))
+        out["falsifier"] = fr.to_json()
+        falsified = fr.found
+        if fr.found:
+            cx = fr.counterexample
+            out.update(verdict="FALSIFIED", x0=[float(v) for v in cx.x0], reason=cx.reason)
+            if args.json:
+                print(json.dumps(out))
+            else:
+                print(f"FALSIFIED: {fr.summary()}")
+            return EXIT_COUNTEREXAMPLE
+        say(f"falsifier: {fr.summary()}")
+
+    say(f"formal verifier: backend {args.backend}, delta {args.delta:g}")
+    r = verify(policy, backend=args.backend, delta=args.delta, timeout=args.timeout,
+               V=args.lyapunov, rounds=args.rounds, seed=args.seed, log=say)
+    out["formal"] = r.to_json()
+    if r.verdict == VERIFIED:
+        code, verdict = EXIT_OK, VERIFIED
+        if args.certificate:
+            cert = bind_certificate(r.certificate, Path(args.policy), Path(args.certificate),
+                                    policy)
+            cert.save(args.certificate)
+            out["certificate"] = args.certificate
+            say(f"certificate written to {args.certificate}")
+        text = r.summary()
+    else:
+        verdict = "LIKELY CORRECT" if falsified is False else "UNKNOWN"
+        code = EXIT_INCONCLUSIVE
+        why = f"formal verifier {r.verdict}: {r.reason}"
+        text = f"{verdict}: " + ("the falsifier found no counterexample; " if falsified is False
+                                 else "") + why
+    out.update(verdict=verdict, reason=r.reason)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(text)
+    return code
+
+
+def bind_certificate(cert, policy_path, cert_path, policy):
+    """The certificate with the policy's path (relative to the certificate) and hashes."""
+    import os
+
+    from ..files import problem_to_dict, sha256_file, sha256_json
+
+    rel = os.path.relpath(policy_path.resolve(), cert_path.resolve().parent)
+    return cert.bound_to(rel, sha256_file(policy_path),
+                         sha256_json(problem_to_dict(policy.problem)))

@@ -1,0 +1,899 @@
+"""The formal verifier: find a Lyapunov-style certificate, prove it, re-check certificate files.
+
+For a policy ``pi`` the closed loop is ``f(x) = F(x, sat_U(pi(x)))``. The verifier
+looks for a certificate (V, B, c_in < c_out, eps) of :mod:`fpl_verify.certificate`
+and asks a backend of :mod:`fpl_verify.solvers` to refute each obligation query.
+
+Synthesis, in order (DESIGN.md section 3):
+
+1. a quadratic ``V = (x - x_c)' P (x - x_c)`` about the closed-loop equilibrium
+   x_c, P from the Lyapunov equation ``A_cl' P + P A_cl = -Q`` of the closed-loop
+   linearisation, for a few Q (identity, the MPC's state weights, its terminal
+   weights, the shape of I); each is screened by sampling before any solver runs;
+2. if none survives, or the backend returns counterexamples, a quadratic found
+   by a counterexample-guided SDP: every condition at a sample point x_j is
+   linear in P (``2 (x_j - x_c)' P f(x_j) <= -t |x_j - x_c|^2``), the local
+   condition is the LMI ``A_cl' P + P A_cl <= -t W``, I's corners give
+   ``V <= 1`` and the sublevel set ``{V <= 1}`` inside X is an LMI per axis
+   (Schur complement of ``(P^-1)_ii <= r_i^2``). Sampled violations and the
+   backend's candidate points are the counterexamples that grow the sample set;
+3. or a V the user gives (text in the file grammar).
+
+Levels for a quadratic V are closed forms: ``c_in = min_i g_i^2 / (P^-1)_ii``
+(the largest ellipsoid in G, shrunk), ``c_out = max`` of V over I's corners
+(exact: V is convex), B = the ellipsoid's bounding box ``x_c +- sqrt(c_out
+(P^-1)_ii)`` (enlarged slightly, refused if it leaves X); eps is half the
+smallest decrease found by sampling the annulus.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import sympy as sp
+
+from .basis import Basis, Policy
+from .certificate import (
+    EXACT,
+    NOT_VERIFIED,
+    UNKNOWN_VERDICT,
+    VERIFIED,
+    Certificate,
+    Obligation,
+    ObligationResult,
+    load_certificate,
+    obligations,
+    resolve_policy_path,
+)
+from .errors import BadInput, SolverFailure
+from .problem import Box, Problem
+from .solvers.query import CANDIDATE, UNKNOWN, UNSAT, Answer, Query
+
+DEFAULT_BACKEND = "codac"
+DEFAULT_DELTA = 1e-3
+DEFAULT_TIMEOUT = 300.0
+
+GOAL_SHRINK = 0.9  # c_in: this fraction of the largest level set inside G
+START_MARGIN = 1.001  # c_out: this factor above V's maximum over I
+BOX_MARGIN = 1.02  # B: the sublevel set's bounding box, enlarged by this factor
+DOMAIN_SHRINK = 0.97  # the SDP keeps {V <= 1} inside this fraction of X
+EPS_FRACTION = 0.5  # eps: this fraction of the smallest sampled decrease
+
+
+# --- the closed loop, numerically ---------------------------------------------------------
+
+
+def closed_loop_rhs(policy: Policy) -> Callable[[np.ndarray], np.ndarray]:
+    """x -> f(x) = F(x, sat_U(pi(x))) for batches (B, n) -> (B, n)."""
+    problem = policy.problem
+    return lambda X: problem.rhs(X, policy(X))
+
+
+def closed_loop_equilibrium(policy: Policy) -> np.ndarray:
+    """A zero of f near the problem's equilibrium (a learned affine policy need not vanish
+    there exactly), shape (n,). Falls back to the nominal equilibrium."""
+    from scipy.optimize import root
+
+    f = closed_loop_rhs(policy)
+    x0 = np.array(policy.problem.equilibrium_state, float)
+    if np.max(np.abs(f(x0[None])[0])) < 1e-12:
+        return x0
+    sol = root(lambda x: f(x[None])[0], x0, method="hybr", tol=1e-14)
+    if sol.success and np.max(np.abs(f(sol.x[None])[0])) < 1e-9 and \
+            policy.problem.goal_set.contains(sol.x[None])[0]:
+        return sol.x
+    return x0
+
+
+def closed_loop_jacobian(policy: Policy, x: np.ndarray) -> np.ndarray:
+    """df/dx at x by central differences, shape (n, n). Where an input is saturated its
+    row of d sat(pi)/dx is zero, which the differences reproduce."""
+    f = closed_loop_rhs(policy)
+    h = 1e-6 * np.maximum(1.0, np.abs(x))
+    E = np.diag(h)
+    fp = f(x[None, :] + E)
+    fm = f(x[None, :] - E)
+    return ((fp - fm) / (2 * h[:, None])).T
+
+
+def lqr_policy(problem: Problem, Q: np.ndarray | None = None, R: np.ndarray | None = None,
+               scale: float = 1.0) -> Policy:
+    """The continuous-time LQR ``u = u* + K (x - x*)`` as an affine policy (the MPC's
+    stage weights by default), ``scale`` multiplying K. A baseline and a test policy."""
+    from scipy.linalg import solve_continuous_are
+
+    A, B = problem.linearization()
+    w = np.array(problem.mpc.stage_weights, float)
+    m = problem.m
+    Q = np.diag(np.maximum(w[m:], 1e-6)) if Q is None else np.asarray(Q, float)
+    R = np.diag(np.maximum(w[:m], 1e-6)) if R is None else np.asarray(R, float)
+    S = solve_continuous_are(A, B, Q, R)
+    K = -scale * np.linalg.solve(R, B.T @ S)
+    xe = np.array(problem.equilibrium_state)
+    ue = np.array(problem.equilibrium_input)
+    theta = np.hstack([(ue - K @ xe)[:, None], K])
+    return Policy(problem, Basis.affine(problem), theta, {"origin": f"lqr(scale={scale})"})
+
+
+# --- levels, box and margin of a quadratic V -----------------------------------------------
+
+
+@dataclass(frozen=True)
+class Screening:
+    """A candidate V checked by sampling before any solver runs."""
+
+    origin: str
+    certificate: Certificate | None
+    reason: str = ""  # why it was dropped
+    violations: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # (k, n)
+
+
+def quadratic_levels(problem: Problem, P: np.ndarray, center: np.ndarray
+                     ) -> tuple[float, float, Box] | str:
+    """(c_in, c_out, B) for V = (x-c)'P(x-c), or the reason there are none."""
+    try:
+        np.linalg.cholesky(P)
+    except np.linalg.LinAlgError:
+        return "P is not positive definite"
+    Pinv = np.linalg.inv(P)
+    d = np.sqrt(np.diag(Pinv))  # the unit ellipsoid's half-widths
+    G, I, X = problem.goal_set, problem.initial_set, problem.domain
+    room = np.minimum(G.upper - center, center - G.lower)
+    if np.any(room <= 0):
+        return "the center of V is not inside G"
+    c_in = GOAL_SHRINK * float(np.min(room**2 / np.diag(Pinv)))
+    C = I.corners() - center
+    c_out = START_MARGIN * float(np.max(np.einsum("bi,ij,bj->b", C, P, C)))
+    c_out = max(c_out, 1.5 * c_in)
+    half = BOX_MARGIN * np.sqrt(c_out) * d
+    lo, hi = center - half, center + half
+    bad = np.flatnonzero((lo < X.lower) | (hi > X.upper))
+    if bad.size:
+        i = int(bad[0])
+        return (f"the sublevel set V <= c_out that covers I leaves the domain X in "
+                f"{problem.states[i].name} (it spans [{lo[i]:.4g}, {hi[i]:.4g}], X is "
+                f"[{X.lo[i]:.4g}, {X.hi[i]:.4g}])")
+    return c_in, c_out, Box(tuple(lo), tuple(hi))
+
+
+def sample_annulus_quadratic(P: np.ndarray, center: np.ndarray, c_in: float, c_out: float,
+                             rng: np.random.Generator, count: int) -> np.ndarray:
+    """Points with c_in <= V <= c_out, denser near the inner level: (count, n)."""
+    n = len(center)
+    L = np.linalg.cholesky(np.linalg.inv(P))  # x = c + L z with |z|^2 = V
+    z = rng.normal(size=(count, n))
+    z /= np.linalg.norm(z, axis=1)[:, None]
+    # half of the levels log-uniform (the thin inner shell), half uniform in volume
+    k = count // 2
+    lv = np.empty(count)
+    lv[:k] = np.exp(rng.uniform(np.log(c_in), np.log(c_out), k))
+    lv[k:] = (c_in ** (n / 2) + rng.uniform(size=count - k) * (c_out ** (n / 2) - c_in ** (n / 2))
+              ) ** (2 / n)
+    return center + (z * np.sqrt(lv)[:, None]) @ L.T
+
+
+def screen_quadratic(policy: Policy, P: np.ndarray, center: np.ndarray, origin: str,
+                     rng: np.random.Generator, count: int = 20000) -> Screening:
+    """Levels, box and eps for a quadratic V, checked on ``count`` annulus samples."""
+    problem = policy.problem
+    lv = quadratic_levels(problem, P, center)
+    if isinstance(lv, str):
+        return Screening(origin, None, lv)
+    c_in, c_out, B = lv
+    Z = sample_annulus_quadratic(P, center, c_in, c_out, rng, count)
+    Z = Z[B.contains(Z)]
+    F = closed_loop_rhs(policy)(Z)
+    D = Z - center
+    Vdot = 2 * np.einsum("bi,ij,bj->b", D, P, F)
+    worst = float(Vdot.max()) if len(Vdot) else -1.0
+    if worst >= 0:
+        order = np.argsort(-Vdot)[:50]
+        order = order[Vdot[order] >= 0]
+        return Screening(origin, None, f"V increases at sampled points of the annulus "
+                         f"(max grad V . f = {worst:.4g} at x = {_fmt(Z[order[0]])})",
+                         Z[order])
+    eps = EPS_FRACTION * -worst
+    cert = Certificate.quadratic(problem.states, P, center, B, c_in, c_out, eps, origin)
+    return Screening(origin, cert)
+
+
+def _fmt(x) -> str:
+    return "[" + ", ".join(f"{v:.4g}" for v in np.asarray(x, float)) + "]"
+
+
+def lyapunov_candidates(policy: Policy, center: np.ndarray, A_cl: np.ndarray
+                        ) -> list[tuple[str, np.ndarray]]:
+    """P solving A_cl' P + P A_cl = -Q for several Q; empty if A_cl is not Hurwitz."""
+    from scipy.linalg import solve_continuous_lyapunov
+
+    problem = policy.problem
+    n, m = problem.n, problem.m
+    if np.max(np.linalg.eigvals(A_cl).real) >= 0:
+        return []
+    I = problem.initial_set
+    spread = np.maximum(np.maximum(I.upper - center, center - I.lower), 1e-9)
+    w = np.array(problem.mpc.stage_weights[m:], float)
+    h = np.array(problem.mpc.terminal_weights, float)
+    choices = [("identity", np.eye(n))]
+    if np.all(w > 0):
+        choices.append(("mpc stage weights", np.diag(w)))
+    if np.all(h > 0):
+        choices.append(("mpc terminal weights", np.diag(h)))
+    choices.append(("shape of I", np.diag(1 / spread**2)))
+    out = []
+    for name, Q in choices:
+        P = solve_continuous_lyapunov(A_cl.T, -Q)
+        P = 0.5 * (P + P.T)
+        out.append((f"lyapunov(Q={name})", P))
+    return out
+
+
+def sdp_quadratic(policy: Policy, center: np.ndarray, A_cl: np.ndarray, points: np.ndarray,
+                  ) -> tuple[np.ndarray, float] | str:
+    """The P of the counterexample-guided SDP (see the module docstring) for the sample
+    set ``points`` (k, n): (P, t) with t the decrease rate achieved, or a reason."""
+    import cvxpy as cp
+
+    problem = policy.problem
+    n = problem.n
+    I, X = problem.initial_set, problem.domain
+    spread = np.maximum(np.maximum(I.upper - center, center - I.lower), 1e-6)
+    W = np.diag(1 / spread**2)
+    r = DOMAIN_SHRINK * np.minimum(X.upper - center, center - X.lower)
+    if np.any(r <= 0):
+        return "the closed-loop equilibrium is on the boundary of X"
+    P = cp.Variable((n, n), symmetric=True)
+    t = cp.Variable()
+    cons = [P >> 1e-6 * W, t <= 10.0]
+    for c in I.corners() - center:
+        cons.append(cp.sum(cp.multiply(np.outer(c, c), P)) <= 1)
+    for i in range(n):
+        e = np.zeros((n, 1))
+        e[i] = 1
+        cons.append(cp.bmat([[np.array([[r[i] ** 2]]), e.T], [e, P]]) >> 0)
+    M = A_cl.T @ P + P @ A_cl
+    cons.append(0.5 * (M + M.T) << -t * W)
+    if len(points):
+        D = points - center
+        F = closed_loop_rhs(policy)(points)
+        G = np.einsum("bi,bj->bij", D, F)  # V'(x_j) = 2 <G_j, P>
+        G = 0.5 * (G + np.transpose(G, (0, 2, 1)))
+        nrm = np.einsum("bi,ij,bj->b", D, W, D)
+        flat = G.reshape(len(points), -1)
+        cons.append(2 * flat @ cp.vec(P, order="F") <= -t * nrm)
+    prob = cp.Problem(cp.Maximize(t), cons)
+    for solver in ("CLARABEL", "SCS"):
+        try:
+            prob.solve(solver=solver)
+        except Exception:  # noqa: BLE001 - a solver failure: try the next one
+            continue
+        if prob.status in ("optimal", "optimal_inaccurate") and P.value is not None:
+            break
+    else:
+        return f"the SDP for a quadratic V failed ({prob.status})"
+    if prob.status not in ("optimal", "optimal_inaccurate") or P.value is None:
+        return f"the SDP for a quadratic V is {prob.status}"
+    if t.value is None or t.value <= 1e-9:
+        return (f"no quadratic V decreases on all {len(points)} sample points and covers I "
+                f"inside X (best rate {float(t.value or 0):.3g})")
+    Pv = 0.5 * (P.value + P.value.T)
+    return Pv, float(t.value)
+
+
+# --- running obligations through a backend ---------------------------------------------------
+
+
+def _solve_one(backend_name: str, query: Query, delta: float, timeout: float) -> Answer:
+    from .solvers import get_backend
+
+    return get_backend(backend_name).solve(query, delta=delta, timeout=timeout)
+
+
+def split_query(query: Query, parts: int) -> list[Query]:
+    """Bisect the widest variables until there are ``parts`` boxes (a power of two)."""
+    boxes = [(list(query.lower), list(query.upper))]
+    while len(boxes) < parts:
+        new = []
+        for lo, hi in boxes:
+            w = np.array(hi) - np.array(lo)
+            i = int(np.argmax(w))
+            mid = 0.5 * (lo[i] + hi[i])
+            a_hi, b_lo = list(hi), list(lo)
+            a_hi[i] = mid
+            b_lo[i] = mid
+            new += [(lo, a_hi), (b_lo, hi)]
+        boxes = new
+    return [replace(query, lower=tuple(lo), upper=tuple(hi), name=f"{query.name}#{k}")
+            for k, (lo, hi) in enumerate(boxes)]
+
+
+def _result(ob: Obligation, query: Query, answer: Answer) -> ObligationResult:
+    point = values = real = None
+    if answer.status == CANDIDATE and answer.point is not None:
+        point = tuple(float(v) for v in answer.point)
+        try:
+            values = tuple(query.evaluate(point))
+            real = bool(query.satisfied_at(point))
+            if not real and answer.box is not None:
+                # the midpoint is spurious: look for a real violation in the candidate box
+                better = _real_point_in_box(query, answer.box)
+                if better is not None:
+                    point, values, real = better, tuple(query.evaluate(better)), True
+        except (TypeError, ValueError, ZeroDivisionError, OverflowError):
+            values, real = None, False
+    stats = {k: v for k, v in dict(answer.stats).items() if k != "seconds"}
+    return ObligationResult(ob.kind, ob.name, answer.status, answer.backend, answer.seconds,
+                            answer.reason, point, values, real, stats)
+
+
+def _real_point_in_box(query: Query, box, tries: int = 64) -> tuple[float, ...] | None:
+    """A point of ``box`` (the corners, then random points) where the query holds in
+    floating point, or None."""
+    lo = np.array([b[0] for b in box], float)
+    hi = np.array([b[1] for b in box], float)
+    rng = np.random.default_rng(0)
+    n = len(lo)
+    pts = [lo + (hi - lo) * np.array([(k >> i) & 1 for i in range(n)]) for k in
+           range(min(2**n, tries // 2))]
+    pts += list(rng.uniform(lo, hi, size=(tries - len(pts), n)))
+    for p in pts:
+        p = tuple(float(v) for v in p)
+        if query.satisfied_at(p):
+            return p
+    return None
+
+
+def _crashed(answer: Answer, backend_name: str) -> bool:
+    """The backend's own procedure raised (base.Backend turns that into unknown)."""
+    return answer.status == UNKNOWN and answer.reason.startswith(f"{backend_name} failed:")
+
+
+def solve_obligations(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND, *,
+                      delta: float = DEFAULT_DELTA, timeout: float = DEFAULT_TIMEOUT,
+                      workers: int = 1, split: int = 1,
+                      progress: Callable[[str], None] | None = None) -> list[ObligationResult]:
+    """Answer every obligation: exact ones directly, queries through ``backend``.
+
+    ``workers`` > 1 runs queries in that many processes; ``split`` > 1 cuts each
+    decrease query's box into that many pieces (all must be unsat). A backend
+    crash raises :class:`SolverFailure`; a refusal or timeout is an unknown answer."""
+    from .solvers import get_backend
+
+    be = get_backend(backend)
+    results: dict[int, ObligationResult] = {}
+    jobs: list[tuple[int, Query]] = []
+    for k, ob in enumerate(obls):
+        if ob.query is None:
+            values = None
+            results[k] = ObligationResult(ob.kind, ob.name, ob.decided or UNKNOWN, EXACT, 0.0,
+                                          ob.note, ob.witness, values,
+                                          True if ob.witness is not None else None)
+            continue
+        refused = be.accepts(ob.query)
+        if refused:
+            results[k] = ObligationResult(ob.kind, ob.name, UNKNOWN, backend, 0.0,
+                                          f"refused by {backend}: {refused}")
+            continue
+        parts = split_query(ob.query, split) if ob.kind == "decrease" and split > 1 \
+            else [ob.query]
+        jobs += [(k, q) for q in parts]
+
+    answers: dict[int, list[tuple[Query, Answer]]] = {}
+
+    def record(k: int, q: Query, a: Answer) -> None:
+        if _crashed(a, backend):
+            raise SolverFailure(f"{obls[k].name}: {a.reason}")
+        answers.setdefault(k, []).append((q, a))
+        if progress:
+            progress(f"{obls[k].name}: {a.status} ({a.seconds:.2f}s)")
+
+    if workers > 1 and len(jobs) > 1:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("fork") if hasattr(os, "fork") else None
+        try:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+                # longest first: decrease queries before the cheap ones
+                order = sorted(range(len(jobs)), key=lambda j: obls[jobs[j][0]].kind != "decrease")
+                futures = [(jobs[j], pool.submit(_solve_one, backend, jobs[j][1], delta,
+                                                 timeout)) for j in order]
+                for (k, q), fut in futures:
+                    record(k, q, fut.result())
+        except SolverFailure:
+            raise
+        except Exception as exc:  # a worker died: not a verdict
+            raise SolverFailure(f"a {backend} worker process failed: "
+                                f"{type(exc).__name__}: {exc}") from None
+    else:
+        for k, q in jobs:
+            record(k, q, be.solve(q, delta=delta, timeout=timeout))
+
+    for k, pairs in answers.items():
+        ob = obls[k]
+        if len(pairs) == 1 and pairs[0][0] is ob.query:
+            results[k] = _result(ob, ob.query, pairs[0][1])
+            continue
+        # a split decrease query: unsat iff every piece is; else the first candidate
+        seconds = sum(a.seconds for _, a in pairs)
+        stats: dict = {"pieces": len(pairs)}
+        for _, a in pairs:
+            for key, v in dict(a.stats).items():
+                if isinstance(v, (int, float)) and not isinstance(v, bool) and key != "seconds":
+                    stats[key] = stats.get(key, 0) + v
+        cands = [(q, a) for q, a in pairs if a.status == CANDIDATE]
+        unknowns = [(q, a) for q, a in pairs if a.status == UNKNOWN]
+        if cands:
+            q, a = cands[0]
+            r = _result(ob, ob.query, a)
+            results[k] = replace(r, seconds=seconds, stats=stats | dict(r.stats))
+        elif unknowns:
+            results[k] = ObligationResult(ob.kind, ob.name, UNKNOWN, backend, seconds,
+                                          unknowns[0][1].reason, stats=stats)
+        else:
+            results[k] = ObligationResult(ob.kind, ob.name, UNSAT, backend, seconds, stats=stats)
+    return [results[k] for k in range(len(obls))]
+
+
+def check_certificate(cert: Certificate, policy: Policy, *, backend: str = DEFAULT_BACKEND,
+                      delta: float = DEFAULT_DELTA, timeout: float = DEFAULT_TIMEOUT,
+                      workers: int = 1, split: int = 1,
+                      progress: Callable[[str], None] | None = None) -> Certificate:
+    """Prove (or refute) every obligation of ``cert`` for ``policy``'s closed loop.
+    Returns the certificate with the answers, the backend, its version and delta."""
+    from .solvers import get_backend
+
+    be = get_backend(backend)
+    obls = obligations(cert, policy.problem, policy.closed_loop())
+    results = solve_obligations(obls, backend, delta=delta, timeout=timeout, workers=workers,
+                                split=split, progress=progress)
+    if not be.sound:
+        results = [r if r.status != UNSAT or r.backend == EXACT else
+                   replace(r, status=UNKNOWN, reason=f"{backend} is not a sound backend: its "
+                           "unsat is not a proof") for r in results]
+    return cert.with_results(results, backend=backend, backend_version=be.version(),
+                             delta=delta, timeout=timeout)
+
+
+# --- user-supplied V ------------------------------------------------------------------------
+
+
+def user_certificate(policy: Policy, V: sp.Expr | str, *, rng: np.random.Generator,
+                     samples: int = 20000) -> Certificate | str:
+    """Levels, box and eps for a V the user gives (text in the file grammar or sympy)."""
+    from scipy.optimize import minimize
+
+    from .expr import parse
+
+    problem = policy.problem
+    xs = problem.states
+    if isinstance(V, str):
+        V = parse(V, {s.name: s for s in xs})
+    extra = V.free_symbols - set(xs)
+    if extra:
+        raise BadInput(f"V uses symbol(s) {sorted(map(str, extra))} that are not states")
+    # A quadratic V with a positive definite Hessian gets the closed forms.
+    try:
+        poly = sp.Poly(sp.expand(V), *xs)
+    except sp.PolynomialError:
+        poly = None
+    if poly is not None and poly.total_degree() == 2:
+        H = np.array(sp.hessian(V, xs), dtype=float)
+        grad0 = np.array([float(sp.diff(V, x).subs({s: 0 for s in xs})) for x in xs])
+        try:
+            np.linalg.cholesky(H)
+            center = np.linalg.solve(H, -grad0)
+            P = H / 2
+            const = float(V.subs(dict(zip(xs, center))))
+            if abs(const) < 1e-12:
+                scr = screen_quadratic(policy, P, center, "user", rng, samples)
+                if scr.certificate is None:
+                    return scr.reason
+                c = scr.certificate
+                return Certificate(tuple(xs), V, c.box, c.c_in, c.c_out, c.eps, origin="user")
+        except np.linalg.LinAlgError:
+            pass
+    from .certificate import _lambdified
+
+    fV = _lambdified(V, xs)
+    I, G, X = problem.initial_set, problem.goal_set, problem.domain
+    # c_out: V's maximum over I (corners, samples, then a local search from the best).
+    S = np.vstack([I.corners() if problem.n <= 12 else I.sample(rng, 4096), I.sample(rng, samples)])
+    vals = fV(S)
+    best = S[np.argsort(-vals)[:5]]
+    top = float(vals.max())
+    for x0 in best:
+        r = minimize(lambda x: -fV(x[None])[0], x0, bounds=list(zip(I.lo, I.hi)),
+                     method="L-BFGS-B")
+        top = max(top, -float(r.fun))
+    c_out = top * START_MARGIN + 1e-9 * max(1.0, abs(top))
+    # B: the samples of X with V <= c_out, their bounding box enlarged, inside X.
+    Z = X.sample(rng, 20 * samples)
+    inside = Z[fV(Z) <= c_out]
+    inside = np.vstack([inside, I.corners() if problem.n <= 12 else I.sample(rng, 1)])
+    pad = 0.05 * X.width
+    B = Box(tuple(np.maximum(inside.min(0) - pad, X.lower)),
+            tuple(np.minimum(inside.max(0) + pad, X.upper)))
+    # c_in: below V's minimum over B outside G (sampled on the faces of G and outside).
+    faces = []
+    for i in range(problem.n):
+        for g in (G.lo[i], G.hi[i]):
+            P_ = G.sample(rng, max(samples // (2 * problem.n), 64))
+            P_[:, i] = g
+            faces.append(P_)
+    out = B.sample(rng, samples)
+    out = out[~G.contains(out)]
+    cand = np.vstack(faces + [out])
+    low = float(fV(cand).min())
+    c_in = GOAL_SHRINK * low
+    if not 0 < c_in < c_out:
+        return (f"V has no level set inside G below the level covering I (min over B outside G "
+                f"{low:.4g}, max over I {top:.4g})")
+    # eps: the smallest sampled decrease in the annulus.
+    Vdot = derivative_fn(policy, V)
+    Z = B.sample(rng, 20 * samples)
+    v = fV(Z)
+    Z = Z[(v >= c_in) & (v <= c_out)]
+    if not len(Z):
+        return "no sample fell in the annulus c_in <= V <= c_out"
+    d = Vdot(Z)
+    if d.max() >= 0:
+        return (f"V increases at sampled points of the annulus (max grad V . f = "
+                f"{d.max():.4g} at x = {_fmt(Z[np.argmax(d)])})")
+    return Certificate(tuple(xs), V, B, c_in, c_out, EPS_FRACTION * float(-d.max()),
+                       origin="user")
+
+
+def derivative_fn(policy: Policy, V: sp.Expr) -> Callable[[np.ndarray], np.ndarray]:
+    """x -> grad V(x) . f(x) numerically: (B, n) -> (B,)."""
+    from .certificate import _lambdified
+
+    xs = policy.problem.states
+    grads = [_lambdified(sp.diff(V, x), xs) for x in xs]
+    f = closed_loop_rhs(policy)
+
+    def fn(X):
+        X = np.atleast_2d(X)
+        F = f(X)
+        return sum(g(X) * F[:, i] for i, g in enumerate(grads))
+
+    return fn
+
+
+# --- the verifier -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Attempt:
+    """One candidate V: screened out by sampling (no certificate) or checked by a backend."""
+
+    origin: str
+    certificate: Certificate | None
+    reason: str = ""
+
+    @property
+    def verdict(self) -> str:
+        return self.certificate.verdict if self.certificate is not None and \
+            self.certificate.results else "SCREENED OUT"
+
+
+@dataclass(frozen=True)
+class VerificationResult:
+    verdict: str  # VERIFIED, NOT VERIFIED (counterexamples), UNKNOWN
+    certificate: Certificate | None  # the proof, or the last checked candidate
+    reason: str
+    attempts: tuple[Attempt, ...] = ()
+    seconds: float = 0.0
+    backend: str = DEFAULT_BACKEND
+
+    @property
+    def verified(self) -> bool:
+        return self.verdict == VERIFIED
+
+    def counterexamples(self) -> tuple[ObligationResult, ...]:
+        """The abstract counterexamples (candidate points) of the last checked V."""
+        if self.certificate is None:
+            return ()
+        return tuple(r for r in self.certificate.results
+                     if r.status == CANDIDATE and r.point is not None)
+
+    def abstract_states(self) -> np.ndarray:
+        """The counterexample points as states (k, n), for the learning loop."""
+        pts = [r.point for r in self.counterexamples()]
+        n = self.certificate.box.dim if self.certificate is not None else 0
+        return np.array(pts, float).reshape(-1, n)
+
+    def summary(self) -> str:
+        if self.verified:
+            c = self.certificate
+            return (f"VERIFIED by {c.backend} (delta {c.delta:g}): {c.kind} V ({c.origin}), "
+                    f"c_in {c.c_in:.4g} < c_out {c.c_out:.4g}, eps {c.eps:.3g}: every trace "
+                    f"from I reaches G within {c.reach_time:.4g} s; "
+                    f"{len(c.results)} obligations in {c.seconds:.1f}s")
+        return f"{self.verdict}: {self.reason}"
+
+    def to_json(self) -> dict:
+        d = {"verdict": self.verdict, "reason": self.reason, "seconds": round(self.seconds, 3),
+             "backend": self.backend,
+             "attempts": [{"origin": a.origin, "verdict": a.verdict, "reason": a.reason}
+                          for a in self.attempts]}
+        if self.certificate is not None:
+            d["certificate"] = self.certificate.to_dict()
+            d["counterexamples"] = [r.to_json() for r in self.counterexamples()]
+        return d
+
+
+def _failure_reason(cert: Certificate) -> str:
+    bad = cert.failures()
+    cands = [r for r in bad if r.status == CANDIDATE]
+    shown = (cands or list(bad))[:3]
+    text = "; ".join(r.describe() for r in shown)
+    more = len(bad) - len(shown)
+    return text + (f" (and {more} more)" if more > 0 else "")
+
+
+def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEFAULT_DELTA,
+           timeout: float = DEFAULT_TIMEOUT, V: sp.Expr | str | None = None,
+           rounds: int = 4, samples: int = 20000, seed: int = 0, workers: int = 1,
+           split: int = 1, log: Callable[[str], None] | None = None) -> VerificationResult:
+    """Find and prove a certificate for ``policy`` (see the module docstring).
+
+    ``rounds`` bounds the candidates sent to the backend; ``samples`` the annulus
+    samples per screening. Never returns VERIFIED unless every obligation query is
+    unsat from a sound backend."""
+    from .solvers import get_backend
+
+    get_backend(backend)  # an unknown or unavailable backend fails here
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    say = log or (lambda s: None)
+    attempts: list[Attempt] = []
+    last: Certificate | None = None
+
+    def check(cert: Certificate) -> Certificate:
+        say(f"checking {cert.kind} V ({cert.origin}) with {backend}")
+        return check_certificate(cert, policy, backend=backend, delta=delta, timeout=timeout,
+                                 workers=workers, split=split, progress=say)
+
+    def finish(verdict: str, cert: Certificate | None, reason: str) -> VerificationResult:
+        return VerificationResult(verdict, cert, reason, tuple(attempts),
+                                  time.perf_counter() - t0, backend)
+
+    if V is not None:
+        cert = user_certificate(policy, V, rng=rng, samples=samples)
+        if isinstance(cert, str):
+            attempts.append(Attempt("user", None, cert))
+            return finish(UNKNOWN_VERDICT, None, f"the given V: {cert}")
+        cert = check(cert)
+        attempts.append(Attempt("user", cert, "" if cert.verdict == VERIFIED else
+                                _failure_reason(cert)))
+        return finish(cert.verdict, cert, "" if cert.verdict == VERIFIED else
+                      _failure_reason(cert))
+
+    center = closed_loop_equilibrium(policy)
+    A_cl = closed_loop_jacobian(policy, center)
+    eig = np.linalg.eigvals(A_cl)
+    if np.max(eig.real) >= 0:
+        k = int(np.argmax(eig.real))
+        return finish(NOT_VERIFIED, None,
+                      f"the closed loop's linearisation at its equilibrium {_fmt(center)} has "
+                      f"the eigenvalue {eig[k]:.4g} with non-negative real part: the "
+                      "equilibrium in G is not asymptotically stable, no Lyapunov "
+                      "certificate exists")
+    pool = np.zeros((0, policy.problem.n))  # counterexample points for the SDP
+    sent = 0
+    for origin, P in lyapunov_candidates(policy, center, A_cl):
+        scr = screen_quadratic(policy, P, center, origin, rng, samples)
+        if scr.certificate is None:
+            say(f"{origin}: screened out: {scr.reason}")
+            attempts.append(Attempt(origin, None, scr.reason))
+            if len(scr.violations):
+                pool = np.vstack([pool, scr.violations[:20]])
+            continue
+        last = check(scr.certificate)
+        sent += 1
+        attempts.append(Attempt(origin, last, "" if last.verdict == VERIFIED else
+                                _failure_reason(last)))
+        if last.verdict == VERIFIED:
+            return finish(VERIFIED, last, "")
+        pool = _grow(pool, last)
+        break  # the SDP uses what the backend found
+    # counterexample-guided SDP rounds
+    for it in range(50):
+        if sent >= rounds:
+            break
+        sol = sdp_quadratic(policy, center, A_cl, pool)
+        if isinstance(sol, str):
+            attempts.append(Attempt(f"sdp[{it}]", None, sol))
+            say(f"sdp[{it}]: {sol}")
+            break
+        P, rate = sol
+        origin = f"sdp(rate {rate:.3g}, {len(pool)} points)"
+        scr = screen_quadratic(policy, P, center, origin, rng, samples)
+        if scr.certificate is None:
+            say(f"{origin}: screened out: {scr.reason}")
+            attempts.append(Attempt(origin, None, scr.reason))
+            if not len(scr.violations):
+                break
+            pool = np.vstack([pool, scr.violations[:30]])
+            continue
+        last = check(scr.certificate)
+        sent += 1
+        attempts.append(Attempt(origin, last, "" if last.verdict == VERIFIED else
+                                _failure_reason(last)))
+        if last.verdict == VERIFIED:
+            return finish(VERIFIED, last, "")
+        grown = _grow(pool, last)
+        if len(grown) == len(pool):
+            break  # nothing new to learn from (unknown answers)
+        pool = grown
+    if last is None:
+        reasons = "; ".join(f"{a.origin}: {a.reason}" for a in attempts[-3:])
+        return finish(UNKNOWN_VERDICT, None, f"no quadratic certificate candidate survived "
+                      f"sampling ({reasons})")
+    return finish(last.verdict, last, _failure_reason(last))
+
+
+def _grow(pool: np.ndarray, cert: Certificate) -> np.ndarray:
+    """Add a checked certificate's decrease counterexamples to the SDP's point set."""
+    pts = [r.point for r in cert.results if r.status == CANDIDATE and r.point is not None
+           and r.kind == "decrease"]
+    if not pts:
+        return pool
+    return np.vstack([pool, np.array(pts, float)])
+
+
+# --- re-checking certificate files ---------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RecheckResult:
+    path: str
+    verdict: str  # VERIFIED, NOT VERIFIED, UNKNOWN, REFUSED, SOLVER FAILURE
+    seconds: float
+    reason: str = ""
+    certificate: Certificate | None = None
+
+    @property
+    def exit_code(self) -> int:
+        from .errors import EXIT_BAD_INPUT, EXIT_COUNTEREXAMPLE, EXIT_OK, EXIT_SOLVER_ERROR
+
+        return {VERIFIED: EXIT_OK, NOT_VERIFIED: EXIT_COUNTEREXAMPLE,
+                "REFUSED": EXIT_BAD_INPUT}.get(self.verdict, EXIT_SOLVER_ERROR)
+
+    def line(self) -> str:
+        text = f"{self.path}: {self.verdict} ({self.seconds:.2f}s)"
+        return text + (f": {self.reason}" if self.reason else "")
+
+
+def load_bound(path: str | os.PathLike) -> tuple[Certificate, Policy]:
+    """A certificate and the policy it proves, with the hashes checked.
+
+    A policy or problem that changed since the proof is refused (BadInput): the
+    proof must be regenerated."""
+    from .files import load_policy, problem_to_dict, sha256_file, sha256_json
+
+    cert = load_certificate(path)
+    ppath = resolve_policy_path(cert, path)
+    if not ppath.is_file():
+        raise BadInput(f"the policy file {cert.policy_path!r} it proves is missing",
+                       file=str(path), path="$.policy.path")
+    regen = f"the proof must be regenerated (fpl-verify check {ppath} --certificate {path})"
+    digest = sha256_file(ppath)
+    if cert.policy_sha256 != digest:
+        raise BadInput(f"the policy file {cert.policy_path!r} has changed since the proof "
+                       f"(sha256 {digest[:12]}..., the certificate records "
+                       f"{(cert.policy_sha256 or 'none')[:12]}...): {regen}",
+                       file=str(path), path="$.policy.sha256")
+    policy = load_policy(ppath)
+    pdigest = sha256_json(problem_to_dict(policy.problem))
+    if cert.problem_sha256 != pdigest:
+        raise BadInput(f"the problem has changed since the proof (sha256 {pdigest[:12]}..., "
+                       f"the certificate records {(cert.problem_sha256 or 'none')[:12]}...): "
+                       f"{regen}", file=str(path), path="$.problem.sha256")
+    return cert, policy
+
+
+def recheck(path: str | os.PathLike, *, backend: str | None = None, delta: float | None = None,
+            timeout: float | None = None, workers: int = 1, split: int = 1) -> RecheckResult:
+    """Re-prove every obligation of a certificate file from the files alone (no synthesis).
+    By default with the backend, delta and timeout the certificate records."""
+    t0 = time.perf_counter()
+    name = str(path)
+    try:
+        cert, policy = load_bound(path)
+    except BadInput as exc:
+        return RecheckResult(name, "REFUSED", time.perf_counter() - t0, str(exc))
+    try:
+        checked = check_certificate(
+            cert, policy, backend=backend or cert.backend or DEFAULT_BACKEND,
+            delta=delta or cert.delta or DEFAULT_DELTA,
+            timeout=timeout or cert.timeout or DEFAULT_TIMEOUT, workers=workers, split=split)
+    except BadInput as exc:
+        return RecheckResult(name, "REFUSED", time.perf_counter() - t0, str(exc))
+    except SolverFailure as exc:
+        return RecheckResult(name, "SOLVER FAILURE", time.perf_counter() - t0, str(exc))
+    recorded = [r.name for r in cert.results]
+    now = [r.name for r in checked.results]
+    if recorded and recorded != now:
+        return RecheckResult(name, "REFUSED", time.perf_counter() - t0,
+                             "the certificate's obligations are not the ones its V, B and "
+                             "levels give: the proof must be regenerated", checked)
+    reason = "" if checked.verdict == VERIFIED else _failure_reason(checked)
+    return RecheckResult(name, checked.verdict, time.perf_counter() - t0, reason, checked)
+
+
+def certificate_files(targets: Sequence[str | os.PathLike]) -> list[Path]:
+    """Certificate files among FILES|DIRS (a directory: its *.json files whose format is a
+    certificate, recursively)."""
+    import json
+
+    out: list[Path] = []
+    for t in targets:
+        p = Path(t)
+        if p.is_dir():
+            for f in sorted(p.rglob("*.json")):
+                try:
+                    head = f.read_text(errors="replace")[:4096]
+                except OSError:
+                    continue
+                if '"fpl-verify/certificate/' in head:
+                    out.append(f)
+                else:
+                    try:
+                        if json.loads(f.read_text()).get("format", "").startswith(
+                                "fpl-verify/certificate/"):
+                            out.append(f)
+                    except (ValueError, AttributeError, OSError):
+                        continue
+        elif p.exists():
+            out.append(p)
+        else:
+            raise BadInput("no such file or directory", file=str(p))
+    return out
+
+
+# --- in the learning loop -----------------------------------------------------------------
+
+
+class FormalLoopVerifier:
+    """The formal verifier as the loop's verifier (``fpl-verify learn --verifier formal``).
+
+    Accepts a candidate only when it is VERIFIED. Otherwise it returns the abstract
+    counterexample points (each a (1, n) "trace") for the loop's witness search, and,
+    since an abstract point may be compatible with the demonstrator, the falsifier's
+    real trace after them when it finds one (sub-sampled at the MPC step)."""
+
+    name = "formal"
+
+    def __init__(self, backend: str = DEFAULT_BACKEND, *, falsifier=None,
+                 delta: float = DEFAULT_DELTA, timeout: float = 120.0, rounds: int = 2):
+        self.backend, self.falsifier = backend, falsifier
+        self.delta, self.timeout, self.rounds = delta, timeout, rounds
+
+    def __call__(self, policy: Policy, *, seed: int):
+        from .loop import VerifierVerdict, _trace_step, trace_at_step
+
+        t0 = time.perf_counter()
+        r = verify(policy, backend=self.backend, delta=self.delta, timeout=self.timeout,
+                   rounds=self.rounds, seed=seed % (2**32))
+        if r.verified:
+            return VerifierVerdict(True, r.summary(), seconds=time.perf_counter() - t0,
+                                   detail={"verdict": r.verdict})
+        traces = [np.asarray(p, float)[None, :] for p in r.abstract_states()]
+        note = r.summary()
+        if self.falsifier is not None:
+            fv = self.falsifier(policy, seed=seed)
+            if not fv.accepted:
+                problem = policy.problem
+                traces += [trace_at_step(t, _trace_step(problem), problem.mpc.step)
+                           for t in fv.traces]
+                note += f"; falsifier: {fv.summary}"
+        return VerifierVerdict(False, note, tuple(traces), "abstract",
+                               time.perf_counter() - t0,
+                               {"verdict": r.verdict, "abstract_points": len(r.abstract_states())})
