@@ -105,6 +105,9 @@ class Answer:
     box: tuple[tuple[float, float], ...] | None = None
     reason: str = ""
     stats: Mapping = field(default_factory=dict)  # e.g. boxes explored, contractions
+    # Further candidates beyond ``point``/``box`` when a backend was asked for several:
+    # each a (point, box) pair.
+    candidates: tuple = ()
 
     @property
     def unsat(self) -> bool:

@@ -1,0 +1,112 @@
+"""Seconds and boxes per backend on decrease-style Lyapunov queries of toy systems, 2-D to 5-D.
+
+Each toy system is a chain of damped, coupled oscillators with quadratic and cubic
+terms (polynomial, so every backend takes it):
+
+    x_i' = -x_i/2 + x_{i+1} - x_{i-1} + a (x_{i+1}^2 / 2 - x_i^3 / 4)
+
+V = x'Px solves the Lyapunov equation of the linear part (P rounded to exact
+rationals), B = [-1, 1]^n, c_out the largest level set of V inside B,
+c_in = c_out / 10, and the decrease query (DESIGN.md section 3) asks for x in B with
+c_in <= V(x) <= c_out and grad V(x) . f(x) >= -eps. It is unsat (the property holds)
+for the chosen a; a second, "false" variant uses a larger eps so that a
+counterexample exists.
+
+Run:  .venv/bin/python benchmarks/solvers.py [--max-dim 5] [--timeout 120]
+Prints one line per (dimension, backend) and the codac 2-process / 1-process ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg as sl
+import sympy as sp
+from fpl_verify.solvers import Constraint, Query, available_backends, get_backend
+
+RESULTS = Path(__file__).parent / "results" / "solvers.json"
+
+
+def toy_decrease(n: int, a: float = 1.0, eps: float = 1e-3) -> Query:
+    """The decrease query of the n-D toy chain (see the module docstring)."""
+    xs = sp.symbols(f"x1:{n + 1}")
+    A = np.zeros((n, n))
+    for i in range(n):
+        A[i, i] = -0.5
+        if i + 1 < n:
+            A[i, i + 1], A[i + 1, i] = 1.0, -1.0
+    ar = sp.nsimplify(a)
+    f = []
+    for i in range(n):
+        lin = sum(sp.nsimplify(A[i, j]) * xs[j] for j in range(n))
+        f.append(lin + ar * (xs[(i + 1) % n] ** 2 / 2 - xs[i] ** 3 / 4))
+    P = sl.solve_continuous_lyapunov(A.T, -np.eye(n))
+    Pr = sp.Matrix(n, n, lambda i, j: sp.Rational(P[i, j]).limit_denominator(1000))
+    x = sp.Matrix(xs)
+    V = sp.expand((x.T * Pr * x)[0])
+    dV = sp.expand(sum(sp.diff(V, xs[i]) * f[i] for i in range(n)))
+    Pinv = np.linalg.inv(np.array(Pr, dtype=float))
+    c_out = sp.Rational(1 / float(np.max(np.diag(Pinv)))).limit_denominator(1000)
+    c_in = c_out / 10
+    cons = (Constraint(V - c_in, ">="), Constraint(V - c_out, "<="),
+            Constraint(dV + sp.nsimplify(eps), ">="))
+    return Query(tuple(xs), (-1,) * n, (1,) * n, cons, name=f"toy{n}-decrease")
+
+
+def run(backend: str, query: Query, timeout: float, **options) -> dict:
+    be = get_backend(backend, **options)
+    t = time.perf_counter()
+    ans = be.solve(query, delta=1e-3, timeout=timeout)
+    return {"backend": backend, "query": query.name, "status": ans.status,
+            "seconds": round(time.perf_counter() - t, 4),
+            "boxes": ans.stats.get("boxes"), "contractions": ans.stats.get("contractions"),
+            "reason": ans.reason[:80], **{f"opt_{k}": v for k, v in options.items()}}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--max-dim", type=int, default=5)
+    ap.add_argument("--timeout", type=float, default=120.0)
+    args = ap.parse_args(argv)
+    avail = available_backends()
+    for name, (ok, why) in avail.items():
+        print(f"# {name}: {'ok' if ok else 'unavailable'} ({why})")
+    rows = []
+    for n in range(2, args.max_dim + 1):
+        q = toy_decrease(n)
+        for name in ("codac", "z3", "cvc5", "dreal"):
+            if not avail[name][0]:
+                continue
+            opts = {"processes": 1} if name == "codac" else {}
+            rows.append(run(name, q, args.timeout, **opts))
+            r = rows[-1]
+            print(f"{n}-D {name:6s} {r['status']:9s} {r['seconds']:9.3f} s  "
+                  f"boxes {r['boxes']}  contractions {r['contractions']}", flush=True)
+        if n >= 4:  # the pool only starts after 0.5 s: compare on the long queries
+            r2 = run("codac", q, args.timeout, processes=2)
+            rows.append(r2)
+            r1 = next(r for r in rows if r["query"] == q.name and r["backend"] == "codac"
+                      and r.get("opt_processes") == 1)
+            ratio = r1["seconds"] / r2["seconds"]
+            print(f"{n}-D codac 2 processes {r2['status']} {r2['seconds']:.3f} s, boxes "
+                  f"{r2['boxes']}: speed-up 2 vs 1 process = {ratio:.2f}x", flush=True)
+    # a false property: each backend should find a counterexample
+    q = toy_decrease(3, eps=1.0)
+    for name in ("codac", "z3", "cvc5"):
+        if avail[name][0]:
+            r = run(name, q, args.timeout, **({"processes": 1} if name == "codac" else {}))
+            rows.append(r)
+            print(f"3-D false property {name:6s} {r['status']:9s} {r['seconds']:.3f} s")
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(rows, indent=1) + "\n")
+    print(f"# wrote {RESULTS}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,233 @@
+"""The contract every verification backend follows.
+
+A backend answers a :class:`~fpl_verify.solvers.query.Query` ("is there an x
+in the box with every constraint true?") with an
+:class:`~fpl_verify.solvers.query.Answer`:
+
+* ``unsat``: the backend's procedure proved that no such x exists. Only a
+  backend whose ``sound`` flag is true may have its unsat counted as a proof.
+* ``candidate``: a point (and a box) where the constraints could not be
+  refuted. For the interval and delta-complete backends this is delta-sat, not
+  a proof of a real solution; ``stats['real_point']`` says whether the point
+  satisfies the constraints when evaluated in floating point.
+* ``unknown``: with the reason (timeout, refused query, solver error).
+
+Soundness rule: :meth:`Backend.solve` turns every exception raised by a
+backend's procedure into ``unknown``; a backend never answers unsat unless
+its procedure proved it.
+
+Shape after cvxpy's conic solver classes and pysmt's solver files (DESIGN.md
+section 7): one small class per backend, its package imported lazily in
+:meth:`Backend.available`, and a registry (``fpl_verify.solvers``) that lists
+the backends with the reason when one cannot load.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing
+import time
+from abc import ABC, abstractmethod
+from fractions import Fraction
+
+import sympy as sp
+
+from .query import CANDIDATE, UNKNOWN, Answer, Query
+
+DEFAULT_DELTA = 1e-3
+DEFAULT_TIMEOUT = 60.0
+
+
+class Backend(ABC):
+    """One decision procedure. Configure it in the constructor, then call :meth:`solve`."""
+
+    name: str = "backend"
+    sound: bool = False  # True when an unsat answer is a proof
+
+    @classmethod
+    @abstractmethod
+    def available(cls) -> tuple[bool, str]:
+        """``(True, version text)`` if the backend's package imports, else ``(False, why)``."""
+
+    @abstractmethod
+    def accepts(self, query: Query) -> str | None:
+        """None if the backend takes this query, else the reason it refuses it."""
+
+    @abstractmethod
+    def _solve(self, query: Query, delta: float, timeout: float) -> Answer:
+        """The procedure itself (called by :meth:`solve`, which guards it)."""
+
+    @classmethod
+    def version(cls) -> str:
+        ok, text = cls.available()
+        return text if ok else "unavailable"
+
+    def solve(
+        self, query: Query, *, delta: float = DEFAULT_DELTA, timeout: float = DEFAULT_TIMEOUT
+    ) -> Answer:
+        """Answer ``query``. ``delta``: box width (interval backends) or dReal's precision;
+        exact backends ignore it. ``timeout``: seconds of wall time (a budget, not a promise
+        to the millisecond)."""
+        if not (delta > 0 and math.isfinite(delta)):
+            raise ValueError("delta must be a positive number")
+        if not timeout > 0:
+            raise ValueError("timeout must be positive")
+        start = time.perf_counter()
+        refused = self.accepts(query)
+        if refused:
+            return Answer(UNKNOWN, self.name, reason=f"refused: {refused}")
+        try:
+            answer = self._solve(query, delta, timeout)
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except Exception as exc:  # never unsat from a procedure that failed
+            answer = Answer(UNKNOWN, self.name, reason=f"{self.name} failed: "
+                            f"{type(exc).__name__}: {exc}")
+        seconds = time.perf_counter() - start
+        stats = dict(answer.stats)
+        stats.setdefault("seconds", seconds)
+        if answer.status == CANDIDATE and answer.point is not None and "real_point" not in stats:
+            stats["real_point"] = real_point(query, answer.point)
+        return Answer(answer.status, self.name, seconds, answer.point, answer.box,
+                      answer.reason, stats, answer.candidates)
+
+
+# --- helpers shared by the backends ---------------------------------------------------
+
+
+def exact(value) -> Fraction:
+    """The exact rational value of a bound or constant: a Python float is its exact
+    double, a sympy Rational or Float its exact value (a sympy Float is binary)."""
+    if isinstance(value, Fraction):
+        return value
+    if isinstance(value, bool):
+        raise TypeError("a boolean is not a number")
+    if isinstance(value, int):
+        return Fraction(value)
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ValueError(f"{value} is not finite")
+        return Fraction(value)
+    v = sp.sympify(value)  # trusted: numbers built by the toolkit, never file text
+    if v.is_Rational:
+        return Fraction(int(v.p), int(v.q))
+    if v.is_Float:
+        r = sp.Rational(v)  # exact binary value of the mpf
+        return Fraction(int(r.p), int(r.q))
+    raise TypeError(f"{value!r} is not a rational or floating-point number")
+
+
+def enclose(value) -> tuple[float, float]:
+    """The tightest pair of doubles ``lo <= value <= hi`` (equal when exactly representable).
+
+    ``Interval(0.1)`` in an interval library is the double nearest 1/10, not 1/10;
+    this is what makes decimal constants sound (DESIGN.md section 4)."""
+    q = exact(value)
+    try:
+        d = q.numerator / q.denominator  # correctly rounded
+    except OverflowError:
+        return (math.inf, math.inf) if q > 0 else (-math.inf, -math.inf)
+    if math.isinf(d):
+        big = math.nextafter(math.inf, 0.0)
+        return (big, math.inf) if d > 0 else (-math.inf, -big)
+    fd = Fraction(d)
+    if fd == q:
+        return d, d
+    if fd < q:
+        return d, math.nextafter(d, math.inf)
+    return math.nextafter(d, -math.inf), d
+
+
+def real_point(query: Query, point) -> bool:
+    """Whether ``point`` satisfies every constraint (and the box) in floating point."""
+    try:
+        return bool(query.satisfied_at(point))
+    except (TypeError, ValueError, ZeroDivisionError, OverflowError):
+        return False
+
+
+def is_finite(value) -> bool:
+    """False for an infinite bound (a float or sympy infinity)."""
+    try:
+        return math.isfinite(float(value))
+    except (TypeError, ValueError, OverflowError):
+        return True  # a huge exact rational is finite
+
+
+def finite_box(query: Query) -> str | None:
+    """None if every variable bound is finite, else a refusal reason."""
+    for s, a, b in zip(query.variables, query.lower, query.upper):
+        try:
+            ea, eb = float(a), float(b)
+        except (TypeError, ValueError):
+            return f"the bounds of {s} are not numbers"
+        if not (math.isfinite(ea) and math.isfinite(eb)):
+            return f"the box is unbounded in {s}; this backend needs finite bounds"
+    return None
+
+
+def functions_used(query: Query) -> set[str]:
+    """Names of the operations beyond + - * and integer powers: min, max, abs, sin, cos,
+    tan, exp, log, tanh, sqrt, pi, 'fractional power'."""
+    names = set()
+    for c in query.constraints:
+        for node in sp.preorder_traversal(c.expr):
+            if isinstance(node, (sp.Min, sp.Max, sp.Function)):
+                names.add(type(node).__name__.lower())
+            elif node is sp.pi:
+                names.add("pi")
+            elif isinstance(node, sp.Pow) and not node.exp.is_Integer:
+                names.add("sqrt" if node.exp == sp.Rational(1, 2) else "fractional power")
+    return names
+
+
+POLYNOMIAL_EXTRAS = {"min", "max", "abs"}  # case-split into polynomial pieces (ite)
+
+
+# --- running a native solver in a child process ------------------------------------
+
+
+def _isolated_main(conn, fn, args) -> None:
+    try:
+        result = ("ok", fn(*args))
+    except BaseException as exc:  # report every failure to the parent
+        result = ("error", f"{type(exc).__name__}: {exc}")
+    try:
+        conn.send(result)
+    finally:
+        conn.close()
+
+
+def run_isolated(fn, args: tuple, timeout: float, grace: float = 2.0):
+    """Run ``fn(*args)`` in a child process and return its (picklable) result.
+
+    The child is killed after ``timeout + grace`` seconds (``TimeoutError``); a crash
+    of native code (a segfault) or an exception in the child raises ``RuntimeError``.
+    Native solvers do not always honour their own time limits (cvc5 overshot
+    ``tlimit-per`` three-fold here), and a crash must not take the toolkit down.
+    Inside a daemonic process (a multiprocessing pool worker), which may not have
+    children, ``fn`` runs in-process instead."""
+    if multiprocessing.current_process().daemon:
+        return fn(*args)
+    methods = multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+    receiver, sender = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_isolated_main, args=(sender, fn, args), daemon=True)
+    proc.start()
+    sender.close()
+    try:
+        if not receiver.poll(timeout + grace):
+            raise TimeoutError(f"no answer within {timeout:g} s (the process was stopped)")
+        try:
+            kind, value = receiver.recv()
+        except EOFError:
+            proc.join(5)
+            raise RuntimeError(f"the solver process died (exit code {proc.exitcode})") from None
+    finally:
+        if proc.is_alive():
+            proc.kill()
+        proc.join(5)
+        receiver.close()
+    if kind == "error":
+        raise RuntimeError(f"in the solver process: {value}")
+    return value

@@ -1,0 +1,455 @@
+"""The verification backends: agreement on known answers, soundness corner cases, export."""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import time
+from fractions import Fraction
+
+import pytest
+import sympy as sp
+from fpl_verify.solvers import (
+    BACKENDS,
+    CANDIDATE,
+    UNKNOWN,
+    UNSAT,
+    Constraint,
+    Query,
+    available_backends,
+    get_backend,
+    to_smt2,
+)
+from fpl_verify.solvers.base import enclose, exact, run_isolated
+from fpl_verify.solvers.codac_backend import Compiled
+
+from fpl_verify.errors import BadInput, SolverFailure
+
+R = sp.Rational
+x, y, z, w = sp.symbols("x y z w")
+AVAILABLE = available_backends()
+
+
+def need(name: str):
+    ok, why = AVAILABLE[name]
+    if not ok:
+        pytest.skip(f"{name} unavailable: {why}")
+
+
+def codac(**opts):
+    return get_backend("codac", **({"processes": 1} | opts))
+
+
+# --- known answers -------------------------------------------------------------------
+# Each query is robustly sat (a solution set with interior, or a point codac's leaf
+# contains) or robustly unsat (an interval proof exists), so that a delta-complete
+# backend and an exact one must agree.
+
+
+def _lyapunov(eps):
+    """Decrease query of x1' = x2, x2' = -x1 - x2 + x1^3/10 with V = x'Px, P from the
+    Lyapunov equation A'P + PA = -I of the linear part: P = [[3/2, 1/2], [1/2, 1]]."""
+    f = (y, -x - y + x**3 / 10)
+    V = R(3, 2) * x**2 + x * y + y**2
+    dV = sp.expand(sp.diff(V, x) * f[0] + sp.diff(V, y) * f[1])
+    c_in, c_out = R(1, 10), R(1, 2)
+    return Query((x, y), (-1, -1), (1, 1), (
+        Constraint(V - c_in, ">="), Constraint(V - c_out, "<="), Constraint(dV + eps, ">")),
+        name=f"lyapunov eps={eps}")
+
+
+POLYNOMIAL = {
+    # 1-D
+    "cubic root": (Query((x,), (-2,), (2,), (Constraint(x**3 - x - R(1, 2), ">="),)), "sat"),
+    "cubic none": (Query((x,), (0,), (1,), (Constraint(x**3 - x + 1, "<="),)), "unsat"),
+    # saturation: Min/Max as the policy's sat_U
+    "saturated reaches": (Query((x,), (-2,), (2,), (
+        Constraint(sp.Min(sp.Max(3 * x, -1), 1) - R(9, 10), ">="),)), "sat"),
+    "saturated bound": (Query((x,), (-2,), (2,), (
+        Constraint(sp.Min(sp.Max(3 * x, -1), 1) - R(11, 10), ">="),)), "unsat"),
+    "abs band": (Query((x, y), (-1, -1), (1, 1), (
+        Constraint(sp.Abs(x - y) - R(1, 10), "<="), Constraint(x + y - R(3, 2), ">="))), "sat"),
+    "abs gap": (Query((x, y), (-1, -1), (1, 1), (
+        Constraint(sp.Abs(x) + sp.Abs(y) - R(1, 2), "<="), Constraint(x + y - 1, ">="))),
+        "unsat"),
+    # 2-D
+    "disk meets line": (Query((x, y), (-1, -1), (1, 1), (
+        Constraint(x**2 + y**2 - R(1, 4), "<="), Constraint(x - y - R(1, 2), ">="))), "sat"),
+    "disk misses line": (Query((x, y), (-1, -1), (1, 1), (
+        Constraint(x**2 + y**2 - R(1, 4), "<="), Constraint(x + y - 1, ">="))), "unsat"),
+    "lyapunov decrease holds": (_lyapunov(R(1, 100)), "unsat"),
+    "lyapunov decrease fails": (_lyapunov(R(1, 2)), "sat"),
+    # 3-D and 4-D
+    "sphere shell": (Query((x, y, z), (-1,) * 3, (1,) * 3, (
+        Constraint(x**2 + y**2 + z**2 - R(1, 2), ">="),
+        Constraint(x * y * z - R(1, 10), ">="))), "sat"),
+    "product bound": (Query((x, y, z), (-1,) * 3, (1,) * 3, (
+        Constraint(x**2 + y**2 + z**2 - R(3, 4), "<="),
+        Constraint(x * y * z - R(1, 5), ">="))), "unsat"),
+    "4-D ball and plane": (Query((x, y, z, w), (-1,) * 4, (1,) * 4, (
+        Constraint(x**2 + y**2 + z**2 + w**2 - 1, "<="),
+        Constraint(x + y + z + w - R(5, 2), ">="))), "unsat"),
+    "4-D saturated sum": (Query((x, y, z, w), (-1,) * 4, (1,) * 4, (
+        Constraint(sp.Min(sp.Max(x + y + z + w, -1), 1) - R(1, 2), ">="),
+        Constraint(x * w - y * z - R(1, 2), ">="))), "sat"),
+}
+
+EXPECTED = {"sat": CANDIDATE, "unsat": UNSAT}
+
+
+@pytest.mark.parametrize("name", sorted(POLYNOMIAL))
+def test_codac_and_z3_agree_on_polynomial_queries(name):
+    query, truth = POLYNOMIAL[name]
+    a = codac().solve(query, timeout=30)
+    b = get_backend("z3").solve(query, timeout=30)
+    assert a.status == EXPECTED[truth], (a.status, a.reason)
+    assert b.status == EXPECTED[truth], (b.status, b.reason)
+    if truth == "sat":
+        assert b.stats["real_point"] and query.satisfied_at(b.point)
+        assert all(lo - 1e-12 <= p <= hi + 1e-12 for p, (lo, hi) in zip(a.point, a.box))
+        assert all(hi - lo <= 1e-3 for lo, hi in a.box)
+        assert a.stats["real_point"] == query.satisfied_at(a.point)
+
+
+@pytest.mark.parametrize("name", sorted(POLYNOMIAL))
+def test_cvc5_never_contradicts(name):
+    need("cvc5")
+    query, truth = POLYNOMIAL[name]
+    a = get_backend("cvc5").solve(query, timeout=20)
+    assert a.status in (EXPECTED[truth], UNKNOWN), (a.status, a.reason)
+    if a.status == CANDIDATE:
+        assert query.satisfied_at(a.point, tol=1e-9)
+
+
+@pytest.mark.parametrize("name", sorted(POLYNOMIAL))
+def test_smt2_export_read_back_by_z3(name):
+    import z3
+
+    query, truth = POLYNOMIAL[name]
+    text = to_smt2(query)
+    assert "(check-sat)" in text and "(set-logic QF_NRA)" in text
+    solver = z3.Solver()
+    solver.add(z3.parse_smt2_string(text))
+    solver.set("timeout", 30_000)
+    assert str(solver.check()) == truth
+
+
+# --- transcendental queries ------------------------------------------------------------
+
+TRIG = {
+    "sin above chord": (Query((x,), (0,), (1,), (Constraint(sp.sin(x) - x / 2, ">"),)), "sat"),
+    "sin below x": (Query((x,), (R(1, 10),), (1,), (Constraint(sp.sin(x) - x, ">="),)),
+                    "unsat"),
+    "circle via cos": (Query((x, y), (-2, -2), (2, 2), (
+        Constraint(sp.cos(x) + sp.cos(y) - R(19, 10), ">="),
+        Constraint(x - R(1, 5), ">="))), "sat"),
+    "cos bounded": (Query((x, y), (-2, -2), (2, 2), (
+        Constraint(sp.cos(x) * sp.sin(y) - R(11, 10), ">="),)), "unsat"),
+    "pi": (Query((x,), (3,), (4,), (Constraint(sp.sin(x), ">="), Constraint(x - sp.pi, ">="),
+                                     Constraint(x - sp.pi - R(1, 1000), "<="))), "sat"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(TRIG))
+def test_transcendental_codac_and_cvc5(name):
+    query, truth = TRIG[name]
+    a = codac().solve(query, timeout=30)
+    assert a.status == EXPECTED[truth], (a.status, a.reason)
+    if AVAILABLE["cvc5"][0]:
+        b = get_backend("cvc5").solve(query, timeout=2)
+        assert b.status in (EXPECTED[truth], UNKNOWN), (b.status, b.reason)
+
+
+def test_z3_refuses_sin_with_the_reason():
+    query = TRIG["sin above chord"][0]
+    be = get_backend("z3")
+    reason = be.accepts(query)
+    assert reason and "sin" in reason
+    a = be.solve(query)
+    assert a.status == UNKNOWN and "sin" in a.reason
+    assert be.accepts(POLYNOMIAL["saturated bound"][0]) is None
+
+
+def test_cvc5_parses_a_transcendental_export():
+    need("cvc5")
+    import cvc5
+
+    query = TRIG["sin above chord"][0]
+    text = to_smt2(query)
+    assert "(sin x)" in text and "QF_NRAT" in text
+    tm = cvc5.TermManager()
+    solver = cvc5.Solver(tm)
+    solver.setOption("tlimit-per", "5000")
+    sm = cvc5.SymbolManager(tm)
+    parser = cvc5.InputParser(solver, sm)
+    parser.setStringInput(cvc5.InputLanguage.SMT_LIB_2_6, text, "query")
+    out = []
+    while not (cmd := parser.nextCommand()).isNull():
+        out.append(cmd.invoke(solver, sm).strip())
+    assert [o for o in out if o] in (["sat"], ["unknown"]), out
+
+
+# --- decimal constants -------------------------------------------------------------------
+
+
+def test_enclose_is_exact_around_decimals():
+    lo, hi = enclose(R(1, 10))
+    assert Fraction(lo) < Fraction(1, 10) < Fraction(hi) and math.nextafter(lo, 1) == hi
+    assert enclose(0.1) == (0.1, 0.1)  # a float is its exact double
+    assert enclose(R(1, 4)) == (0.25, 0.25)
+    assert enclose(sp.Float(0.1)) == (0.1, 0.1)
+    assert exact(0.1) != Fraction(1, 10)
+    lo, hi = enclose(R(-1, 3))
+    assert Fraction(lo) < Fraction(-1, 3) < Fraction(hi)
+
+
+def test_codac_encloses_decimal_constants():
+    # The value of x - 1/10 at x = 0 must contain -1/10 itself, not the double 0.1.
+    q = Query((x,), (0,), (1,), (Constraint(x - R(1, 10), "<="),))
+    compiled = Compiled(q)
+    import codac
+
+    (_, g, _), = compiled.functions
+    v = g.eval(codac.IntervalVector([[0.0, 0.0]]))
+    assert Fraction(v.lb()) < Fraction(-1, 10) < Fraction(v.ub())
+
+
+def test_decimal_box_bound_is_exact():
+    # x in [1/10, 1/10] exactly and 10x - 1 > 0: unsat. With 0.1 read as the double
+    # 0.1000000000000000055..., 10x - 1 > 0 would hold and an exact solver would say sat.
+    q = Query((x,), (R(1, 10),), (R(1, 10),), (Constraint(10 * x - 1, ">"),))
+    assert get_backend("z3").solve(q).status == UNSAT
+    if AVAILABLE["cvc5"][0]:
+        assert get_backend("cvc5").solve(q, timeout=10).status == UNSAT
+    a = codac().solve(q)  # unsat would be right; delta-sat is allowed, a real point is not
+    assert not (a.status == CANDIDATE and a.stats.get("certified_point"))
+    import z3
+
+    s = z3.Solver()
+    s.add(z3.parse_smt2_string(to_smt2(q)))
+    assert s.check() == z3.unsat
+    # the float version of the same query is genuinely sat
+    qf = Query((x,), (0.1,), (0.1,), (Constraint(10 * x - 1, ">"),))
+    assert get_backend("z3").solve(qf).status == CANDIDATE
+
+
+def test_exact_decimal_solution_is_not_refuted():
+    # x >= 1/10 and 10x <= 1: the only solution is x = 1/10 (not a double).
+    q = Query((x,), (0,), (1,), (Constraint(x - R(1, 10), ">="), Constraint(10 * x - 1, "<=")))
+    a = get_backend("z3").solve(q)
+    assert a.status == CANDIDATE and a.stats["real_point"] and a.point == (0.1,)
+    assert codac().solve(q).status == CANDIDATE
+    if AVAILABLE["cvc5"][0]:
+        assert get_backend("cvc5").solve(q, timeout=10).status == CANDIDATE
+
+
+# --- soundness on random queries ---------------------------------------------------------
+
+
+def _random_query(rng: random.Random) -> Query:
+    def poly():
+        terms = [x, y, x * y, x**2, y**2, x**3, x * y**2, 1]
+        return sum(R(rng.randint(-9, 9), rng.choice([1, 2, 3, 5, 10])) * t
+                   for t in rng.sample(terms, 4))
+
+    cons = tuple(Constraint(poly(), rng.choice(["<=", ">=", "<", ">"]))
+                 for _ in range(rng.randint(1, 3)))
+    return Query((x, y), (-1, -1), (1, 1), cons, name="random")
+
+
+def test_codac_and_z3_never_contradict_on_random_queries():
+    rng = random.Random(7)
+    z3b, cb = get_backend("z3"), codac()
+    decided = 0
+    for _ in range(40):
+        q = _random_query(rng)
+        a, b = cb.solve(q, timeout=10), z3b.solve(q, timeout=10)
+        if a.status == UNSAT:
+            assert b.status != CANDIDATE, q
+        if b.status == UNSAT and a.status == CANDIDATE:
+            assert not a.stats["certified_point"], q  # delta-sat only, never a real point
+        if a.status == CANDIDATE and a.stats["certified_point"]:
+            assert b.status == CANDIDATE, q
+        decided += a.status == UNSAT
+    assert decided >= 5  # the sample exercises unsat proofs, not only candidates
+
+
+# --- budgets, parallel search, failures ---------------------------------------------------
+
+
+def _toy_decrease(n: int) -> Query:
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
+    from solvers import toy_decrease
+
+    return toy_decrease(n)
+
+
+def test_codac_timeout_is_unknown_with_stats():
+    a = codac().solve(_toy_decrease(5), timeout=0.2)
+    assert a.status == UNKNOWN and "timeout after 0.2 s" in a.reason
+    assert a.stats["boxes"] > 0 and a.stats["open_boxes"] > 0
+
+
+def test_z3_timeout_is_unknown():
+    q = _toy_decrease(5)
+    a = get_backend("z3").solve(q, timeout=0.3)
+    assert a.status == UNKNOWN and "timeout" in a.reason
+
+
+def test_cvc5_timeout_is_unknown():
+    need("cvc5")
+    # a Lyapunov query with sin: cvc5's linearisation does not finish
+    f = (y, -sp.sin(x) - y)
+    V = R(3, 2) * x**2 + x * y + y**2
+    dV = sp.diff(V, x) * f[0] + sp.diff(V, y) * f[1]
+    q = Query((x, y), (-1, -1), (1, 1), (Constraint(V - R(1, 10), ">="),
+                                           Constraint(V - R(1, 2), "<="),
+                                           Constraint(dV + R(1, 100), ">=")))
+    a = get_backend("cvc5").solve(q, timeout=1.0)
+    assert a.status in (UNKNOWN, UNSAT)  # never a candidate: the property holds
+    assert codac().solve(q, timeout=30).status == UNSAT
+
+
+def test_codac_two_processes_same_answers():
+    be = codac(processes=2, parallel_after=0.0, slice_seconds=0.05)
+    q = _toy_decrease(3)
+    a = be.solve(q, timeout=60)
+    assert a.status == UNSAT and a.stats["processes"] == 2
+    assert a.stats["boxes"] == codac().solve(q).stats["boxes"]  # the same tree, split
+    sat_q = POLYNOMIAL["lyapunov decrease fails"][0]
+    b = be.solve(sat_q, timeout=60)
+    assert b.status == CANDIDATE and b.stats["certified_point"] and b.stats["real_point"]
+
+
+def test_codac_several_candidates():
+    q = POLYNOMIAL["disk meets line"][0]
+    a = codac(max_candidates=3).solve(q)
+    assert a.status == CANDIDATE and len(a.candidates) == 2
+    boxes = {a.box} | {b for _, b in a.candidates}
+    assert len(boxes) == 3
+
+
+def test_constant_constraints():
+    q = Query((x,), (0,), (1,), (Constraint(sp.Integer(1), "<="),))
+    assert codac().solve(q).status == UNSAT
+    assert get_backend("z3").solve(q).status == UNSAT
+    q2 = Query((x,), (0,), (1,), (Constraint(sp.pi - 4, "<"), Constraint(x - R(1, 2), ">=")))
+    assert codac().solve(q2).status == CANDIDATE
+
+
+def test_backend_exception_becomes_unknown(monkeypatch):
+    from fpl_verify.solvers import codac_backend
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("codac said something odd")
+
+    monkeypatch.setattr(codac_backend, "Compiled", broken)
+    a = codac().solve(POLYNOMIAL["cubic none"][0])
+    assert a.status == UNKNOWN and a.reason.startswith("codac failed:")
+    assert "something odd" in a.reason
+
+
+def test_codac_refuses_unbounded_box():
+    q = Query((x,), (-math.inf,), (0,), (Constraint(x, "<="),))
+    reason = codac().accepts(q)
+    assert reason and "unbounded" in reason
+    assert get_backend("z3").solve(q).status == CANDIDATE
+
+
+def _sleep_long():
+    time.sleep(30)
+
+
+def _die():
+    os._exit(7)
+
+
+def _value():
+    return {"answer": 42}
+
+
+def test_run_isolated():
+    assert run_isolated(_value, (), timeout=10) == {"answer": 42}
+    with pytest.raises(TimeoutError):
+        run_isolated(_sleep_long, (), timeout=0.2, grace=0.1)
+    with pytest.raises(RuntimeError, match="died"):
+        run_isolated(_die, (), timeout=10)
+
+
+# --- registry and dReal ------------------------------------------------------------------
+
+
+def test_registry_lists_every_backend_with_a_reason():
+    assert set(AVAILABLE) == set(BACKENDS) == {"codac", "z3", "cvc5", "dreal"}
+    for name, (ok, why) in AVAILABLE.items():
+        assert isinstance(ok, bool) and why, name
+    assert AVAILABLE["codac"][0] and AVAILABLE["z3"][0]
+    assert "codac" in AVAILABLE["codac"][1]
+    with pytest.raises(BadInput, match="unknown backend"):
+        get_backend("mathsat")
+    be = get_backend("codac")
+    assert be.sound and be.name == "codac" and be.version().startswith("codac")
+
+
+def test_unavailable_dreal_names_why():
+    ok, why = AVAILABLE["dreal"]
+    if ok:
+        pytest.skip("dReal imports here")
+    assert "dReal does not import" in why
+    with pytest.raises(SolverFailure, match="not available"):
+        get_backend("dreal")
+
+
+def test_dreal_agrees_on_polynomial_queries():
+    need("dreal")
+    for name, (query, truth) in POLYNOMIAL.items():
+        a = get_backend("dreal").solve(query, timeout=30)
+        assert a.status in (EXPECTED[truth], UNKNOWN), name
+
+
+def test_dreal_transcendental():
+    need("dreal")
+    for name, (query, truth) in TRIG.items():
+        a = get_backend("dreal").solve(query, timeout=30)
+        assert a.status == EXPECTED[truth], name
+
+
+# --- SMT-LIB details ----------------------------------------------------------------------
+
+
+def test_smt2_quotes_reserved_names_and_keeps_strictness():
+    import z3
+
+    ite, let = sp.symbols("ite let")
+    q = Query((ite, let), (0, 0), (1, 1), (Constraint(ite + let - 2, ">="),))
+    text = to_smt2(q)
+    assert "|ite|" in text and "|let|" in text
+    s = z3.Solver()
+    s.add(z3.parse_smt2_string(text))
+    assert s.check() == z3.sat  # ite = let = 1
+    strict = Query((ite, let), (0, 0), (1, 1), (Constraint(ite + let - 2, ">"),))
+    s = z3.Solver()
+    s.add(z3.parse_smt2_string(to_smt2(strict)))
+    assert s.check() == z3.unsat
+
+
+def test_smt2_exports_everything_in_the_grammar():
+    import z3
+
+    q = Query((x, y), (0, 0), (1, 1), (
+        Constraint(sp.sqrt(x) + sp.log(y + 1) + x ** R(2, 3) + sp.pi * y - 1, "<="),
+        Constraint(sp.tanh(x) - sp.exp(-y) + sp.tan(x) * sp.cos(y), "<")))
+    text = to_smt2(q)
+    for word in ("exp", "tan", "cos", "fpl_pi", "QF_NRAT"):
+        assert word in text
+    # polynomial pieces (sqrt, fractional power) stay in z3's reach
+    p = Query((x,), (0,), (4,), (Constraint(sp.sqrt(x) + x ** R(3, 2) - 10, ">="),))
+    s = z3.Solver()
+    s.add(z3.parse_smt2_string(to_smt2(p)))
+    assert s.check() == z3.sat  # x = 4: 2 + 8 >= 10
+    m = s.model()
+    assert abs(float(m.eval(z3.Real("x")).as_fraction()) - 4) < 1e-9
