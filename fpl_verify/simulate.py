@@ -1,0 +1,506 @@
+"""Closed-loop simulation of a saturated policy: one trace, or a batch of initial states.
+
+The closed loop is ``x' = F(x, sat_U(pi(x)))`` with the policy evaluated
+continuously (at every Runge-Kutta stage), integrated by classical RK4 at a
+fixed step ``h`` (default: the MPC step delta / 4) over the falsification
+horizon T. A trace from x(0) *reaches* G if some integration point
+``x(k h)``, ``k = 0..T/h``, lies in G, and *fails* if it leaves the domain X
+(or becomes NaN/inf) first, or never reaches G within T.
+
+Two implementations of the batch simulation check each other:
+
+* a numba kernel (``@njit(nogil=True)``, run over ranges of initial states by a
+  thread pool: the same speed as ``parallel=True`` with ``prange`` here, and a
+  third of its compile time) built from the problem's sympy dynamics and the basis monomials with
+  ``sympy.lambdify``; theta, the sets and the weights are run-time arguments,
+  so one kernel serves every policy of a (problem, basis) pair and is cached
+  in-process;
+* a numpy reference (broadcasting over the states still running).
+
+Every trace stops as soon as it reaches G or leaves X, which makes most traces
+of a good policy short. Besides reached/failed, the batch returns a failure
+score (see :func:`batch_simulate`).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import sympy as sp
+
+from .basis import Basis, Policy
+from .errors import BadInput
+from .problem import Problem
+
+REACHED, TIMEOUT, LEFT_DOMAIN = 0, 1, 2  # batch status codes
+
+
+# --- one trace ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Trace:
+    """One closed-loop run from ``states[0]``.
+
+    ``times`` (T+1,), ``states`` (T+1, n), ``inputs`` (T+1, m): the saturated input
+    ``sat_U(pi(x))`` at each recorded state. A trace that leaves X is cut at the
+    first state outside X (that state is the last row); otherwise it runs to the
+    horizon, also after reaching G (useful for plots).
+    """
+
+    times: np.ndarray
+    states: np.ndarray
+    inputs: np.ndarray
+    reached_goal_at: float | None  # first integration time with x in G
+    left_domain_at: float | None  # first integration time with x outside X (or non-finite)
+    left_by: str | None = None  # which coordinate left X, e.g. "y = -10.3 outside [-10, 10]"
+
+    @property
+    def ok(self) -> bool:
+        """Reached G before leaving X (the reach property of the paper)."""
+        if self.reached_goal_at is None:
+            return False
+        return self.left_domain_at is None or self.reached_goal_at < self.left_domain_at
+
+    @property
+    def horizon(self) -> float:
+        return float(self.times[-1])
+
+    @property
+    def reason(self) -> str | None:
+        """Why the trace fails (None if it is ok)."""
+        if self.ok:
+            return None
+        if self.left_domain_at is not None:
+            x = self.states[-1]
+            if not np.all(np.isfinite(x)):
+                return f"the state became non-finite at t = {self.left_domain_at:.4g} s"
+            detail = f" ({self.left_by})" if self.left_by else ""
+            return f"left the domain X at t = {self.left_domain_at:.4g} s{detail}"
+        return f"did not reach G within the horizon T = {self.horizon:.4g} s"
+
+    def to_json(self) -> dict:
+        return {
+            "ok": self.ok,
+            "reached_goal_at": self.reached_goal_at,
+            "left_domain_at": self.left_domain_at,
+            "reason": self.reason,
+            "initial_state": [float(v) for v in self.states[0]],
+            "final_state": [float(v) for v in self.states[-1]],
+            "final_time": float(self.times[-1]),
+        }
+
+
+def default_step(problem: Problem) -> float:
+    """The integration step: the MPC step delta / 4 (car: 0.2 / 4 = 0.05 s)."""
+    return problem.mpc.step / 4
+
+
+def resolve_grid(problem: Problem, step: float | None, horizon: float | None) -> tuple[float, int]:
+    """(h, steps): the largest h <= step with ``steps * h = horizon`` exactly."""
+    step = default_step(problem) if step is None else float(step)
+    horizon = problem.horizon if horizon is None else float(horizon)
+    if not (math.isfinite(step) and step > 0):
+        raise BadInput(f"the integration step must be a positive number, got {step}")
+    if not (math.isfinite(horizon) and horizon > 0):
+        raise BadInput(f"the horizon must be a positive number of seconds, got {horizon}")
+    steps = max(1, math.ceil(horizon / step - 1e-9))
+    if steps > 10**7:
+        raise BadInput(f"horizon / step = {steps} steps is too many (at most 10^7)")
+    return horizon / steps, steps
+
+
+def _closed_loop_numpy(policy: Policy):
+    problem = policy.problem
+
+    def f(X: np.ndarray) -> np.ndarray:
+        return problem.rhs(X, policy(X))
+
+    return f
+
+
+def _rk4_step(f, X: np.ndarray, h: float) -> np.ndarray:
+    k1 = f(X)
+    k2 = f(X + 0.5 * h * k1)
+    k3 = f(X + 0.5 * h * k2)
+    k4 = f(X + h * k3)
+    return X + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def _in_box(X: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    # NaN compares false, so a NaN state is in no box.
+    return np.all((X >= lo) & (X <= hi), axis=-1)
+
+
+def parse_state(problem: Problem, x0) -> np.ndarray:
+    """A finite state of the right length, shape (n,), else BadInput."""
+    try:
+        x = np.array(x0, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise BadInput(f"the initial state {x0!r} is not a list of numbers") from None
+    if x.shape != (problem.n,):
+        raise BadInput(f"the initial state has {x.size} entries, expected {problem.n} "
+                       f"({', '.join(s.name for s in problem.states)})")
+    if not np.all(np.isfinite(x)):
+        raise BadInput("the initial state must be finite")
+    return x
+
+
+def simulate(policy: Policy, x0, *, step: float | None = None,
+             horizon: float | None = None) -> Trace:
+    """RK4 of the saturated closed loop from ``x0`` (n,) (numpy; the batch kernel's reference)."""
+    problem = policy.problem
+    x = parse_state(problem, x0)
+    h, steps = resolve_grid(problem, step, horizon)
+    f = _closed_loop_numpy(policy)
+    G, X = problem.goal_set, problem.domain
+    states = np.empty((steps + 1, problem.n))
+    states[0] = x
+    reached = left = left_by = None
+    last = steps
+    with np.errstate(all="ignore"):
+        for k in range(steps + 1):
+            xk = states[k : k + 1]
+            if reached is None and _in_box(xk, G.lower, G.upper)[0]:
+                reached = k * h
+            if not _in_box(xk, X.lower, X.upper)[0]:
+                left, last = k * h, k
+                i = int(np.flatnonzero(~((xk[0] >= X.lower) & (xk[0] <= X.upper)))[0])
+                left_by = (f"{problem.states[i].name} = {xk[0, i]:.4g} outside "
+                           f"[{X.lo[i]:.4g}, {X.hi[i]:.4g}]")
+                break
+            if k < steps:
+                states[k + 1] = _rk4_step(f, xk, h)[0]
+        states = states[: last + 1]
+        inputs = policy(np.where(np.isfinite(states), states, 0.0))
+    times = np.arange(last + 1) * h
+    for a in (times, states, inputs):
+        a.setflags(write=False)
+    return Trace(times, states, inputs, reached, left, left_by)
+
+
+# --- batches --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BatchOutcome:
+    """Outcome of B closed-loop runs.
+
+    ``status`` (B,) int8: 0 reached G, 1 did not reach G within T, 2 left X / non-finite;
+    ``steps`` (B,) int: the integration step at which the run stopped (reached or left),
+    ``steps`` for a timeout; ``cost`` (B,): the failure score (+inf for a failed run).
+    """
+
+    status: np.ndarray
+    steps: np.ndarray
+    cost: np.ndarray
+    step: float
+    backend: str
+
+    @property
+    def reached(self) -> np.ndarray:
+        return self.status == REACHED
+
+    @property
+    def state_steps(self) -> int:
+        """Integration steps actually taken, summed over the batch."""
+        return int(self.steps.sum())
+
+
+def _weights(problem: Problem, h: float):
+    m = problem.m
+    w = np.asarray(problem.mpc.stage_weights, float)
+    return w[:m].copy(), w[m:].copy(), np.asarray(problem.mpc.terminal_weights, float), \
+        h / problem.mpc.step
+
+
+def _numpy_batch(policy: Policy, X0: np.ndarray, h: float, steps: int) -> tuple:
+    problem = policy.problem
+    f = _closed_loop_numpy(policy)
+    qu, qx, hw, scale = _weights(problem, h)
+    G, Xd = problem.goal_set, problem.domain
+    B = X0.shape[0]
+    status = np.full(B, TIMEOUT, np.int8)
+    stop = np.full(B, steps, np.int64)
+    cost = np.zeros(B)
+    active = np.arange(B)
+    X = X0.copy()
+    with np.errstate(all="ignore"):
+        for k in range(steps + 1):
+            in_g = _in_box(X, G.lower, G.upper)
+            out = ~in_g & ~_in_box(X, Xd.lower, Xd.upper)
+            done = in_g | out
+            if done.any():
+                idx = active[done]
+                status[idx] = np.where(in_g[done], REACHED, LEFT_DOMAIN)
+                stop[idx] = k
+                cost[idx] += (X[done] ** 2) @ hw
+                keep = ~done
+                active, X = active[keep], X[keep]
+            if active.size == 0:
+                break
+            if k == steps:
+                cost[active] += (X**2) @ hw
+                break
+            U = policy(X)
+            cost[active] += scale * ((U**2) @ qu + (X**2) @ qx)
+            X = _rk4_step(f, X, h)
+    cost[status != REACHED] = np.inf
+    return status, stop, cost
+
+
+class _Kernel:
+    """A compiled batch simulator for one (problem, basis); theta is an argument."""
+
+    def __init__(self, problem: Problem, basis: Basis):
+        self.n, self.m, self.K = problem.n, problem.m, basis.size
+        self.error: str | None = None
+        self.compile_seconds = 0.0
+        self._lock = threading.Lock()
+        self._fn = None
+        self._problem, self._basis = problem, basis
+
+    def _build(self):
+        import numba
+
+        problem, basis = self._problem, self._basis
+        n, m, K = self.n, self.m, self.K
+        mods = [{"Min": min, "Max": max}, "math"]
+
+        def floats(exprs):
+            # numba indexes a tuple by a run-time index only if it is homogeneous (float).
+            return tuple(sp.Float(e, 17) if e.is_number else e for e in exprs)
+
+        # lambdify prints our own sympy trees (parsed by the whitelist grammar), never file text.
+        rhs = numba.njit(error_model="numpy")(
+            sp.lambdify((list(problem.states), list(problem.inputs)), floats(problem.f), mods))
+        feat = numba.njit(error_model="numpy")(
+            sp.lambdify((list(problem.states),), floats(basis.monomials), mods))
+
+        @numba.njit(inline="always", error_model="numpy")
+        def policy_into(x, theta, ulo, uhi, u):
+            phi = feat(x)
+            for i in range(m):
+                acc = 0.0
+                for k in range(K):
+                    acc += theta[i, k] * phi[k]
+                u[i] = min(max(acc, ulo[i]), uhi[i])  # sat_U
+
+        @numba.njit(nogil=True, error_model="numpy")
+        def kernel(X0, lo, hi, status, stop, cost, theta, ulo, uhi, xlo, xhi, glo, ghi,
+                   qu, qx, hw, h, steps, scale):
+            # Runs X0[lo:hi] into status/stop/cost; no GIL, so threads run ranges in parallel.
+            x = np.empty(n)
+            tmp = np.empty(n)
+            u = np.empty(m)
+            k1 = np.empty(n)
+            k2 = np.empty(n)
+            k3 = np.empty(n)
+            for b in range(lo, hi):
+                for i in range(n):
+                    x[i] = X0[b, i]
+                c = 0.0
+                st = 1
+                for s in range(steps + 1):
+                    in_g = True
+                    for i in range(n):
+                        if not (x[i] >= glo[i] and x[i] <= ghi[i]):  # NaN is in no box
+                            in_g = False
+                            break
+                    in_x = True
+                    if not in_g:
+                        for i in range(n):
+                            if not (x[i] >= xlo[i] and x[i] <= xhi[i]):
+                                in_x = False
+                                break
+                    if in_g or not in_x or s == steps:
+                        for i in range(n):
+                            c += hw[i] * x[i] * x[i]  # H(x) where the run stops
+                        stop[b] = s
+                        st = 0 if in_g else (2 if not in_x else 1)
+                        break
+                    # stage 1, and the running cost Q(u, x) (eq. opt-falsifier)
+                    policy_into(x, theta, ulo, uhi, u)
+                    q = 0.0
+                    for i in range(m):
+                        q += qu[i] * u[i] * u[i]
+                    for i in range(n):
+                        q += qx[i] * x[i] * x[i]
+                    c += scale * q
+                    d = rhs(x, u)
+                    for i in range(n):
+                        k1[i] = d[i]
+                        tmp[i] = x[i] + 0.5 * h * d[i]
+                    policy_into(tmp, theta, ulo, uhi, u)
+                    d = rhs(tmp, u)
+                    for i in range(n):
+                        k2[i] = d[i]
+                        tmp[i] = x[i] + 0.5 * h * d[i]
+                    policy_into(tmp, theta, ulo, uhi, u)
+                    d = rhs(tmp, u)
+                    for i in range(n):
+                        k3[i] = d[i]
+                        tmp[i] = x[i] + h * d[i]
+                    policy_into(tmp, theta, ulo, uhi, u)
+                    d = rhs(tmp, u)
+                    for i in range(n):
+                        x[i] = x[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + d[i])
+                status[b] = st
+                cost[b] = c if st == 0 else np.inf
+
+        return kernel
+
+    @property
+    def attempted(self) -> bool:
+        return self._fn is not None or self.error is not None
+
+    def ensure(self) -> bool:
+        """Compile once (thread-safe); False if numba could not compile this problem."""
+        with self._lock:
+            if self._fn is not None or self.error is not None:
+                return self._fn is not None
+            t0 = time.perf_counter()
+            try:
+                fn = self._build()
+                p = self._problem
+                self._fn = fn
+                self.run(Policy(p, self._basis, np.zeros((self.m, self.K))),
+                         np.zeros((1, self.n)), 0.01, 1)  # compiles
+            except Exception as exc:  # numba cannot type or lower something: numpy fallback
+                self._fn = None
+                self.error = f"{type(exc).__name__}: {str(exc).strip().splitlines()[0][:200]}"
+            self.compile_seconds = time.perf_counter() - t0
+            return self._fn is not None
+
+    @staticmethod
+    def _args(p: Problem, h: float, steps: int) -> tuple:
+        qu, qx, hw, scale = _weights(p, h)
+        return (p.input_box.lower, p.input_box.upper, p.domain.lower, p.domain.upper,
+                p.goal_set.lower, p.goal_set.upper, qu, qx, hw, float(h), int(steps),
+                float(scale))
+
+    def run(self, policy: Policy, X0: np.ndarray, h: float, steps: int) -> tuple:
+        """status, stop, cost for X0 (B, n): ranges of states run on a thread pool."""
+        # Fresh writable C arrays: a read-only array (Policy.theta) is another numba type
+        # and would trigger a second compilation.
+        theta = np.array(policy.theta, dtype=float, order="C")
+        X0 = np.array(X0, dtype=float, order="C")
+        B = X0.shape[0]
+        status = np.empty(B, np.int8)
+        stop = np.empty(B, np.int64)
+        cost = np.empty(B)
+        args = (status, stop, cost, theta) + self._args(policy.problem, h, steps)
+        threads = _threads()
+        # Many more ranges than threads balance the load (traces stop at different times);
+        # each state's result depends only on that state, so the answer is thread-independent.
+        parts = 1 if threads == 1 or B < 256 else min(B // 64, 16 * threads)
+        cuts = np.linspace(0, B, parts + 1).astype(np.int64)
+        if parts == 1:
+            self._fn(X0, 0, B, *args)
+        else:
+            list(_pool(threads).map(lambda ab: self._fn(X0, ab[0], ab[1], *args),
+                                    zip(cuts[:-1].tolist(), cuts[1:].tolist())))
+        return status, stop, cost
+
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _threads() -> int:
+    """Worker threads: NUMBA_NUM_THREADS if set, else the number of CPUs."""
+    import numba
+
+    return max(1, int(numba.config.NUMBA_NUM_THREADS))
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    with _KERNELS_LOCK:
+        if threads not in _POOLS:
+            _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="fpl-sim")
+        return _POOLS[threads]
+
+
+_KERNELS: dict[tuple, _Kernel] = {}
+_KERNELS_LOCK = threading.Lock()
+
+
+def _kernel_key(problem: Problem, basis: Basis) -> tuple:
+    return (tuple(s.name for s in problem.states), tuple(s.name for s in problem.inputs),
+            tuple(sp.srepr(e) for e in problem.f), tuple(sp.srepr(e) for e in basis.monomials))
+
+
+def kernel_for(problem: Problem, basis: Basis) -> _Kernel:
+    """The cached kernel of (problem, basis), compiled on first use."""
+    key = _kernel_key(problem, basis)
+    with _KERNELS_LOCK:
+        k = _KERNELS.get(key)
+        if k is None:
+            k = _KERNELS[key] = _Kernel(problem, basis)
+    k.ensure()
+    return k
+
+
+@dataclass(frozen=True)
+class BackendInfo:
+    name: str  # "numba" or "numpy"
+    compile_seconds: float  # spent compiling in this call (0 when the kernel was cached)
+    note: str  # why numba is not used, if it is not
+
+
+def backend_for(policy: Policy, backend: str = "auto") -> BackendInfo:
+    """Which batch implementation will run this policy (compiling the kernel if needed)."""
+    if backend not in ("auto", "numba", "numpy"):
+        raise ValueError(f"unknown backend {backend!r}")
+    if backend == "numpy":
+        return BackendInfo("numpy", 0.0, "numpy requested")
+    key = _kernel_key(policy.problem, policy.basis)
+    cached = key in _KERNELS and _KERNELS[key].attempted
+    k = kernel_for(policy.problem, policy.basis)
+    spent = 0.0 if cached else k.compile_seconds
+    if k.error is None:
+        return BackendInfo("numba", spent, "")
+    if backend == "numba":
+        from .errors import SolverFailure
+
+        raise SolverFailure(f"numba could not compile the closed loop: {k.error}")
+    return BackendInfo("numpy", spent, f"numba failed, numpy used ({k.error})")
+
+
+def batch_simulate(policy: Policy, X0: np.ndarray, *, step: float | None = None,
+                   horizon: float | None = None, backend: str = "auto") -> BatchOutcome:
+    """Simulate B initial states X0 (B, n); every run stops at G, outside X, or at T.
+
+    The failure score (``cost``) is the closed-loop cost of eq. (opt-falsifier)
+    over the whole horizon at the MPC sampling: the Riemann sum
+    ``sum_k Q(u_k, x_k) h / delta`` of the stage cost ``Q(u, x) = [u; x]' diag(Q') [u; x]``
+    (u the saturated input) up to the step where the run enters G, plus
+    ``H(x) = x' diag(H') x`` there; it is +inf for a run that fails (leaves X,
+    becomes non-finite, or does not reach G within T), so a larger score is worse.
+    """
+    problem = policy.problem
+    X0 = np.atleast_2d(np.asarray(X0, dtype=float))
+    if X0.ndim != 2 or X0.shape[1] != problem.n:
+        raise BadInput(f"initial states have shape {X0.shape}, expected (B, {problem.n})")
+    h, steps = resolve_grid(problem, step, horizon)
+    info = backend_for(policy, backend)
+    if X0.shape[0] == 0:
+        empty = np.zeros(0)
+        return BatchOutcome(empty.astype(np.int8), empty.astype(np.int64), empty, h, info.name)
+    if info.name == "numba":
+        status, stop, cost = kernel_for(problem, policy.basis).run(policy, X0, h, steps)
+    else:
+        status, stop, cost = _numpy_batch(policy, X0, h, steps)
+    return BatchOutcome(status, stop, cost, h, info.name)
+
+
+def batch_outcome(policy: Policy, X0: np.ndarray, *, step: float | None = None,
+                  horizon: float | None = None, backend: str = "auto"):
+    """(reached (B,) bool, cost (B,) float) for X0 (B, n); see :func:`batch_simulate`."""
+    r = batch_simulate(policy, X0, step=step, horizon=horizon, backend=backend)
+    return r.reached, r.cost
+
