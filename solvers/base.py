@@ -166,6 +166,43 @@ def finite_box(query: Query) -> str | None:
     return None
 
 
+def exact_exponent(e) -> sp.Rational:
+    """A power's exponent as an exact sympy Rational (a Float 2.0 is the Integer 2: x**2.0
+    is defined for negative x, and must not go through exp(2 log x))."""
+    q = exact(e)
+    return sp.Integer(q.numerator) if q.denominator == 1 else sp.Rational(q.numerator,
+                                                                           q.denominator)
+
+
+MAX_ROOT_DEPTH = 8  # x^(p/2^k) as k nested square roots, k <= 8
+
+
+def sqrt_depth(exponent) -> int | None:
+    """k if the exponent is p/2^k (k <= MAX_ROOT_DEPTH), else None."""
+    r = exact_exponent(exponent)
+    q, k = int(r.q), 0
+    while q % 2 == 0 and k <= MAX_ROOT_DEPTH:
+        q //= 2
+        k += 1
+    return k if q == 1 and k <= MAX_ROOT_DEPTH else None
+
+
+def powers_ok(query: Query) -> str | None:
+    """None if every power is x^integer or x^(p/2^k) (nested square roots), else why not.
+
+    The interval backends take no other powers: codac's pow with a real exponent has
+    no backward contractor, and exp(r log x) would drop the solution x = 0."""
+    for con in query.constraints:
+        for node in sp.preorder_traversal(con.expr):
+            if isinstance(node, sp.Pow):
+                if not node.exp.is_Number:
+                    return f"variable exponent in {node}"
+                if sqrt_depth(node.exp) is None:
+                    return (f"fractional power {node} (only p/2^k, k <= {MAX_ROOT_DEPTH}, "
+                            "as nested square roots)")
+    return None
+
+
 def functions_used(query: Query) -> set[str]:
     """Names of the operations beyond + - * and integer powers: min, max, abs, sin, cos,
     tan, exp, log, tanh, sqrt, pi, 'fractional power'."""
@@ -176,8 +213,12 @@ def functions_used(query: Query) -> set[str]:
                 names.add(type(node).__name__.lower())
             elif node is sp.pi:
                 names.add("pi")
-            elif isinstance(node, sp.Pow) and not node.exp.is_Integer:
-                names.add("sqrt" if node.exp == sp.Rational(1, 2) else "fractional power")
+            elif isinstance(node, sp.Pow) and node.exp.is_Number:
+                r = exact_exponent(node.exp)
+                if not r.is_Integer:
+                    names.add("sqrt" if r == sp.Rational(1, 2) else "fractional power")
+            elif isinstance(node, sp.Pow):
+                names.add("variable power")
     return names
 
 

@@ -37,7 +37,7 @@ from functools import reduce
 
 from fpl_verify.expr import fold
 
-from .base import Backend, enclose, finite_box
+from .base import Backend, enclose, exact_exponent, finite_box, powers_ok, sqrt_depth
 from .query import CANDIDATE, UNKNOWN, UNSAT, Answer, Query
 
 # A box crossing process boundaries: ((lo, hi) per variable, depth).
@@ -68,14 +68,17 @@ class Compiled:
             return interval(lo, hi)
 
         def power(base, exponent):
-            if exponent.is_Integer:
-                k = int(exponent)
-                if k == 0:
-                    return interval(1.0)
-                p = base if k in (1, -1) else c.pow(base, abs(k))
-                return p if k > 0 else interval(1.0) / p
-            # x^r = exp(r log x): defined for x > 0, as in the reals
-            return c.exp(number(exponent) * c.log(base))
+            r = exact_exponent(exponent)
+            k = sqrt_depth(r)
+            if k is None:  # accepts() refuses these
+                raise ValueError(f"power {r} is not p/2^k")
+            for _ in range(k):  # x^(p/2^k) = (sqrt^k x)^p: defined for x >= 0, as in sympy
+                base = c.sqrt(base)
+            p = int(r * 2**k)
+            if p == 0:
+                return interval(1.0)
+            b = base if p in (1, -1) else c.pow(base, abs(p))
+            return b if p > 0 else interval(1.0) / b
 
         ops = {
             "add": lambda *a: reduce(lambda p, q: p + q, a),
@@ -283,7 +286,7 @@ class CodacBackend(Backend):
     def accepts(self, query: Query) -> str | None:
         if not query.variables:
             return "the query has no variables"
-        return finite_box(query)
+        return powers_ok(query) or finite_box(query)
 
     def _solve(self, query: Query, delta: float, timeout: float) -> Answer:
         start = time.monotonic()

@@ -24,7 +24,15 @@ import sympy as sp
 
 from fpl_verify.expr import fold
 
-from .base import POLYNOMIAL_EXTRAS, Backend, exact, functions_used, is_finite, run_isolated
+from .base import (
+    POLYNOMIAL_EXTRAS,
+    Backend,
+    exact,
+    exact_exponent,
+    functions_used,
+    is_finite,
+    run_isolated,
+)
 from .query import CANDIDATE, UNKNOWN, UNSAT, Answer, Query
 
 SUPPORTED = POLYNOMIAL_EXTRAS | {"sin", "cos", "tan", "exp", "log", "tanh", "sqrt", "pi",
@@ -64,6 +72,7 @@ class _Builder:
 
     def power(self, base, exponent: sp.Rational):
         K = self.K
+        exponent = exact_exponent(exponent)
         if exponent.is_Integer:
             k = int(exponent)
             if k == 0:

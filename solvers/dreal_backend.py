@@ -18,12 +18,22 @@ becomes unknown.
 
 from __future__ import annotations
 
+import math
 import time
 from functools import reduce
 
 from fpl_verify.expr import fold
 
-from .base import Backend, enclose, finite_box, functions_used, run_isolated
+from .base import (
+    Backend,
+    enclose,
+    exact_exponent,
+    finite_box,
+    functions_used,
+    powers_ok,
+    run_isolated,
+    sqrt_depth,
+)
 from .query import CANDIDATE, UNKNOWN, UNSAT, Answer, Query
 
 SUPPORTED = {"min", "max", "abs", "sin", "cos", "tan", "exp", "log", "tanh", "sqrt", "pi",
@@ -58,13 +68,17 @@ def dreal_formula(query: Query):
         return enclosed(*enclose(v))
 
     def power(base, exponent):
-        if exponent.is_Integer:
-            k = int(exponent)
-            if k == 0:
-                return dr.Expression(1.0)
-            p = reduce(lambda a, b: a * b, [base] * abs(k))
-            return p if k > 0 else 1.0 / p
-        return dr.exp(number(exponent) * dr.log(base))
+        r = exact_exponent(exponent)
+        k = sqrt_depth(r)
+        if k is None:  # accepts() refuses these
+            raise ValueError(f"power {r} is not p/2^k")
+        for _ in range(k):  # x^(p/2^k) = (sqrt^k x)^p, defined for x >= 0
+            base = dr.sqrt(base)
+        p = int(r * 2**k)
+        if p == 0:
+            return dr.Expression(1.0)
+        b = reduce(lambda u, v: u * v, [base] * abs(p))
+        return b if p > 0 else 1.0 / b
 
     ops = {
         "add": lambda *a: reduce(lambda p, q: p + q, a),
@@ -80,7 +94,7 @@ def dreal_formula(query: Query):
         "abs": dr.abs,
         "min": dr.min,
         "max": dr.max,
-        "pi": lambda: enclosed(3.141592653589793, 3.1415926535897936),
+        "pi": lambda: enclosed(math.pi, math.nextafter(math.pi, 4.0)),  # math.pi < pi
     }
     parts = []
     for x, lo, hi in zip(xs, query.lower, query.upper):
@@ -136,7 +150,7 @@ class DRealBackend(Backend):
             return f"dReal backend cannot express {', '.join(sorted(extra))}"
         if not query.variables:
             return "the query has no variables"
-        return finite_box(query)
+        return powers_ok(query) or finite_box(query)
 
     def _solve(self, query: Query, delta: float, timeout: float) -> Answer:
         start = time.perf_counter()

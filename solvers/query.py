@@ -88,8 +88,9 @@ class Query:
 
     def evaluate(self, point) -> list[float]:
         """Each constraint's expression at a point, in floating point."""
-        sub = dict(zip(self.variables, map(float, point)))
-        return [float(c.expr.xreplace(sub).evalf()) for c in self.constraints]
+        sub = {s: sp.Float(float(p)) for s, p in zip(self.variables, point)}
+        # sympify: a bare-symbol constraint xreplaces to the number itself
+        return [float(sp.sympify(c.expr.xreplace(sub)).evalf()) for c in self.constraints]
 
     def satisfied_at(self, point, tol: float = 0.0) -> bool:
         inside = all(a - tol <= p <= b + tol for p, a, b in zip(point, self.lower, self.upper))

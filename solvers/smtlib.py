@@ -21,7 +21,7 @@ import re
 
 import sympy as sp
 
-from .base import exact, is_finite
+from .base import exact, exact_exponent, is_finite
 from .query import Query
 
 # SMT-LIB reserved words and the theory symbols a solver might predefine.
@@ -162,6 +162,8 @@ class _Writer:
 
     def _power(self, base: sp.Expr, exponent: sp.Expr) -> str:
         b = self.term(base)
+        if exponent.is_Number:
+            exponent = exact_exponent(exponent)
         if exponent.is_Integer:
             k = int(exponent)
             if k == 0:

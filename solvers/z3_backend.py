@@ -22,7 +22,15 @@ import sympy as sp
 
 from fpl_verify.expr import fold
 
-from .base import POLYNOMIAL_EXTRAS, Backend, exact, functions_used, is_finite, real_point
+from .base import (
+    POLYNOMIAL_EXTRAS,
+    Backend,
+    exact,
+    exact_exponent,
+    functions_used,
+    is_finite,
+    real_point,
+)
 from .query import CANDIDATE, UNKNOWN, UNSAT, Answer, Query
 
 
@@ -43,6 +51,7 @@ def z3_terms(query: Query, ctx=None):
         return z3.RealVal(f"{q.numerator}/{q.denominator}", ctx)
 
     def power(base, exponent):
+        exponent = exact_exponent(exponent)
         if not exponent.is_Integer:
             raise ValueError(f"z3 backend: fractional power {exponent}")
         k = int(exponent)

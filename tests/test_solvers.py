@@ -453,3 +453,35 @@ def test_smt2_exports_everything_in_the_grammar():
     assert s.check() == z3.sat  # x = 4: 2 + 8 >= 10
     m = s.model()
     assert abs(float(m.eval(z3.Real("x")).as_fraction()) - 4) < 1e-9
+
+
+# --- powers and algebraic models ---------------------------------------------------------
+
+
+def test_float_and_fractional_powers_keep_their_domain():
+    # x**2.0 is defined for x < 0 (a Float exponent must not become exp(2 log x))
+    q = Query((x,), (-2,), (-1,), (Constraint(x ** sp.Float(2.0) - 3, ">="),))
+    for name in ("codac", "z3", "cvc5"):
+        if AVAILABLE[name][0]:
+            assert get_backend(name, **({"processes": 1} if name == "codac" else {})
+                               ).solve(q, timeout=10).status == CANDIDATE, name
+    # x^(3/2) <= 0 on [0, 1]: the only solution is x = 0 (exp(r log x) would drop it)
+    q0 = Query((x,), (0,), (1,), (Constraint(x ** R(3, 2), "<="),))
+    assert codac().solve(q0).status == CANDIDATE
+    # a power that is not p/2^k is refused by codac, with the reason
+    q3 = Query((x,), (0,), (1,), (Constraint(x ** R(4, 3) - R(1, 2), ">="),))
+    assert "fractional power" in codac().accepts(q3)
+    if AVAILABLE["cvc5"][0]:  # exact rewriting r^3 = x^4
+        a = get_backend("cvc5").solve(q3, timeout=10)
+        assert a.status == CANDIDATE and a.point[0] ** (4 / 3) >= 0.5 - 1e-9
+
+
+def test_algebraic_models_are_refined():
+    q = Query((x,), (0,), (2,), (Constraint(x**2 - 2, "=="),))
+    a = get_backend("z3").solve(q)
+    assert a.status == CANDIDATE and abs(a.point[0] - math.sqrt(2)) < 1e-12
+    assert a.stats["real_point"] and not a.stats["exact_point"]
+    if AVAILABLE["cvc5"][0]:
+        b = get_backend("cvc5").solve(q, timeout=10)
+        assert b.status == CANDIDATE and abs(b.point[0] - math.sqrt(2)) < 1e-12
+    assert codac().solve(q).status == CANDIDATE
