@@ -11,8 +11,8 @@ Two implementations of the batch simulation check each other:
 
 * a numba kernel (``@njit(nogil=True)``, run over ranges of initial states by a
   thread pool: the same speed as ``parallel=True`` with ``prange`` here, and a
-  third of its compile time) built from the problem's sympy dynamics and the basis monomials with
-  ``sympy.lambdify``; theta, the sets and the weights are run-time arguments,
+  third of its compile time) built from the problem's sympy dynamics and the basis monomials
+  (:func:`generated_function`); theta, the sets and the weights are run-time arguments,
   so one kernel serves every policy of a (problem, basis) pair and is cached
   in-process;
 * a numpy reference (broadcasting over the states still running).
@@ -24,9 +24,12 @@ score (see :func:`batch_simulate`).
 
 from __future__ import annotations
 
+import io
 import math
+import re
 import threading
 import time
+import tokenize
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -254,6 +257,51 @@ def _numpy_batch(policy: Policy, X0: np.ndarray, h: float, steps: int) -> tuple:
     return status, stop, cost
 
 
+_MATH_NAMES = frozenset({"sin", "cos", "tan", "exp", "log", "sqrt", "tanh", "pi", "e"})
+_PLACEHOLDER = re.compile(r"^[a-z]_[0-9]+$")
+_OPS = frozenset({"(", ")", ",", "+", "-", "*", "/", "**", "=", "[", "]", ".", ":"})
+
+
+def generated_function(name: str, args, exprs):
+    """``def name(a, b, ..., out): out[i] = e_i`` compiled from sympy trees ``exprs``.
+
+    ``args`` is a list of (argument name, symbols): each symbol becomes a placeholder
+    ``<arg>_<i>`` read from ``arg[i]``, so no user-chosen name reaches the code.
+    Numeric subtrees are evaluated once (``evalf``) and common subexpressions shared
+    (``sympy.cse``). The source is printed by sympy's Python printer from our own
+    trees (built by the whitelist parser, never from file text) and checked token by
+    token: only the placeholders, ``math.<function>``, ``min``, ``max`` and ``abs``
+    may appear. Writing into ``out`` instead of returning a tuple matters: numba
+    indexes a tuple with a run-time index through a switch, which made the 16-state
+    car kernel 5x slower.
+    """
+    from sympy.printing.pycode import pycode
+
+    subs, lines = {}, []
+    argnames = [a for a, _ in args]
+    for a, syms in args:
+        for i, sym in enumerate(syms):
+            subs[sym] = sp.Symbol(f"{a}_{i}")
+            lines.append(f"    {a}_{i} = {a}[{i}]")
+    trees = [sp.sympify(e).xreplace(subs).evalf(17) for e in exprs]
+    temps, trees = sp.cse(trees, symbols=sp.numbered_symbols("t_"))
+    lines += [f"    {t} = {pycode(e)}" for t, e in temps]
+    lines += [f"    out[{i}] = {pycode(e)}" for i, e in enumerate(trees)]
+    src = f"def {name}({', '.join(argnames)}, out):\n" + "\n".join(lines) + "\n"
+    allowed = {"def", "math", "min", "max", "abs", "out", name, *argnames} | _MATH_NAMES
+    for tok in tokenize.generate_tokens(io.StringIO(src).readline):
+        if tok.type == tokenize.NAME and tok.string not in allowed \
+                and not _PLACEHOLDER.match(tok.string):
+            raise ValueError(f"cannot generate code for {tok.string!r}")
+        if tok.type == tokenize.OP and tok.string not in _OPS:
+            raise ValueError(f"unexpected {tok.string!r} in generated code")
+        if tok.type in (tokenize.STRING, tokenize.ERRORTOKEN):
+            raise ValueError("unexpected token in generated code")
+    namespace: dict = {"math": math}
+    exec(compile(src, f"<fpl-verify {name}>", "exec"), namespace)  # noqa: S102 (checked above)
+    return namespace[name]
+
+
 class _Kernel:
     """A compiled batch simulator for one (problem, basis); theta is an argument."""
 
@@ -270,21 +318,15 @@ class _Kernel:
 
         problem, basis = self._problem, self._basis
         n, m, K = self.n, self.m, self.K
-        mods = [{"Min": min, "Max": max}, "math"]
-
-        def floats(exprs):
-            # numba indexes a tuple by a run-time index only if it is homogeneous (float).
-            return tuple(sp.Float(e, 17) if e.is_number else e for e in exprs)
-
-        # lambdify prints our own sympy trees (parsed by the whitelist grammar), never file text.
-        rhs = numba.njit(error_model="numpy")(
-            sp.lambdify((list(problem.states), list(problem.inputs)), floats(problem.f), mods))
-        feat = numba.njit(error_model="numpy")(
-            sp.lambdify((list(problem.states),), floats(basis.monomials), mods))
+        jit = numba.njit(inline="always", error_model="numpy")
+        rhs_into = jit(generated_function(
+            "rhs_into", [("x", problem.states), ("u", problem.inputs)], problem.f))
+        feat_into = jit(generated_function("feat_into", [("x", problem.states)],
+                                           basis.monomials))
 
         @numba.njit(inline="always", error_model="numpy")
-        def policy_into(x, theta, ulo, uhi, u):
-            phi = feat(x)
+        def policy_into(x, theta, ulo, uhi, u, phi):
+            feat_into(x, phi)
             for i in range(m):
                 acc = 0.0
                 for k in range(K):
@@ -301,6 +343,8 @@ class _Kernel:
             k1 = np.empty(n)
             k2 = np.empty(n)
             k3 = np.empty(n)
+            d = np.empty(n)
+            phi = np.empty(K)
             for b in range(lo, hi):
                 for i in range(n):
                     x[i] = X0[b, i]
@@ -325,29 +369,29 @@ class _Kernel:
                         st = 0 if in_g else (2 if not in_x else 1)
                         break
                     # stage 1, and the running cost Q(u, x) (eq. opt-falsifier)
-                    policy_into(x, theta, ulo, uhi, u)
+                    policy_into(x, theta, ulo, uhi, u, phi)
                     q = 0.0
                     for i in range(m):
                         q += qu[i] * u[i] * u[i]
                     for i in range(n):
                         q += qx[i] * x[i] * x[i]
                     c += scale * q
-                    d = rhs(x, u)
+                    rhs_into(x, u, d)
                     for i in range(n):
                         k1[i] = d[i]
                         tmp[i] = x[i] + 0.5 * h * d[i]
-                    policy_into(tmp, theta, ulo, uhi, u)
-                    d = rhs(tmp, u)
+                    policy_into(tmp, theta, ulo, uhi, u, phi)
+                    rhs_into(tmp, u, d)
                     for i in range(n):
                         k2[i] = d[i]
                         tmp[i] = x[i] + 0.5 * h * d[i]
-                    policy_into(tmp, theta, ulo, uhi, u)
-                    d = rhs(tmp, u)
+                    policy_into(tmp, theta, ulo, uhi, u, phi)
+                    rhs_into(tmp, u, d)
                     for i in range(n):
                         k3[i] = d[i]
                         tmp[i] = x[i] + h * d[i]
-                    policy_into(tmp, theta, ulo, uhi, u)
-                    d = rhs(tmp, u)
+                    policy_into(tmp, theta, ulo, uhi, u, phi)
+                    rhs_into(tmp, u, d)
                     for i in range(n):
                         x[i] = x[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + d[i])
                 status[b] = st

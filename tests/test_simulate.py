@@ -181,3 +181,17 @@ def test_cli_simulate(tmp_path, car_policy, flipped, capsys, examples_dir):
         assert cli.main(["simulate", good] + bad) == 3
         err = capsys.readouterr().err
         assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_generated_code_uses_placeholders_only():
+    import sympy as sp
+
+    out_, math_ = sp.symbols("out math", real=True)  # user names that clash with the code's
+    f = sim.generated_function("f", [("x", (out_, math_))],
+                               [sp.sin(out_) * math_ + sp.Rational(1, 3), sp.Integer(2),
+                                sp.Min(sp.Max(out_, -1), 1) + sp.Abs(math_) ** 2])
+    res = np.zeros(3)
+    f(np.array([0.5, -2.0]), res)
+    np.testing.assert_allclose(res, [np.sin(0.5) * -2.0 + 1 / 3, 2.0, 0.5 + 4.0])
+    with pytest.raises(ValueError, match="gamma"):  # outside the grammar: no code, numpy fallback
+        sim.generated_function("g", [("x", (out_,))], [sp.gamma(out_)])
