@@ -63,6 +63,8 @@ _TAU = 0.99
 # First working set: the 5K rows nearest the start point (the MVE of the random
 # polytopes in benchmarks/mve.py touched 2.7K-4.5K rows).
 _WS_FACTOR = 5.0
+# Stop when the merit max(gap / K, residual) has not halved for this many iterations.
+_STALL = 6
 
 __all__ = [
     "Ellipsoid",
@@ -264,18 +266,25 @@ def _ipm(A: np.ndarray, b: np.ndarray, x0: np.ndarray, tol: float, max_iter: int
     R, W, h = R / t, W * t, h * t
     z = s - h
     best = None
-    it = 0
+    it = last_gain = 0
     for it in range(1, max_iter + 1):
         u = y * h
         r_d = W.T @ u  # R^{-T} A'(y h): condition (1) in the d = R dc coordinates
         r_p = s - h - z  # condition (2)
         gap = float(y @ (h * z))
-        res = max(float(np.max(np.abs(r_p))), float(np.linalg.norm(r_d)))
+        # The dual residual relative to the size of its terms: its floor is rounding.
+        rd_scale = max(1.0, float(np.linalg.norm(np.abs(W).T @ u)))
+        res = max(float(np.max(np.abs(r_p))), float(np.linalg.norm(r_d)) / rd_scale)
         log_det = -float(np.sum(np.log(np.diag(R))))
-        if best is None or max(gap / K, res) < max(best[0] / K, best[1]):
-            best = (gap, res, x.copy(), R.copy(), y.copy(), h.copy(), log_det)
+        merit = max(gap / K, res)
+        if best is None or merit < best[0]:
+            if best is None or merit < 0.5 * best[0]:
+                last_gain = it
+            best = (merit, gap, res, x.copy(), R.copy(), y.copy(), h.copy(), log_det)
         if gap <= tol * K and res <= tol:
             return _IPMResult(x0 + x, R, y / s0**2, h, log_det, gap, res, it - 1, True)
+        if it - last_gain > _STALL:
+            break
         mu = float(y @ z) / m
 
         # Newton system: G w = 2 y h (W d - r23), W'P W d = -r_d + (P'W)' r23, w = dy / y.
@@ -329,7 +338,7 @@ def _ipm(A: np.ndarray, b: np.ndarray, x0: np.ndarray, tol: float, max_iter: int
             R, W, h = _factor(As, y)
         except SolverFailure:
             break
-    gap, res, x, R, y, h, log_det = best
+    _, gap, res, x, R, y, h, log_det = best
     return _IPMResult(x0 + x, R, y / s0**2, h, log_det, gap, res, it, False)
 
 
