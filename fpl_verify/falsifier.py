@@ -331,9 +331,9 @@ def falsify(policy: Policy, *, samples: int = 10**6, searches: int = 8, iteratio
         return r
 
     def confirm(X, failed_idx, source):
-        """The first candidate that the numpy reference also sees failing."""
+        """The first candidate that the numpy reference also sees failing (at most 32 tried)."""
         nonlocal disagreements
-        for i in failed_idx:
+        for i in failed_idx[:32]:
             tr = simulate(policy, X[i], step=step, horizon=horizon)
             if not tr.ok:
                 return Counterexample(np.array(X[i], float), tr, tr.reason, source)

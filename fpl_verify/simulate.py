@@ -325,16 +325,20 @@ class _Kernel:
                                            basis.monomials))
 
         @numba.njit(inline="always", error_model="numpy")
-        def policy_into(x, theta, ulo, uhi, u, phi):
+        def policy_into(x, theta, cols, ulo, uhi, u, phi):
+            # sat_U(Theta phi(x)); row i sums over its non-zero columns cols[i, :] (-1 ends)
             feat_into(x, phi)
             for i in range(m):
                 acc = 0.0
-                for k in range(K):
+                for j in range(K):
+                    k = cols[i, j]
+                    if k < 0:
+                        break
                     acc += theta[i, k] * phi[k]
-                u[i] = min(max(acc, ulo[i]), uhi[i])  # sat_U
+                u[i] = min(max(acc, ulo[i]), uhi[i])
 
         @numba.njit(nogil=True, error_model="numpy")
-        def kernel(X0, lo, hi, status, stop, cost, theta, ulo, uhi, xlo, xhi, glo, ghi,
+        def kernel(X0, lo, hi, status, stop, cost, theta, cols, ulo, uhi, xlo, xhi, glo, ghi,
                    qu, qx, hw, h, steps, scale):
             # Runs X0[lo:hi] into status/stop/cost; no GIL, so threads run ranges in parallel.
             x = np.empty(n)
@@ -369,7 +373,7 @@ class _Kernel:
                         st = 0 if in_g else (2 if not in_x else 1)
                         break
                     # stage 1, and the running cost Q(u, x) (eq. opt-falsifier)
-                    policy_into(x, theta, ulo, uhi, u, phi)
+                    policy_into(x, theta, cols, ulo, uhi, u, phi)
                     q = 0.0
                     for i in range(m):
                         q += qu[i] * u[i] * u[i]
@@ -380,17 +384,17 @@ class _Kernel:
                     for i in range(n):
                         k1[i] = d[i]
                         tmp[i] = x[i] + 0.5 * h * d[i]
-                    policy_into(tmp, theta, ulo, uhi, u, phi)
+                    policy_into(tmp, theta, cols, ulo, uhi, u, phi)
                     rhs_into(tmp, u, d)
                     for i in range(n):
                         k2[i] = d[i]
                         tmp[i] = x[i] + 0.5 * h * d[i]
-                    policy_into(tmp, theta, ulo, uhi, u, phi)
+                    policy_into(tmp, theta, cols, ulo, uhi, u, phi)
                     rhs_into(tmp, u, d)
                     for i in range(n):
                         k3[i] = d[i]
                         tmp[i] = x[i] + h * d[i]
-                    policy_into(tmp, theta, ulo, uhi, u, phi)
+                    policy_into(tmp, theta, cols, ulo, uhi, u, phi)
                     rhs_into(tmp, u, d)
                     for i in range(n):
                         x[i] = x[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + d[i])
@@ -438,7 +442,12 @@ class _Kernel:
         status = np.empty(B, np.int8)
         stop = np.empty(B, np.int64)
         cost = np.empty(B)
-        args = (status, stop, cost, theta) + self._args(policy.problem, h, steps)
+        # the non-zero columns of each row, -1 padded: block or sparse policies run faster
+        cols = np.full(theta.shape, -1, np.int64)
+        for i, row in enumerate(theta):
+            nz = np.flatnonzero(row)
+            cols[i, : nz.size] = nz
+        args = (status, stop, cost, theta, cols) + self._args(policy.problem, h, steps)
         threads = _threads()
         # Many more ranges than threads balance the load (traces stop at different times);
         # each state's result depends only on that state, so the answer is thread-independent.

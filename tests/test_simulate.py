@@ -195,3 +195,16 @@ def test_generated_code_uses_placeholders_only():
     np.testing.assert_allclose(res, [np.sin(0.5) * -2.0 + 1 / 3, 2.0, 0.5 + 4.0])
     with pytest.raises(ValueError, match="gamma"):  # outside the grammar: no code, numpy fallback
         sim.generated_function("g", [("x", (out_,))], [sp.gamma(out_)])
+
+
+def test_result_does_not_depend_on_threads(flipped, car_problem, monkeypatch):
+    X0 = car_problem.initial_set.sample(np.random.default_rng(8), 3000)
+    outs = []
+    for threads in (1, 2, 5):
+        monkeypatch.setattr(sim, "_threads", lambda t=threads: t)
+        r = batch_simulate(flipped, X0)
+        outs.append((r.status, r.steps, r.cost))
+    for status, steps, cost in outs[1:]:
+        np.testing.assert_array_equal(status, outs[0][0])
+        np.testing.assert_array_equal(steps, outs[0][1])
+        np.testing.assert_array_equal(cost, outs[0][2])
