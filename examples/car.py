@@ -19,7 +19,7 @@ V0 = 10.0  # reference speed, m/s
 AXLE = 3.0  # the paper's b: distance between the axles, m
 
 # Per car: domain X (the speed v0 + v stays positive), input box, I and G.
-DOMAIN = ([-10.0, -5.0, -3.0, -6.0], [10.0, 5.0, 3.0, 6.0])
+DOMAIN = ([-30.0, -8.0, -3.0, -6.0], [30.0, 8.0, 3.0, 6.0])
 INPUTS = ([-1.0, -3.0], [1.0, 3.0])
 INITIAL = ([-2.0, -2.0, -1.0, -1.0], [2.0, 2.0, 1.0, 1.0])
 GOAL = ([-0.1] * 4, [0.1] * 4)
@@ -54,7 +54,7 @@ def make_problem(cars: int = 1) -> Problem:
         goal_set=Box(tuple(GOAL[0] * cars), tuple(GOAL[1] * cars)),
         horizon=10.0,
         mpc=MPCSettings(tuple(stage), tuple(TERMINAL * cars), 0.2, 10, "rk4"),
-        learning=LearningSettings(lam=0.5, theta_bound=100.0, min_radius=1e-4),
+        learning=LearningSettings(lam=0.1, theta_bound=100.0, min_radius=1e-4),
     )
 
 

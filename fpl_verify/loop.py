@@ -18,6 +18,7 @@ continues from it with the same samples.
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -66,8 +67,8 @@ class IterationStats:
     index: int
     samples: int
     rows: int
-    radius: float  # Chebyshev radius of Theta_{i-1}
-    log_volume: float  # log det of the MVE of Theta_{i-1}
+    radius: float  # Chebyshev radius of Theta_{i-1} (0 if it is empty)
+    log_volume: float | None  # log det of the MVE of Theta_{i-1}; None when there is no MVE
     seconds_learner: float
     seconds_verifier: float
     seconds_witness: float
@@ -134,6 +135,54 @@ class LoopResult:
     def totals(self) -> dict[str, float]:
         keys = ("seconds_learner", "seconds_verifier", "seconds_witness")
         return {k: float(sum(getattr(s, k) for s in self.iterations)) for k in keys}
+
+
+# --- compatibility constraints on theta (Theorem 1), saturation-aware ---------------
+
+
+def compatibility_rows(A: np.ndarray, b: np.ndarray, m: int, *, u_star: np.ndarray | None = None,
+                       max_relaxed: int = 4, tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """Rows on the raw policy value r = Theta phi(x) that imply sat_U(r) in U_j (Theorem 1).
+
+    ``A, b`` is U_j = {u : A u <= b} as the demonstrator builds it: one row
+    a.u <= beta of eq. (U-extraction), then the m upper and m lower box rows.
+    The applied input is sat_U(r), not r, so the paper's rows (r in U_j) are
+    needlessly strict where the MPC saturates: if a_i < 0 the row prefers a
+    large u_i and any r_i >= hi_i saturates to the best value hi_i. For the
+    inputs S where u* sits at the preferred bound (at most ``max_relaxed`` of
+    them, the largest |a_i|), we use the exact term a_i sat(r_i) =
+    max(a_i r_i, a_i hi_i) on the half-line r_i >= lo_i (mirrored for a_i > 0),
+    which is convex; the sum of maxima <= beta is the 2^|S| linear rows below.
+    The result R is convex, contains the paper's set, and r in R implies
+    sat(r) in U_j; a witness has sat(r) not in U_j, hence r not in R, so the
+    new rows still cut off the current centre (Theorem 2 still applies).
+    """
+    A, b = np.asarray(A, float), np.asarray(b, float)
+    a, beta = A[0], b[0]
+    hi, lo = b[1:1 + m], -b[1 + m:1 + 2 * m]
+    preferred = np.where(a < 0, hi, lo)  # the bound that minimises a_i u_i
+    relaxed: list[int] = []
+    if u_star is not None:
+        at_bound = [i for i in range(m) if a[i] != 0 and abs(u_star[i] - preferred[i]) <= tol]
+        relaxed = sorted(sorted(at_bound, key=lambda i: -abs(a[i]))[:max_relaxed])
+    rows, rhs = [], []
+    for mask in itertools.product((False, True), repeat=len(relaxed)):
+        row, r = a.copy(), beta
+        for i, use_bound in zip(relaxed, mask):
+            if use_bound:  # the saturated piece a_i * bound
+                row[i] = 0.0
+                r -= a[i] * preferred[i]
+        rows.append(row)
+        rhs.append(r)
+    eye = np.eye(m)
+    for i in range(m):
+        if i not in relaxed or a[i] > 0:
+            rows.append(eye[i])
+            rhs.append(hi[i])
+        if i not in relaxed or a[i] < 0:
+            rows.append(-eye[i])
+            rhs.append(-lo[i])
+    return np.array(rows), np.array(rhs)
 
 
 # --- witness generation ----------------------------------------------------------------
@@ -271,9 +320,12 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
         rng = np.random.default_rng(seed)
         samples = initial_samples(problem, demonstrator, rng)
         say(f"initial MPC trace: {len(samples)} demonstrations")
+    def add(s: Sample) -> None:
+        A, b = compatibility_rows(np.array(s.A), np.array(s.b), m, u_star=np.array(s.u_star))
+        learner.add(*sample_constraints(A, b, basis.block_features(np.array(s.x), m)))
+
     for s in samples:
-        learner.add(*sample_constraints(np.array(s.A), np.array(s.b),
-                                        basis.block_features(np.array(s.x), m)))
+        add(s)
 
     def checkpoint_now():
         if checkpoint is not None:
@@ -299,12 +351,14 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
         try:
             cand = learner.candidate()
         except NoCandidate as exc:
-            iterations.append(IterationStats(index, len(samples), learner.rows, exc.radius,
-                                             -math.inf, time.perf_counter() - t0, 0.0, 0.0,
-                                             "no-candidate"))
+            radius = exc.radius if math.isfinite(exc.radius) else 0.0
+            iterations.append(IterationStats(index, len(samples), learner.rows, radius,
+                                             None, time.perf_counter() - t0, 0.0, 0.0,
+                                             "no-candidate", str(exc)))
             checkpoint_now()
             return result(FAIL, f"no candidate: the Chebyshev radius of Theta_{index - 1} is "
-                                f"{exc.radius:.3g} < delta = {problem.learning.min_radius:g}")
+                                f"{radius:.3g} < delta = {problem.learning.min_radius:g}"
+                                + (" (empty)" if radius == 0 else ""))
         t_learn = time.perf_counter() - t0
         policy = template.with_theta(cand.theta)
         verdict = verifier(policy, seed=seed * 100_003 + index)
@@ -318,9 +372,15 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
             return result(SUCCESS, verdict.summary)
         witness, note = None, "no states"
         for states in verdict.traces:
-            walk = states if verdict.kind == "abstract" else trace_at_step(
-                states, _trace_step(problem), problem.mpc.step)
-            witness, note = find_witness(policy, demonstrator, walk)
+            # Walk at the demonstrator's step first; if that finds nothing, every
+            # recorded state (the paper: "a small enough time-step").
+            walks = [states]
+            if verdict.kind != "abstract":
+                walks = [trace_at_step(states, _trace_step(problem), problem.mpc.step), states]
+            for walk in walks:
+                witness, note = find_witness(policy, demonstrator, walk)
+                if witness is not None:
+                    break
             if witness is not None:
                 break
         t_wit = time.perf_counter() - t0
@@ -337,8 +397,7 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
             continue
         s = Sample.from_demonstration(witness, "abstract" if verdict.kind == "abstract" else "witness")
         samples.append(s)
-        learner.add(*sample_constraints(np.array(s.A), np.array(s.b),
-                                        basis.block_features(np.array(s.x), m)))
+        add(s)
         iterations.append(IterationStats(index, len(samples), learner.rows, cand.radius,
                                          cand.log_volume, t_learn, verdict.seconds, t_wit,
                                          "counterexample", f"{verdict.summary}; {note}"))
@@ -353,6 +412,7 @@ def _trace_step(problem) -> float:
 
 
 def _line(s: IterationStats) -> str:
+    logvol = f"{s.log_volume:9.2f}" if s.log_volume is not None else "        -"
     return (f"iter {s.index:3d}: samples {s.samples:4d}  rows {s.rows:5d}  radius {s.radius:9.3g}  "
-            f"logvol {s.log_volume:9.2f}  learner {s.seconds_learner:6.2f}s  "
+            f"logvol {logvol}  learner {s.seconds_learner:6.2f}s  "
             f"verifier {s.seconds_verifier:6.2f}s  witness {s.seconds_witness:6.2f}s  {s.outcome}")

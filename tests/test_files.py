@@ -94,7 +94,7 @@ def _hostile_files(examples_dir, tmp_path):
     variant("wrong type horizon", lambda d: d.__setitem__("horizon", "10"))
     variant("wrong shape box", lambda d: d["goal_set"].__setitem__("lo", [-0.1, -0.1]))
     variant("empty box", lambda d: d["initial_set"].__setitem__("lo", [3, -2, -1, -1]))
-    variant("I outside X", lambda d: d["initial_set"].__setitem__("hi", [20, 2, 1, 1]))
+    variant("I outside X", lambda d: d["initial_set"].__setitem__("hi", [40, 2, 1, 1]))
     variant("negative weight", lambda d: d["mpc"].__setitem__("stage_weights", [1, -1, 9, 9, 1, 1]))
     variant("absurd horizon", lambda d: d["mpc"].__setitem__("horizon", 10**9))
     variant("extra key", lambda d: d.__setitem__("exploit", {"__class__": 1}))

@@ -66,7 +66,7 @@ def run(args) -> int:
     say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
     demonstrator = Demonstrator(problem, lam=args.lam)
     falsifier = FalsifierVerifier(samples=args.samples, searches=args.searches,
-                                  iterations=args.iterations, progress=not args.quiet)
+                                  iterations=args.iterations, progress=False)
     if args.method == "regression":
         return _regression(args, problem, basis, demonstrator, falsifier, say)
     verifier = falsifier

@@ -69,6 +69,7 @@ def run(args) -> int:
     ax_time.set_ylabel("distance to G (1 = on its boundary)")
     if iters:
         ax = axes[2]
+        iters = [s for s in iters if s.get("log_volume") is not None]
         idx = [s["index"] for s in iters]
         ax.plot(idx, [s["log_volume"] for s in iters], "o-", label="log vol MVE(Theta_i)")
         ax.set_xlabel("iteration")
