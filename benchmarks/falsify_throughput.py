@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -152,7 +153,8 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
     print(f"numba {numba.__version__}, {numba.config.NUMBA_NUM_THREADS} threads; "
-          "best of", args.repeat, "runs; state-steps per second")
+          f"best of {args.repeat} runs; state-steps per second; "
+          f"load average {os.getloadavg()[0]:.1f}")
     one = load_policy(ROOT / "examples" / "car.policy.json")
     rng = np.random.default_rng(0)
     for cars in (1, 4):
@@ -168,13 +170,15 @@ def main() -> None:
     lo[0], hi[0] = -20.0, 20.0
     wide = Policy(dataclasses.replace(one.problem, domain=Box(tuple(lo), tuple(hi))),
                   one.basis, one.theta)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     r = falsify(wide, samples=args.samples, seed=0)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     phases = ", ".join(f"{k} {v:.2f} s" for k, v in r.phase_seconds)
-    print(f"falsify, 1 car, {args.samples} samples: {wall:.2f} s wall ({phases}); "
-          f"{r.simulations} simulations, {r.state_steps / 1e6:.1f} M state-steps, "
+    print(f"falsify, 1 car, {args.samples} samples: {wall:.2f} s wall, {cpu:.2f} s CPU "
+          f"({phases}); {r.simulations} simulations, {r.state_steps / 1e6:.1f} M state-steps, "
           f"{r.searches} searches, {r.iterations} iterations; {r.summary()}")
+    print(f"load average {os.getloadavg()[0]:.1f} at the end (other processes share the cores: "
+          "compare ratios, and CPU seconds / threads for an idle machine)")
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import io
 import math
+import os
 import re
 import threading
 import time
@@ -461,7 +462,7 @@ class _Kernel:
         return status, stop, cost
 
 
-_POOLS: dict[int, ThreadPoolExecutor] = {}
+_POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
 
 
 def _threads() -> int:
@@ -472,10 +473,12 @@ def _threads() -> int:
 
 
 def _pool(threads: int) -> ThreadPoolExecutor:
+    # keyed by process id too: a forked child has the parent's pool object but not its threads
+    key = (os.getpid(), threads)
     with _KERNELS_LOCK:
-        if threads not in _POOLS:
-            _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="fpl-sim")
-        return _POOLS[threads]
+        if key not in _POOLS:
+            _POOLS[key] = ThreadPoolExecutor(threads, thread_name_prefix="fpl-sim")
+        return _POOLS[key]
 
 
 _KERNELS: dict[tuple, _Kernel] = {}
