@@ -1,0 +1,131 @@
+"""The counterexample-guided loop: compatibility rows, SUCCESS on real components, resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fpl_verify.loop import compatibility_rows
+
+
+def _box_polytope(a, beta, lo, hi):
+    m = len(a)
+    A = np.vstack([a[None, :], np.eye(m), -np.eye(m)])
+    b = np.concatenate([[beta], hi, -lo])
+    return A, b
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(1, 4), st.integers(0, 10_000))
+def test_compatibility_rows_are_sound_and_cut_witnesses(m, seed):
+    rng = np.random.default_rng(seed)
+    lo, hi = -rng.uniform(0.5, 3, m), rng.uniform(0.5, 3, m)
+    a = rng.normal(size=m)
+    a[rng.random(m) < 0.2] = 0.0
+    u_star = np.where(rng.random(m) < 0.6, np.where(a < 0, hi, lo), rng.uniform(lo, hi))
+    beta = float(a @ u_star) + rng.uniform(0, 1)
+    A, b = _box_polytope(a, beta, lo, hi)
+    R_A, R_b = compatibility_rows(A, b, m, u_star=u_star)
+    R = rng.uniform(lo - 4, hi + 4, size=(4000, m))
+    in_R = np.all(R @ R_A.T <= R_b + 1e-12, axis=1)
+    sat = np.clip(R, lo, hi)
+    in_U = np.all(sat @ A.T <= b + 1e-9, axis=1)
+    assert np.all(in_U[in_R]), "r in R must imply sat(r) in U"
+    # the paper's rows (r in U) are contained in R
+    plain = np.all(R @ A.T <= b + 1e-12, axis=1)
+    assert np.all(in_R[plain])
+
+
+def test_compatibility_rows_relax_a_saturated_input():
+    # one input, U_lambda = [2.9, 3] inside the box [-3, 3], u* = 3 (saturated)
+    A, b = _box_polytope(np.array([-1.0]), -2.9, np.array([-3.0]), np.array([3.0]))
+    R_A, R_b = compatibility_rows(A, b, 1, u_star=np.array([3.0]))
+    for r, expected in ((2.95, True), (10.0, True), (2.8, False), (-5.0, False)):
+        assert bool(np.all(R_A @ [r] <= R_b)) is expected, r
+
+
+@pytest.fixture(scope="module")
+def duffing_learned(tmp_path_factory, examples_dir):
+    out = tmp_path_factory.mktemp("learn") / "duffing.policy.json"
+    from fpl_verify import cli
+
+    code = cli.main(["learn", str(examples_dir / "duffing.json"), "-o", str(out), "--samples",
+                     "20000", "--searches", "2", "--iterations", "100", "--quiet"])
+    return code, out
+
+
+def test_learn_duffing_succeeds_and_is_compatible(duffing_learned):
+    from fpl_verify.demonstrator import Demonstrator
+    from fpl_verify.files import load_policy
+
+    code, out = duffing_learned
+    assert code == 0
+    policy = load_policy(out)
+    learning = policy.learning
+    assert learning["outcome"] == "SUCCESS"
+    assert learning["iterations"][-1]["outcome"] == "accepted"
+    # the learned policy is compatible with every demonstration it was learned from
+    for s in learning["dataset"]:
+        u = policy(np.array([s["x"]]))[0]
+        assert np.all(np.array(s["A"]) @ u <= np.array(s["b"]) + 1e-7), s["x"]
+    # and a fresh demonstrator agrees on a witness state's U_lambda
+    d = Demonstrator(policy.problem)
+    w = [s for s in learning["dataset"] if s["source"] == "witness"]
+    if w:
+        q = d.query(np.array(w[0]["x"]))
+        np.testing.assert_allclose(q.b, w[0]["b"], rtol=1e-5, atol=1e-6)
+
+
+def test_learned_policy_survives_an_independent_falsification(duffing_learned):
+    from fpl_verify.falsifier import falsify
+    from fpl_verify.files import load_policy
+
+    policy = load_policy(duffing_learned[1])
+    r = falsify(policy, samples=20000, searches=2, iterations=50, seed=12345)
+    assert not r.found, r.summary()
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume(tmp_path, examples_dir):
+    out = tmp_path / "car.policy.json"
+    ckpt = tmp_path / "car.ckpt.json"
+    cmd = [sys.executable, "-m", "fpl_verify", "learn", str(examples_dir / "car.json"), "-o",
+           str(out), "--checkpoint", str(ckpt), "--samples", "100000", "--searches", "2",
+           "--iterations", "100", "--seed", "1", "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 240
+    held = None
+    while time.time() < deadline and proc.poll() is None:
+        if ckpt.exists():
+            try:
+                d = json.loads(ckpt.read_text())
+            except json.JSONDecodeError:  # never happens with atomic writes
+                pytest.fail("checkpoint was not valid JSON while the run was going")
+            if len(d["iterations"]) >= 2:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+                held = d
+                break
+        time.sleep(0.05)
+    assert held is not None, "the run finished (or timed out) before it could be killed"
+    assert not out.exists()
+    killed = json.loads(ckpt.read_text())  # still valid after SIGKILL
+    assert len(killed["samples"]) >= len(held["samples"])
+    r = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=600)
+    assert r.returncode in (0, 2), r.stderr[-2000:]
+    from fpl_verify.files import load_policy
+
+    dataset = load_policy(out).learning["dataset"]
+    first = killed["samples"]
+    assert [s["x"] for s in dataset[:len(first)]] == [s["x"] for s in first]
+    assert len(dataset) >= len(first)
