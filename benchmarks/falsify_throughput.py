@@ -14,8 +14,8 @@ examples/car.policy.json), for
 all in the same run, as ratios to the kernel; once with the real goal G (traces stop
 early, as in falsification) and once with G shrunk to a point (every trace runs the
 full horizon T = 10 s at h = 0.05, 200 steps). Then the wall time of ``falsify`` with
-10^6 one-car samples (corners, faces, 8 adversarial searches, 1000 iterations), on the
-car with |y| <= 20 (with car.json's |y| <= 10 it stops at a corner, see tests).
+10^6 one-car samples (corners, faces, 8 adversarial searches, 1000 iterations) of
+examples/car.policy.json.
 """
 
 from __future__ import annotations
@@ -166,12 +166,8 @@ def main() -> None:
         full = Policy(dataclasses.replace(p, goal_set=point), pol.basis, pol.theta)
         compare(full, X0[: args.states // (4 * cars)], f"{cars} car(s), full horizon",
                 args.repeat, args.numpy_states // (4 * cars))
-    lo, hi = list(one.problem.domain.lo), list(one.problem.domain.hi)
-    lo[0], hi[0] = -20.0, 20.0
-    wide = Policy(dataclasses.replace(one.problem, domain=Box(tuple(lo), tuple(hi))),
-                  one.basis, one.theta)
     t0, c0 = time.perf_counter(), time.process_time()
-    r = falsify(wide, samples=args.samples, seed=0)
+    r = falsify(one, samples=args.samples, seed=0)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     phases = ", ".join(f"{k} {v:.2f} s" for k, v in r.phase_seconds)
     print(f"falsify, 1 car, {args.samples} samples: {wall:.2f} s wall, {cpu:.2f} s CPU "

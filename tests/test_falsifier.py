@@ -21,10 +21,9 @@ from fpl_verify.files import load_policy, save_policy
 from fpl_verify.problem import Box
 from fpl_verify.simulate import simulate
 
-# car.json bounds |y| <= 10. From the corners (-2, 2, -1, -1) and (2, 2, 1, 1) of I no input
-# keeps |y| <= 10 (full braking and steering back leave at |y| = 10.75), so the tests that need
-# a correct policy widen X to |y| <= 20.
-WIDE_Y = 20.0
+# From the corners (-2, 2, -1, -1) and (2, 2, 1, 1) of I no input keeps |y| <= 10 (full
+# braking and steering back reach |y| = 10.75), so car.json bounds |y| by 30.
+NARROW_Y = 10.0
 
 
 @pytest.fixture(scope="module")
@@ -33,15 +32,15 @@ def example(examples_dir):
 
 
 @pytest.fixture(scope="module")
-def wide(example):
+def narrow(example):
     lo, hi = list(example.problem.domain.lo), list(example.problem.domain.hi)
-    lo[0], hi[0] = -WIDE_Y, WIDE_Y
+    lo[0], hi[0] = -NARROW_Y, NARROW_Y
     return dataclasses.replace(example.problem, domain=Box(tuple(lo), tuple(hi)))
 
 
 @pytest.fixture(scope="module")
-def good(example, wide):
-    return Policy(wide, example.basis, example.theta)
+def good(example):
+    return example
 
 
 @pytest.fixture(scope="module")
@@ -75,14 +74,14 @@ def test_example_policy_survives_falsification(good):
     json.dumps(d)
 
 
-def test_car_json_corners_cannot_stay_in_X(example):
-    """Any policy fails from two corners of I when |y| <= 10 (see WIDE_Y)."""
-    r = falsify(example, samples=0, searches=0)
-    assert r.found == (example.problem.domain.hi[0] < 10.75)
-    if r.found:
-        cx = r.counterexample
-        assert cx.source == "corner" and "y = " in cx.reason
-        assert list(cx.x0) in ([-2, 2, -1, -1], [2, 2, 1, 1])
+def test_corner_phase_finds_what_no_policy_can_avoid(example, narrow):
+    """With |y| <= 10 every policy fails from two corners of I; the corners are tried first."""
+    assert example.problem.domain.hi[0] >= 10.75  # car.json itself leaves room
+    r = falsify(Policy(narrow, example.basis, example.theta), samples=10**6, searches=0)
+    assert r.found and r.simulations == 16  # found before any face or random state
+    cx = r.counterexample
+    assert cx.source == "corner" and "(y = " in cx.reason and "outside [-10, 10]" in cx.reason
+    assert list(cx.x0) in ([-2, 2, -1, -1], [2, 2, 1, 1])
 
 
 def test_flipped_counterexample_replays(flipped, tmp_path, capsys):
@@ -116,9 +115,9 @@ def test_random_phase_is_deterministic(flipped):
     assert not np.array_equal(a.counterexample.x0, d.counterexample.x0)
 
 
-def test_adversarial_search_finds_what_few_samples_miss(wide):
+def test_adversarial_search_finds_what_few_samples_miss(car_problem):
     # The LQR with the MPC's weights fails only near two corners of I (it overturns the car).
-    lqr = lqr_policy(wide)
+    lqr = lqr_policy(car_problem)
     kw = dict(samples=50, seed=0, boundary=False)
     assert not falsify(lqr, searches=0, **kw).found
     r = falsify(lqr, searches=2, iterations=300, **kw)
@@ -127,8 +126,8 @@ def test_adversarial_search_finds_what_few_samples_miss(wide):
     assert falsify(lqr, samples=0, searches=0).counterexample.source == "corner"
 
 
-def test_boundary_points(wide):
-    I = wide.initial_set
+def test_boundary_points(car_problem):
+    I = car_problem.initial_set
     rng = np.random.default_rng(0)
     C = corner_states(I, rng)
     assert C.shape == (16, 4) and np.all(np.abs(C) == I.upper)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import numpy as np
@@ -12,8 +11,7 @@ from fpl_verify import cli
 from fpl_verify import simulate as sim
 from fpl_verify.basis import Basis, Policy
 from fpl_verify.errors import BadInput
-from fpl_verify.files import load_policy, save_policy
-from fpl_verify.problem import Box
+from fpl_verify.files import load_policy
 from fpl_verify.simulate import (
     LEFT_DOMAIN,
     REACHED,
@@ -67,9 +65,10 @@ def test_trace_reaches_goal_at_first_step_in_G(car_policy, car_problem):
 def test_trace_edge_cases(car_policy, car_problem):
     tr = simulate(car_policy, [0.05, 0.0, -0.05, 0.0])  # starts in G
     assert tr.ok and tr.reached_goal_at == 0.0
-    tr = simulate(car_policy, [11.0, 0.0, 0.0, 0.0])  # starts outside X
+    y_out = car_problem.domain.hi[0] + 1
+    tr = simulate(car_policy, [y_out, 0.0, 0.0, 0.0])  # starts outside X
     assert not tr.ok and tr.left_domain_at == 0.0 and len(tr.times) == 1
-    assert "y = 11 outside" in tr.reason
+    assert f"y = {y_out:.4g} outside" in tr.reason
     tr = simulate(car_policy, [1.0, 1.0, 0.5, 0.5], horizon=0.5)  # too short to reach G
     assert not tr.ok and tr.reached_goal_at is None and "within the horizon" in tr.reason
     for bad in ([1.0, 2.0], [np.nan, 0, 0, 0], "abc"):
@@ -120,7 +119,7 @@ def test_cost_is_the_terminal_cost_in_G_and_inf_on_failure(car_policy, car_probl
 
 
 def test_non_finite_and_outside_states_fail(car_policy):
-    X0 = np.array([[np.nan, 0, 0, 0], [0, np.inf, 0, 0], [0, 0, 0, 7.0]])
+    X0 = np.array([[np.nan, 0, 0, 0], [0, np.inf, 0, 0], [0, 0, 0, 7.0]])  # |b| <= 6 in X
     for backend in ("numba", "numpy"):
         r = batch_simulate(car_policy, X0, backend=backend)
         assert list(r.status) == [LEFT_DOMAIN] * 3 and list(r.steps) == [0, 0, 0]
@@ -161,7 +160,7 @@ def test_numpy_fallback_when_numba_fails(duffing_problem, monkeypatch):
     assert res.backend == "numpy" and "numba failed" in res.note and not res.found
 
 
-def test_cli_simulate(tmp_path, car_policy, flipped, capsys, examples_dir):
+def test_cli_simulate(tmp_path, capsys, examples_dir):
     good = str(examples_dir / "car.policy.json")
     assert cli.main(["simulate", good, "--x0", "1,1,0.5,0.5"]) == 0
     out = capsys.readouterr().out
@@ -169,12 +168,10 @@ def test_cli_simulate(tmp_path, car_policy, flipped, capsys, examples_dir):
     png = tmp_path / "trace.png"
     code = cli.main(["simulate", good, "--x0=-2,2,-1,-1", "--json", "--plot", str(png)])
     d = json.loads(capsys.readouterr().out)
-    assert code == (0 if d["ok"] else 1)
+    assert code == 0 and d["ok"] and 0 < d["reached_goal_at"] < 10
     assert d["x0"] == [-2, 2, -1, -1] and png.read_bytes()[:4] == b"\x89PNG"
-    wide = dataclasses.replace(car_policy.problem, domain=Box((-20, -5, -3, -6), (20, 5, 3, 6)))
-    f = tmp_path / "flipped.policy.json"
-    save_policy(Policy(wide, flipped.basis, flipped.theta), f)
-    assert cli.main(["simulate", str(f), "--x0", "0.5,0.5,0.5,0.5"]) == 1
+    bad_policy = str(examples_dir / "car_flipped.policy.json")
+    assert cli.main(["simulate", bad_policy, "--x0", "0.5,0.5,0.5,0.5"]) == 1
     assert "FAILS: left the domain X" in capsys.readouterr().out
     for bad in (["--x0", "1,2,3"], ["--x0", "1,2,x,4"], ["--x0", "1,2,3,inf"],
                 ["--x0", "1,1,1,1", "--horizon", "-1"]):
