@@ -82,8 +82,10 @@ class Ellipsoid:
     center (K,); shape E (K, K) symmetric positive definite; log_det = log det E
     (the log volume up to the constant log of the unit ball's volume);
     iterations: interior-point iterations (summed over working-set rounds);
-    method: "native" or "cvxpy-<SOLVER>"; gap: the certified bound on
-    (optimal log det - log_det) for the native solver, nan for cvxpy.
+    method: "native" or "cvxpy-<SOLVER>"; gap (native only, nan for cvxpy): the
+    duality gap sum_i y_i h_i z_i, a bound on (optimal log det - log_det) up to the
+    dual residual (<= tol); seconds: wall time of the call; rows_used: rows in the
+    final working set (native) or all rows after normalisation (cvxpy).
     """
 
     center: np.ndarray
@@ -93,7 +95,7 @@ class Ellipsoid:
     method: str
     gap: float = float("nan")
     seconds: float = 0.0
-    rows_used: int = 0  # rows in the final working set (native) or all rows (cvxpy)
+    rows_used: int = 0
 
     def __post_init__(self):
         for name in ("center", "shape"):
@@ -137,10 +139,10 @@ def _check_system(A, b) -> tuple[np.ndarray, np.ndarray]:
 
 
 def normalise_rows(A, b, *, dedupe: bool = True, decimals: int = 12):
-    """Unit-norm rows of {A x <= b}: (A (m, K), b (m,)) -> (An (p, K), bn (p,), index (p,)).
+    """Unit-norm rows of {A x <= b}: A (m, K), b (m,) -> (An (p, K), bn (p,), index (p,), feasible).
 
-    index[k] is the original row of An[k]. Zero rows with b_i >= 0 are dropped;
-    ``feasible`` is False (returned as a fourth item) when a zero row has b_i < 0.
+    index[k] is the original row of An[k]. Zero rows are dropped; feasible is False
+    when one of them has b_i < 0 (0 <= b_i fails: the polytope is empty).
     With ``dedupe`` rows whose unit normals agree to ``decimals`` digits are merged
     into the one with the smallest b (order of first occurrence kept).
     """
@@ -413,9 +415,10 @@ def mve_native(
     """The MVE of {x : A x <= b} (bounded, with interior): A (m, K), b (m,) -> Ellipsoid.
 
     tol: bound on the duality gap in log det per dimension and on the residuals.
-    x0 (K,): a strictly interior start point (e.g. the Chebyshev centre, which is
-    computed when x0 is None or not strictly inside). keep: indices of rows always
-    in the working set (e.g. the box Theta_0, which keeps every working set bounded).
+    x0 (K,): a strictly interior point (e.g. the Chebyshev centre, which is computed
+    by an LP when x0 is None or not strictly inside); the solver starts from the
+    analytic centre, found by Newton's method from x0. keep: indices of rows (of A)
+    always in the working set (e.g. the box Theta_0, which keeps it bounded).
     full_rows: solve on all rows when there are at most this many (default
     max(600, 6K)); above it the exact working-set scheme of the module docstring.
     threads: BLAS threads while solving (None: leave the setting alone). One thread
@@ -436,57 +439,33 @@ def _mve_native(A, b, tol, max_iter, x0, keep, full_rows) -> Ellipsoid:
     An, bn, index, feasible = normalise_rows(A, b)
     if not feasible or An.shape[0] <= K:
         raise SolverFailure("MVE: the polytope is empty or unbounded")
-    # The analytic centre is a well-centred start even in a flat polytope, where the
-    # Chebyshev centre may sit at one end (the IPM then needs many more iterations).
-    start = analytic_centre(An, bn, _start(An, bn, x0))
     m = An.shape[0]
+    forced = np.zeros(m, bool)
+    if keep is not None:
+        pos = np.full(A.shape[0], -1)
+        pos[index] = np.arange(m)  # rows dropped or merged into an earlier one: not forced
+        keep_idx = pos[np.asarray(keep, int)]
+        forced[keep_idx[keep_idx >= 0]] = True
     if full_rows is None:
         full_rows = max(600, 6 * K)
-    slack = bn - An @ start
-    if m <= full_rows:
-        work = np.arange(m)
-    else:
-        n0 = min(m, max(int(_WS_FACTOR * K), full_rows // 2))
-        forced = np.zeros(m, bool)
-        if keep is not None:
-            pos = np.full(A.shape[0], -1)
-            pos[index] = np.arange(m)  # merged duplicates map to their representative
-            keep_idx = pos[np.asarray(keep, int)]
-            forced[keep_idx[keep_idx >= 0]] = True
-        # Rank rows by how close they come in the metric of the Dikin ellipsoid at the
-        # start point, {x : sum_i (a_i'(x - x0) / s_i)^2 <= 1} (affine invariant).
-        _, _, hd = _factor(An / slack[:, None], np.ones(m))
-        order = np.argsort(-hd, kind="stable")
-        chosen = forced.copy()
-        chosen[order[: max(0, n0 - int(forced.sum()))]] = True
-        work = np.flatnonzero(chosen)
-    iterations = 0
-    for _round in range(50):
-        out = _ipm(An[work], bn[work], start, tol, max_iter)
-        iterations += out.iterations
-        if not out.converged and not (out.gap <= 1e-6 * K and out.residual <= 1e-6):
-            raise SolverFailure(
-                f"MVE: no convergence in {max_iter} iterations "
-                f"(gap {out.gap:.2e}, residual {out.residual:.2e}, {len(work)} rows)"
-            )
-        E = _shape(out.R)
-        hw = np.linalg.norm(An @ E, axis=1)
-        sl = bn - An @ out.x
-        excess = (hw - sl) / hw  # > 0: the ellipsoid crosses row i (relative to its width)
-        if len(work) == m:
+    interior = _start(An, bn, x0)
+    # The analytic centre is a well-centred start even in a flat polytope, where the
+    # Chebyshev centre may sit at one end (the IPM then needs many more iterations).
+    # If the solver fails from there, it tries once more from the interior point itself.
+    failure = None
+    for start in (analytic_centre(An, bn, interior), interior):
+        try:
+            out, E, work, iterations = _solve(An, bn, start, forced, full_rows, tol, max_iter)
             break
-        bad = np.flatnonzero(excess > tol)
-        bad = bad[~np.isin(bad, work)]
-        if len(bad) == 0:
-            break
-        # The most violated rows first, at most max(K, |work|) per round.
-        bad = bad[np.argsort(-excess[bad], kind="stable")][: max(K, len(work))]
-        work = np.union1d(work, bad)
+        except SolverFailure as exc:
+            failure = failure or exc
     else:
-        raise SolverFailure("MVE: the working set did not settle")
+        raise failure
+    hw = np.linalg.norm(An @ E, axis=1)
+    sl = bn - An @ out.x
     if not np.all(sl > 0):
         raise SolverFailure("MVE: the centre left the polytope")
-    # Shrink by at most a factor (1 - tol)-ish so that the ellipsoid is inscribed exactly.
+    # Shrink by a factor 1 - O(tol) if needed, so that the ellipsoid is inscribed exactly.
     f = min(1.0, float(np.min(sl / hw)))
     return Ellipsoid(
         center=out.x,
@@ -498,6 +477,44 @@ def _mve_native(A, b, tol, max_iter, x0, keep, full_rows) -> Ellipsoid:
         seconds=time.perf_counter() - t0,
         rows_used=len(work),
     )
+
+
+def _solve(An, bn, start, forced, full_rows, tol, max_iter):
+    """The working-set loop (module docstring) from the strictly interior start."""
+    m, K = An.shape
+    if m <= full_rows:
+        work = np.arange(m)
+    else:
+        n0 = min(m, max(int(_WS_FACTOR * K), full_rows // 2))
+        # Rank rows by how close they come in the metric of the Dikin ellipsoid at the
+        # start point, {x : sum_i (a_i'(x - x0) / s_i)^2 <= 1} (affine invariant).
+        _, _, hd = _factor(An / (bn - An @ start)[:, None], np.ones(m))
+        order = np.argsort(-hd, kind="stable")
+        chosen = forced.copy()
+        chosen[order[: max(0, n0 - int(forced.sum()))]] = True
+        work = np.flatnonzero(chosen)
+    iterations = 0
+    for _round in range(50):
+        out = _ipm(An[work], bn[work], start, tol, max_iter)
+        iterations += out.iterations
+        if not out.converged and not (out.gap <= 1e-6 * K and out.residual <= 1e-6):
+            raise SolverFailure(
+                f"MVE: no convergence in {out.iterations} iterations "
+                f"(gap {out.gap:.2e}, residual {out.residual:.2e}, {len(work)} rows)"
+            )
+        E = _shape(out.R)
+        if len(work) == m:
+            return out, E, work, iterations
+        hw = np.linalg.norm(An @ E, axis=1)
+        excess = (hw - (bn - An @ out.x)) / hw  # > 0: the ellipsoid crosses row i
+        bad = np.flatnonzero(excess > tol)
+        bad = bad[~np.isin(bad, work)]
+        if len(bad) == 0:
+            return out, E, work, iterations
+        # The most violated rows first, at most max(K, |work|) per round.
+        bad = bad[np.argsort(-excess[bad], kind="stable")][: max(K, len(work))]
+        work = np.union1d(work, bad)
+    raise SolverFailure("MVE: the working set did not settle")
 
 
 # ---------------------------------------------------------------- cvxpy reference

@@ -313,3 +313,34 @@ def test_a_cut_through_the_centre_shrinks_the_mve(K, seed, depth):
 def test_iteration_bound():
     assert iteration_bound(2, 100.0, 1e-4) == pytest.approx(2 * math.log(1e6) / math.log(2))
     assert iteration_bound(1, 8.0, 1.0) == pytest.approx(3.0)
+
+
+def test_learner_falls_back_to_cvxpy_when_native_fails(monkeypatch):
+    import fpl_verify.learner as learner_module
+
+    def failing(*args, **kwargs):
+        raise SolverFailure("forced failure")
+
+    monkeypatch.setattr(learner_module, "mve_native", failing)
+    L = Learner(3, theta_bound=2.0, min_radius=1e-3)
+    L.add([1.0, 1.0, 0.0], 1.0)
+    c = L.candidate()
+    assert c.method == "cvxpy-SCS"
+    G, h = L.constraints()
+    assert np.all(G @ c.theta < h)
+
+
+def test_learning_loop_solves_converge_quickly():
+    # The loop's shape: Theta_0 = [-100, 100]^K, a cut through each candidate and two
+    # looser rows; each MVE must converge (gap <= 1e-8 K) in few iterations.
+    K = 20
+    rng = np.random.default_rng(14)
+    L = Learner(K, theta_bound=100.0, min_radius=1e-4)
+    for _ in range(40):
+        c = L.candidate()
+        assert c.method == "native"
+        assert c.ellipsoid.gap <= 1e-8 * K and c.ellipsoid.iterations < 40
+        g = rng.normal(size=K)
+        extra = rng.normal(size=(2, K))
+        L.add(np.vstack([g, extra]),
+              np.concatenate([[g @ c.theta], extra @ c.theta + rng.uniform(0.1, 50, 2)]))

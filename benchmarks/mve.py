@@ -1,0 +1,133 @@
+"""Seconds of the learner's MVE: the native interior-point solver against cvxpy + SCS.
+
+Run:  .venv/bin/python benchmarks/mve.py [--full] [--threads] [--many] [--loop]
+
+Random polytopes as in the learning loop's size range: the box [-1, 1]^K and 7K
+random cuts at distance 0.05-0.6 from the origin (8K rows in all), for
+K = 10, 36, 78, 136 (the car with 1-4 cars has K = 10, 36, 78, 136 affine
+parameters). For each K one line: the Chebyshev LP (scipy HiGHS) seconds, the
+native seconds (median of 3) and iterations, cvxpy/SCS seconds (eps 1e-9), both
+log dets, their difference, the distance of the centres in units of the native
+ellipsoid, and the ratio cvxpy / native. cvxpy is skipped at K = 136 unless
+--full (it takes minutes there).
+
+--threads  also times the native solver with the BLAS threads left alone (2 here)
+           against its default of one thread, as a ratio.
+--many     polytopes with 3000 rows (K = 10, 36, 136): the exact working set
+           against the full m x m system (K <= 36: the full one takes seconds).
+--loop     a cutting-plane run of fpl_verify.learner.Learner (a cut through each
+           candidate plus two looser rows per iteration, Delta 100, delta 1e-4)
+           and its seconds per candidate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from fpl_verify.learner import Learner, NoCandidate  # noqa: E402
+from fpl_verify.mve import chebyshev, mve_cvxpy, mve_native  # noqa: E402
+
+
+def polytope(K: int, rows: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The box [-1, 1]^K and rows - 2K random cuts: A (rows, K), b (rows,)."""
+    rng = np.random.default_rng(seed)
+    G = rng.normal(size=(rows - 2 * K, K))
+    G /= np.linalg.norm(G, axis=1)[:, None]
+    A = np.vstack([np.eye(K), -np.eye(K), G])
+    b = np.concatenate([np.ones(2 * K), rng.uniform(0.05, 0.6, size=rows - 2 * K)])
+    return A, b
+
+
+def timed(fn, *args, repeat: int = 1, **kw):
+    times, out = [], None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn(*args, **kw)
+        times.append(time.perf_counter() - t0)
+    return out, statistics.median(times)
+
+
+def centre_distance(e1, e2) -> float:
+    return float(np.linalg.norm(np.linalg.solve(e1.shape, e2.center - e1.center)))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--full", action="store_true", help="run cvxpy at K = 136 too")
+    ap.add_argument("--threads", action="store_true", help="compare BLAS threads")
+    ap.add_argument("--many", action="store_true", help="3000-row polytopes")
+    ap.add_argument("--loop", action="store_true", help="a Learner cutting-plane run")
+    args = ap.parse_args()
+
+    print("K     rows  cheb_s  native_s  it   cvxpy_s   it_scs  logdet_native      "
+          "logdet_cvxpy       diff      centre_dist  ratio")
+    for K in (10, 36, 78, 136):
+        A, b = polytope(K, 8 * K, seed=K)
+        (_, _), t_lp = timed(chebyshev, A, b, repeat=3)
+        nat, t_nat = timed(mve_native, A, b, repeat=3)
+        line = f"{K:<4} {A.shape[0]:5d}  {t_lp:6.3f}  {t_nat:8.3f}  {nat.iterations:3d}"
+        if K < 136 or args.full:
+            ref, t_ref = timed(mve_cvxpy, A, b)
+            line += (f"  {t_ref:8.2f}  {ref.iterations:6d}  {nat.log_det:16.9f}  "
+                     f"{ref.log_det:16.9f}  {nat.log_det - ref.log_det:10.2e}  "
+                     f"{centre_distance(nat, ref):10.2e}  {t_ref / t_nat:6.1f}x")
+        else:
+            line += f"  {'(skipped: --full)':>16}  {nat.log_det:16.9f}"
+        print(line, flush=True)
+
+    if args.threads:
+        print("\nBLAS threads: native seconds with 1 thread (default) and with the "
+              "library's own setting")
+        for K in (36, 78, 136):
+            A, b = polytope(K, 8 * K, seed=K)
+            _, t1 = timed(mve_native, A, b, repeat=3)
+            _, tn = timed(mve_native, A, b, repeat=3, threads=None)
+            print(f"K={K:<4} 1 thread {t1:.3f} s   default {tn:.3f} s   ratio {tn / t1:.2f}x",
+                  flush=True)
+
+    if args.many:
+        print("\n3000 rows: working set (default) against the full m x m system")
+        for K in (10, 36, 136):
+            A, b = polytope(K, 3000, seed=K + 1)
+            ws, t_ws = timed(mve_native, A, b)
+            line = (f"K={K:<4} working set {t_ws:7.3f} s ({ws.rows_used} rows, "
+                    f"{ws.iterations} it)")
+            if K <= 36:
+                full, t_full = timed(mve_native, A, b, full_rows=10**6)
+                line += (f"   full {t_full:7.2f} s   logdet diff "
+                         f"{ws.log_det - full.log_det:.1e}   ratio {t_full / t_ws:.1f}x")
+            print(line, flush=True)
+
+    if args.loop:
+        print("\nLearner cutting-plane run (seconds per candidate: LP + MVE)")
+        for K, n in ((36, 100), (136, 40)):
+            rng = np.random.default_rng(K)
+            L = Learner(K, theta_bound=100.0, min_radius=1e-4)
+            secs = []
+            for _ in range(n):
+                try:
+                    c = L.candidate()
+                except NoCandidate:
+                    break
+                secs.append(c.seconds)
+                g = rng.normal(size=K)
+                extra = rng.normal(size=(2, K))
+                L.add(np.vstack([g, extra]),
+                      np.concatenate([[g @ c.theta], extra @ c.theta + rng.uniform(0.1, 50, 2)]))
+            print(f"K={K:<4} {len(secs)} candidates, {L.rows} rows at the end: "
+                  f"median {statistics.median(secs):.3f} s, max {max(secs):.3f} s, "
+                  f"total {sum(secs):.1f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
