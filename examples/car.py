@@ -54,7 +54,7 @@ def make_problem(cars: int = 1) -> Problem:
         goal_set=Box(tuple(GOAL[0] * cars), tuple(GOAL[1] * cars)),
         horizon=10.0,
         mpc=MPCSettings(tuple(stage), tuple(TERMINAL * cars), 0.2, 10, "rk4"),
-        learning=LearningSettings(lam=0.1, theta_bound=100.0, min_radius=1e-4),
+        learning=LearningSettings(lam=0.3, theta_bound=100.0, min_radius=1e-4),
     )
 
 

@@ -131,10 +131,13 @@ class LoopResult:
     samples: tuple[Sample, ...]
     iterations: tuple[IterationStats, ...]
     seconds: float
+    seconds_initial: float = 0.0  # the demonstrations along the initial MPC trace
 
     def totals(self) -> dict[str, float]:
         keys = ("seconds_learner", "seconds_verifier", "seconds_witness")
-        return {k: float(sum(getattr(s, k) for s in self.iterations)) for k in keys}
+        out = {k: float(sum(getattr(s, k) for s in self.iterations)) for k in keys}
+        out["seconds_initial"] = self.seconds_initial
+        return out
 
 
 # --- compatibility constraints on theta (Theorem 1), saturation-aware ---------------
@@ -312,13 +315,16 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
                       min_radius=problem.learning.min_radius, method=learner_method)
     samples: list[Sample] = []
     iterations: list[IterationStats] = []
+    seconds_initial = 0.0
     if resume and checkpoint is not None and Path(checkpoint).exists():
         samples, iterations = load_checkpoint(Path(checkpoint), problem=problem, basis=basis,
                                               seed=seed)
         say(f"resumed from {checkpoint}: {len(samples)} samples, {len(iterations)} iterations")
     else:
         rng = np.random.default_rng(seed)
+        t0 = time.perf_counter()
         samples = initial_samples(problem, demonstrator, rng)
+        seconds_initial = time.perf_counter() - t0
         say(f"initial MPC trace: {len(samples)} demonstrations")
     def add(s: Sample) -> None:
         A, b = compatibility_rows(np.array(s.A), np.array(s.b), m, u_star=np.array(s.u_star))
@@ -339,7 +345,7 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
 
     def result(outcome, reason):
         return LoopResult(outcome, reason, policy, tuple(samples), tuple(iterations),
-                          time.perf_counter() - t_start)
+                          time.perf_counter() - t_start, seconds_initial)
 
     while True:
         index = len(iterations) + 1

@@ -1,0 +1,122 @@
+"""Regenerate the paper's Table I: the car with l = 1..4, affine and linear policies.
+
+    .venv/bin/python benchmarks/table1.py                # all 8 rows, the paper's falsifier
+    .venv/bin/python benchmarks/table1.py --rows 1a,1l   # some rows (cars + a|l)
+    .venv/bin/python benchmarks/table1.py --samples 100000 --quick
+
+Each row runs the counterexample-guided loop (`fpl_verify.loop.learn`) with
+the MPC demonstrator and the falsifier (10^6 random simulations and 10^3
+adversarial iterations per candidate, as in the paper). Columns: cars, K,
+iterations, witness-generation seconds (demonstrator queries: the initial trace
+and the witness walks), falsification seconds, total seconds, and the paper's
+figures. Rows are written to benchmarks/results/table1.md as they finish.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "examples"))
+
+# The paper's Table I: (cars, K) -> (iterations, witness s, falsification s, total s).
+PAPER = {
+    (1, 8): (2, 3, 59, 66), (1, 10): (10, 22, 40, 65),
+    (2, 32): (13, 115, 98, 233), (2, 36): (33, 423, 55, 492),
+    (3, 72): (16, 274, 364, 680), (3, 78): (44, 1903, 141, 2084),
+    (4, 128): (47, 1360, 257, 1697), (4, 136): (62, 6766, 187, 7087),
+}
+
+
+def run_row(cars: int, kind: str, args) -> dict:
+    import car
+
+    from fpl_verify.basis import Basis
+    from fpl_verify.demonstrator import Demonstrator
+    from fpl_verify.loop import FalsifierVerifier, learn
+
+    problem = car.make_problem(cars)
+    basis = Basis.affine(problem) if kind == "affine" else Basis.linear(problem)
+    demonstrator = Demonstrator(problem)
+    verifier = FalsifierVerifier(samples=args.samples, searches=args.searches,
+                                 iterations=args.iterations)
+    t0 = time.perf_counter()
+    r = learn(problem, basis, demonstrator=demonstrator, verifier=verifier, seed=args.seed,
+              max_iterations=args.max_iter, max_seconds=args.max_seconds,
+              report=(lambda msg: print(f"  [{cars}{kind[0]}] {msg}", flush=True))
+              if args.verbose else None)
+    total = time.perf_counter() - t0
+    t = r.totals()
+    return {
+        "cars": cars, "kind": kind, "K": problem.m * basis.size, "outcome": r.outcome,
+        "reason": r.reason, "iterations": len(r.iterations), "demonstrations": len(r.samples),
+        "witness_s": t["seconds_witness"] + t["seconds_initial"], "falsify_s": t["seconds_verifier"],
+        "learner_s": t["seconds_learner"], "total_s": total,
+    }
+
+
+def write_table(rows: list[dict], args, path: Path) -> None:
+    lines = [
+        "# Table I, regenerated",
+        "",
+        f"Machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}."
+        f" Falsifier per candidate: {args.samples} random simulations (corners and faces of I first),"
+        f" {args.searches} adversarial searches, {args.iterations} adversarial iterations;"
+        f" horizon T = 10 s at step 0.05 s. Seed {args.seed}. Paper: a MacBook Pro, up to 4 GHz i7.",
+        "Command: `.venv/bin/python benchmarks/table1.py" + (f" {' '.join(sys.argv[1:])}`"
+                                                               if sys.argv[1:] else "`"),
+        "",
+        "| #cars | K | policy | outcome | #itr | demos | wit. gen. s | fals. s | total s "
+        "| paper #itr | paper wit. s | paper fals. s | paper total s | speed-up |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        p = PAPER.get((r["cars"], r["K"]), ("-",) * 4)
+        speedup = f"{p[3] / r['total_s']:.0f}x" if p[3] != "-" and r["total_s"] > 0 else "-"
+        lines.append(
+            f"{r['cars']} | {r['K']} | {r['kind']} | {r['outcome']} | {r['iterations']} | "
+            f"{r['demonstrations']} | {r['witness_s']:.1f} | {r['falsify_s']:.1f} | "
+            f"{r['total_s']:.1f} | {p[0]} | {p[1]} | {p[2]} | {p[3]} | {speedup} |")
+    notes = [r for r in rows if r["outcome"] != "SUCCESS"]
+    if notes:
+        lines += ["", "Rows that did not succeed:"]
+        lines += [f"- {r['cars']} cars, K = {r['K']}: {r['outcome']}: {r['reason']}" for r in notes]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    path.with_suffix(".json").write_text(json.dumps(rows, indent=1) + "\n")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--rows", default="1l,1a,2l,2a,3l,3a,4l,4a",
+                    help="comma-separated rows: cars then l (linear) or a (affine)")
+    ap.add_argument("--samples", type=int, default=10**6)
+    ap.add_argument("--searches", type=int, default=8)
+    ap.add_argument("--iterations", type=int, default=1000)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--max-iter", type=int, default=400)
+    ap.add_argument("--max-seconds", type=float, default=3600)
+    ap.add_argument("--output", default=str(HERE / "results" / "table1.md"))
+    ap.add_argument("--verbose", action="store_true")
+    args = ap.parse_args()
+    rows = []
+    for spec in args.rows.split(","):
+        cars, kind = int(spec[:-1]), {"a": "affine", "l": "linear"}[spec[-1]]
+        print(f"row: {cars} car(s), {kind}", flush=True)
+        row = run_row(cars, kind, args)
+        print(f"  -> {row['outcome']}: {row['iterations']} iterations, {row['demonstrations']} "
+              f"demonstrations, witness {row['witness_s']:.1f} s, falsification "
+              f"{row['falsify_s']:.1f} s, total {row['total_s']:.1f} s", flush=True)
+        rows.append(row)
+        write_table(rows, args, Path(args.output))
+    print(Path(args.output).read_text())
+
+
+if __name__ == "__main__":
+    main()
