@@ -1,6 +1,7 @@
 """Seconds of the learner's MVE: the native interior-point solver against cvxpy + SCS.
 
 Run:  .venv/bin/python benchmarks/mve.py [--full] [--threads] [--many] [--loop]
+                                          [--eps 1e-9] [--sizes 10 36 78 136]
 
 Random polytopes as in the learning loop's size range: the box [-1, 1]^K and 7K
 random cuts at distance 0.05-0.6 from the origin (8K rows in all), for
@@ -8,7 +9,8 @@ K = 10, 36, 78, 136 (the car with 1-4 cars has K = 10, 36, 78, 136 affine
 parameters). For each K one line: the Chebyshev LP (scipy HiGHS) seconds, the
 native seconds (median of 3) and iterations, cvxpy/SCS seconds (eps 1e-9), both
 log dets, their difference, the distance of the centres in units of the native
-ellipsoid, and the ratio cvxpy / native. cvxpy is skipped at K = 136 unless
+ellipsoid, and the ratio cvxpy / native. (SCS's eps decides its time: at 1e-9 it
+needs about 1000 iterations at K = 78.) cvxpy is skipped at K = 136 unless
 --full (it takes minutes there).
 
 --threads  also times the native solver with the BLAS threads left alone (2 here)
@@ -66,17 +68,20 @@ def main() -> int:
     ap.add_argument("--threads", action="store_true", help="compare BLAS threads")
     ap.add_argument("--many", action="store_true", help="3000-row polytopes")
     ap.add_argument("--loop", action="store_true", help="a Learner cutting-plane run")
+    ap.add_argument("--eps", type=float, default=1e-9, help="SCS eps_abs = eps_rel")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[10, 36, 78, 136], help="K values")
     args = ap.parse_args()
 
+    print(f"SCS eps {args.eps:g}")
     print("K     rows  cheb_s  native_s  it   cvxpy_s   it_scs  logdet_native      "
           "logdet_cvxpy       diff      centre_dist  ratio")
-    for K in (10, 36, 78, 136):
+    for K in args.sizes:
         A, b = polytope(K, 8 * K, seed=K)
         (_, _), t_lp = timed(chebyshev, A, b, repeat=3)
         nat, t_nat = timed(mve_native, A, b, repeat=3)
         line = f"{K:<4} {A.shape[0]:5d}  {t_lp:6.3f}  {t_nat:8.3f}  {nat.iterations:3d}"
         if K < 136 or args.full:
-            ref, t_ref = timed(mve_cvxpy, A, b)
+            ref, t_ref = timed(mve_cvxpy, A, b, eps=args.eps)
             line += (f"  {t_ref:8.2f}  {ref.iterations:6d}  {nat.log_det:16.9f}  "
                      f"{ref.log_det:16.9f}  {nat.log_det - ref.log_det:10.2e}  "
                      f"{centre_distance(nat, ref):10.2e}  {t_ref / t_nat:6.1f}x")

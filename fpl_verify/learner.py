@@ -209,7 +209,8 @@ class Learner:
         theta = ell.center
         # The centre lies inside the ellipsoid, which lies inside Theta_i: check it.
         norms = np.linalg.norm(G, axis=1)
-        slack = (h - G @ theta) / np.where(norms > 0, norms, 1.0)
+        live = norms > 0  # zero rows (0 <= h_i) were checked by the LP
+        slack = (h[live] - G[live] @ theta) / norms[live]
         if not np.all(slack > 0):
             raise SolverFailure(
                 f"learner: the MVE centre violates a row by {-float(slack.min()):.3g}"

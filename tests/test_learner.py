@@ -344,3 +344,12 @@ def test_learning_loop_solves_converge_quickly():
         extra = rng.normal(size=(2, K))
         L.add(np.vstack([g, extra]),
               np.concatenate([[g @ c.theta], extra @ c.theta + rng.uniform(0.1, 50, 2)]))
+
+
+def test_learner_accepts_zero_rows_that_hold():
+    L = Learner(2, theta_bound=1.0, min_radius=0.1)
+    L.add(np.zeros((2, 2)), np.array([0.0, 1.0]))  # 0 <= 0 and 0 <= 1 hold for every theta
+    np.testing.assert_allclose(L.candidate().theta, 0.0, atol=1e-9)
+    L.add([0.0, 0.0], -1e-9)  # 0 <= -1e-9 fails: empty
+    with pytest.raises(NoCandidate):
+        L.candidate()
