@@ -98,7 +98,17 @@ def _expressions(draw, depth=0):
 @given(_expressions())
 def test_round_trip(text):
     e = parse(text, SYMS)
-    assert parse(to_text(e), SYMS) == e
+    back = parse(to_text(e), SYMS)
+    if back == e:
+        return
+    # sympy may re-associate (e.g. distribute -1 over a sum): compare as functions
+    f, g = (sp.lambdify((x, y), v, modules="math") for v in (e, back))
+    for point in ((0.3, -1.7), (1.1, 0.4), (-2.5, 2.2)):
+        try:
+            a = f(*point)
+        except (ValueError, OverflowError, ZeroDivisionError):
+            continue
+        assert abs(a - g(*point)) <= 1e-9 * max(1.0, abs(a)), (text, to_text(e))
 
 
 @settings(max_examples=300, deadline=None)
