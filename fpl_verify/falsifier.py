@@ -267,8 +267,10 @@ def adversarial_search(policy: Policy, starts: np.ndarray, iterations: int,
                                         else 1e-6})
             zs, used, status = res.x, int(res.nit), str(res.message)
             value = -float(res.fun)
-        except (ValueError, np.linalg.LinAlgError, RuntimeError) as exc:
-            zs, used, status, value = z0, budget, f"search failed: {exc}", math.nan
+        except (ValueError, np.linalg.LinAlgError, RuntimeError, UnboundLocalError) as exc:
+            # scipy's trust-exact can raise UnboundLocalError on an indefinite start (seen
+            # on the car); a failed local search is not a verdict, the sampling still stands
+            zs, used, status, value = z0, budget, f"search failed: {type(exc).__name__}: {exc}", math.nan
         if not np.all(np.isfinite(zs)):
             zs = z0
         used = min(used, budget)
