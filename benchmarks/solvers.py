@@ -79,13 +79,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--max-dim", type=int, default=5)
     ap.add_argument("--timeout", type=float, default=30.0, help="seconds per query")
+    ap.add_argument("--repeat", type=int, default=3, help="alternating 1/2-process runs")
+    ap.add_argument("--only-parallel", action="store_true", help="just the 1 vs 2 ratio")
     args = ap.parse_args(argv)
     avail = available_backends()
     for name, (ok, why) in avail.items():
         print(f"# {name}: {'ok' if ok else 'unavailable'} ({why})")
     print(f"# load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     rows = []
-    for family, quadratic in (("cubic", 0.0), ("mixed", 2.0)):
+    families = () if args.only_parallel else (("cubic", 0.0), ("mixed", 2.0))
+    for family, quadratic in families:
         for n in range(2, args.max_dim + 1):
             q = toy_decrease(n, quadratic=quadratic)
             for name in ("codac", "z3", "cvc5", "dreal"):
@@ -97,25 +100,30 @@ def main(argv=None) -> int:
                 print(f"{family} {n}-D {name:6s} {r['status']:9s} {r['seconds']:9.3f} s  "
                       f"boxes {r['boxes']}  contractions {r['contractions']}", flush=True)
     # codac with 2 processes against 1, same query, same run (the pool starts after 0.5 s)
-    for n in (4, args.max_dim):
+    for n in sorted({4, args.max_dim}):
         q = toy_decrease(n)
-        pair = [run("codac", q, 10 * args.timeout, processes=p) for p in (1, 2)]
-        rows += pair
-        ratio = pair[0]["seconds"] / pair[1]["seconds"]
-        print(f"mixed {n}-D codac 1 process {pair[0]['seconds']:.3f} s, 2 processes "
-              f"{pair[1]['seconds']:.3f} s ({pair[1]['status']}, boxes {pair[1]['boxes']}): "
-              f"speed-up {ratio:.2f}x", flush=True)
+        ratios = []
+        for _ in range(args.repeat):
+            pair = [run("codac", q, 10 * args.timeout, processes=p) for p in (1, 2)]
+            rows += pair
+            ratios.append(pair[0]["seconds"] / pair[1]["seconds"])
+            print(f"mixed {n}-D codac 1 process {pair[0]['seconds']:.3f} s, 2 processes "
+                  f"{pair[1]['seconds']:.3f} s ({pair[1]['status']}, boxes "
+                  f"{pair[1]['boxes']}): ratio {ratios[-1]:.2f}", flush=True)
+        print(f"mixed {n}-D codac speed-up 2 vs 1 process: median {np.median(ratios):.2f}x "
+              f"(load average {os.getloadavg()[0]:.2f})", flush=True)
     # a false property (eps = 1): each backend should find a counterexample
     q = toy_decrease(3, eps=1.0)
-    for name in ("codac", "z3", "cvc5"):
+    for name in () if args.only_parallel else ("codac", "z3", "cvc5"):
         if avail[name][0]:
             r = run(name, q, args.timeout, **({"processes": 1} if name == "codac" else {}))
             rows.append(r)
             print(f"false 3-D {name:6s} {r['status']:9s} {r['seconds']:.3f} s")
     print(f"# load average after: {os.getloadavg()[0]:.2f}")
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(rows, indent=1) + "\n")
-    print(f"# wrote {RESULTS}")
+    out = RESULTS.with_name("solvers_parallel.json") if args.only_parallel else RESULTS
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(rows, indent=1) + "\n")
+    print(f"# wrote {out}")
     return 0
 
 

@@ -195,7 +195,7 @@ def search(
         out["contractions"] += compiled.contract(box)
         if box.is_empty():
             continue
-        if box.max_diam() > delta:
+        if box.max_diam() > delta and box[box.max_diam_index()].is_bisectable():
             left, right = box.bisect_largest()
             stack.append((right, depth + 1))
             stack.append((left, depth + 1))
