@@ -275,6 +275,35 @@ def test_codac_and_z3_never_contradict_on_random_queries():
     assert decided >= 5  # the sample exercises unsat proofs, not only candidates
 
 
+def test_codac_contraction_never_removes_a_solution():
+    """Both contractor forms on non-smooth and transcendental constraints: every sampled
+    point that satisfies the constraints survives the contraction of a box holding it."""
+    import codac
+    import numpy as np
+
+    cons = (Constraint(sp.Max(x, R(1, 2)) - y - R(1, 2), "<="),
+            Constraint(sp.Min(x * y, x + R(3, 10)) + sp.Abs(y - x**2) - R(1, 5), ">="),
+            Constraint(sp.sin(3 * x) * sp.cos(y) - R(1, 10), ">="))
+    q = Query((x, y), (-1, -1), (1, 1), cons)
+    compiled = Compiled(q)
+    f = sp.lambdify((x, y), [c.expr for c in cons],
+                    modules=[{"Min": np.minimum, "Max": np.maximum}, "numpy"])
+    rng = np.random.default_rng(3)
+    kept = 0
+    for _ in range(300):
+        lo = rng.uniform(-1, 1, 2)
+        hi = np.minimum(lo + rng.uniform(0, 0.8, 2), 1)
+        pts = rng.uniform(lo, hi, (200, 2))
+        vals = np.array(f(pts[:, 0], pts[:, 1]))
+        ok = (vals[0] <= -1e-12) & (vals[1] >= 1e-12) & (vals[2] >= 1e-12)
+        box = codac.IntervalVector([[lo[0], hi[0]], [lo[1], hi[1]]])
+        compiled.contract(box)
+        for p in pts[ok]:
+            assert not box.is_empty() and box.contains(codac.Vector(list(p)))
+            kept += 1
+    assert kept > 100  # the sample really exercised solutions
+
+
 # --- budgets, parallel search, failures ---------------------------------------------------
 
 
