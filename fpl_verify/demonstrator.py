@@ -32,13 +32,17 @@ then a function of the state alone, not of the history of the run.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import BadInput, DemonstratorFailure
-from .problem import Problem
+
+if TYPE_CHECKING:  # the worker processes import this module: keep sympy out of them
+    from .problem import Problem
 
 SOLVERS = ("auto", "fatrop", "ipopt", "sqpmethod")
 _MULTISTART = 6  # initial guesses tried by the last fallback
@@ -169,6 +173,177 @@ class MPCSolution:
         return np.stack([u <= box.lower + tol, u >= box.upper - tol], axis=-1)
 
 
+# --- solver processes -------------------------------------------------------------------
+# fatrop has no time limit and was measured to hang (an endless inner loop of its
+# inertia correction, 100% CPU) from about 1 in 100 random states of the ducted fan's X.
+# So fatrop runs in worker processes (the serialised casadi solver, a pipe, one request
+# at a time) that are killed when an answer takes longer than ``timeout`` seconds; two
+# workers also give the batches their parallelism, with per-solve success flags.
+
+
+def _worker_main(fd: int) -> None:  # pragma: no cover - runs in the child process
+    """The child: deserialise one casadi nlpsol, then answer (x, guess) requests."""
+    from multiprocessing.connection import Connection
+
+    import casadi as ca
+
+    conn = Connection(fd)
+    solver = ca.Function.deserialize(conn.recv_bytes().decode())
+    lbx, ubx = conn.recv()
+    conn.send("ready")
+    while True:
+        try:
+            req = conn.recv()
+        except (EOFError, OSError):
+            return
+        if req is None:
+            return
+        x, guess = req
+        try:
+            r = solver(x0=guess, p=x, lbx=lbx, ubx=ubx, lbg=0, ubg=0)
+            st = solver.stats()
+            out = (bool(st.get("success", False)), _status(st),
+                   np.array(r["x"], float).ravel(), float(r["f"]),
+                   np.array(r["lam_p"], float).ravel())
+        except Exception as exc:  # the plugin threw
+            out = (False, f"exception: {str(exc).splitlines()[-1][:120]}", None, math.nan, None)
+        conn.send(out)
+
+
+def _status(stats: dict) -> str:
+    """The solver's return status as text (fatrop's own is an integer)."""
+    s = stats.get("return_status", "unknown")
+    if not isinstance(s, str):
+        s = f"{stats.get('unified_return_status', 'status')} ({s})"
+    return s
+
+
+class _Worker:
+    def __init__(self, payload: bytes, bounds):
+        import multiprocessing
+        import os
+        import subprocess
+        import sys
+
+        parent, child = multiprocessing.Pipe()
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        env = dict(os.environ)
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH")
+                                    else "")
+        code = "import sys; from fpl_verify.demonstrator import _worker_main; " \
+               "_worker_main(int(sys.argv[1]))"
+        fd = child.fileno()
+        self.proc = subprocess.Popen([sys.executable, "-c", code, str(fd)], pass_fds=(fd,),
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.DEVNULL, env=env)
+        child.close()
+        self.conn = parent
+        self.conn.send_bytes(payload)
+        self.conn.send(bounds)
+        self.ready = False
+
+    def wait_ready(self, timeout: float = 60.0) -> None:
+        if not self.ready:
+            if not self.conn.poll(timeout) or self.conn.recv() != "ready":
+                raise OSError("the solver process did not start")
+            self.ready = True
+
+    def kill(self) -> None:
+        try:
+            self.proc.kill()
+            self.proc.wait(timeout=5)
+        except Exception:
+            pass
+        self.conn.close()
+
+    def close(self) -> None:
+        try:
+            self.conn.send(None)
+            self.proc.wait(timeout=2)
+        except Exception:
+            self.kill()
+        else:
+            self.conn.close()
+
+
+class _SolverPool:
+    """Up to ``size`` worker processes running one serialised casadi solver."""
+
+    def __init__(self, solver, bounds, size: int, timeout: float):
+        self._payload = solver.serialize().encode()
+        self._bounds = bounds
+        self.size, self.timeout = size, timeout
+        self._workers: list[_Worker | None] = [None] * size
+        self.killed = 0  # workers killed after a timeout (hangs)
+
+    def _worker(self, k: int) -> _Worker:
+        w = self._workers[k]
+        if w is None or w.proc.poll() is not None:
+            w = self._workers[k] = _Worker(self._payload, self._bounds)
+        return w
+
+    def solve_many(self, jobs: list[tuple[np.ndarray, np.ndarray]]) -> list[tuple]:
+        """Results (success, status, w, f, lam_p) in the order of ``jobs``."""
+        from multiprocessing.connection import wait
+
+        out: list[tuple | None] = [None] * len(jobs)
+        todo = list(range(len(jobs)))[::-1]
+        busy: dict[int, tuple[int, float]] = {}  # worker -> (job, deadline)
+        nworkers = min(self.size, len(jobs))
+        for k in range(nworkers):  # start them all, then wait for them
+            self._worker(k)
+        for k in range(nworkers):
+            try:
+                self._workers[k].wait_ready()
+            except (OSError, EOFError):
+                self._workers[k].kill()
+                self._workers[k] = None
+                self._worker(k).wait_ready()
+        while todo or busy:
+            for k in range(nworkers):
+                if k not in busy and todo:
+                    i = todo.pop()
+                    w = self._worker(k)
+                    try:
+                        w.wait_ready()
+                        w.conn.send(jobs[i])
+                    except (OSError, EOFError):
+                        out[i] = (False, "the solver process died", None, math.nan, None)
+                        w.kill()
+                        self._workers[k] = None
+                        continue
+                    busy[k] = (i, time.monotonic() + self.timeout)
+            if not busy:
+                continue
+            conns = {self._workers[k].conn: k for k in busy}
+            left = max(0.0, min(d for _, d in busy.values()) - time.monotonic())
+            for c in wait(list(conns), timeout=left):
+                k = conns[c]
+                i, _ = busy.pop(k)
+                try:
+                    out[i] = c.recv()
+                except (EOFError, OSError):
+                    out[i] = (False, "the solver process died", None, math.nan, None)
+                    self._workers[k].kill()
+                    self._workers[k] = None
+            now = time.monotonic()
+            for k, (i, deadline) in list(busy.items()):
+                if now > deadline:
+                    self._workers[k].kill()
+                    self._workers[k] = None
+                    self.killed += 1
+                    busy.pop(k)
+                    out[i] = (False, f"no answer within {self.timeout:g} s (killed)", None,
+                              math.nan, None)
+        return out  # type: ignore[return-value]
+
+    def close(self) -> None:
+        for k, w in enumerate(self._workers):
+            if w is not None:
+                w.close()
+                self._workers[k] = None
+
+
 class Demonstrator:
     """The MPC demonstrator of a :class:`Problem` (dynamics affine in the inputs).
 
@@ -176,7 +351,8 @@ class Demonstrator:
     or "sqpmethod" (qrqp, eigen-clipped Hessian); each falls back as "auto" does.
     """
 
-    def __init__(self, problem: Problem, *, lam: float | None = None, solver: str = "auto"):
+    def __init__(self, problem: Problem, *, lam: float | None = None, solver: str = "auto",
+                 timeout: float = 5.0, processes: int | None = None):
         if problem.not_input_affine is not None:
             raise BadInput(
                 f"the demonstrator needs dynamics affine in the inputs (so that U_lambda is a "
@@ -186,15 +362,43 @@ class Demonstrator:
         lam = problem.learning.lam if lam is None else float(lam)
         if not (0 < lam <= 1):
             raise BadInput(f"lambda must lie in (0, 1], got {lam}", path="$.learning.lambda")
+        if not (timeout > 0 and math.isfinite(timeout)):
+            raise BadInput("the solver timeout must be a positive number of seconds")
         self.problem = problem
         self.lam = lam
         self.solver = solver
+        self.timeout = float(timeout)
         self.n, self.m = problem.n, problem.m
         self.N, self.delta = problem.mpc.horizon, problem.mpc.step
         self._build()
         self._solvers: dict[str, object] = {}
-        self._maps: dict[int, object] = {}
-        self._kkt = None
+        import os
+
+        if processes is None:
+            processes = max(1, min(2, os.cpu_count() or 1))
+        # fatrop runs in killable worker processes (POSIX), see _SolverPool.
+        self._processes = int(processes) if os.name == "posix" else 0
+        self._pool: _SolverPool | None = None
+        self.pool_error: str | None = None
+
+    def close(self) -> None:
+        """Stop the solver processes (they also stop when the demonstrator is collected
+        or the interpreter exits)."""
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
+
+    def __enter__(self) -> Demonstrator:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
 
     # --- construction -------------------------------------------------------------------
     def _build(self) -> None:
@@ -263,14 +467,15 @@ class Demonstrator:
             return s
         import casadi as ca
 
-        common = {"expand": True, "print_time": False}
+        common = {"expand": True, "print_time": False, "show_eval_warnings": False}
         if name == "fatrop":
             opts = common | {"structure_detection": "auto", "equality": [True] * self._ng,
-                             "fatrop.print_level": 0, "fatrop.tol": 1e-10}
+                             "fatrop.print_level": 0, "fatrop.tol": 1e-10,
+                             "fatrop.max_iter": 300}
             s = ca.nlpsol("mpc_fatrop", "fatrop", self._nlp, opts)
         elif name == "ipopt":
             opts = common | {"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.tol": 1e-10,
-                             "ipopt.max_iter": 1000}
+                             "ipopt.max_iter": 300, "ipopt.max_wall_time": self.timeout}
             s = ca.nlpsol("mpc_ipopt", "ipopt", self._nlp, opts)
         elif name == "sqpmethod":
             opts = common | {"qpsol": "qrqp", "convexify_strategy": "eigen-clip",
@@ -290,27 +495,45 @@ class Demonstrator:
         return "fatrop" if self.solver == "auto" else self.solver
 
     # --- solving ------------------------------------------------------------------------
+    def _result(self, name: str, x: np.ndarray, ok: bool, status: str, w, f, lam_p):
+        if not ok:
+            return status
+        if not (math.isfinite(f) and np.all(np.isfinite(w)) and np.all(np.isfinite(lam_p))):
+            return status + " (non-finite output)"
+        return MPCSolution(x.copy(), w, f, lam_p, name, status, self.n, self.m)
+
     def _try(self, name: str, x: np.ndarray, guess: np.ndarray) -> MPCSolution | str:
-        """One solve; the solution or the solver's status string."""
+        """One solve in this process; the solution or the solver's status string."""
         s = self._nlpsol(name)
         try:
             r = s(x0=guess, p=x, lbx=self._lbw, ubx=self._ubw, lbg=0, ubg=0)
             st = s.stats()
         except RuntimeError as exc:  # the plugin threw (e.g. a factorisation failure)
             return f"exception: {str(exc).splitlines()[-1][:120]}"
-        status = str(st.get("return_status", "unknown"))
-        if not st.get("success", False):
-            return status
-        w = np.array(r["x"], float).ravel()
-        f = float(r["f"])
-        lam_p = np.array(r["lam_p"], float).ravel()
-        if not (math.isfinite(f) and np.all(np.isfinite(w)) and np.all(np.isfinite(lam_p))):
-            return status + " (non-finite output)"
-        return MPCSolution(x.copy(), w, f, lam_p, name, status, self.n, self.m)
+        return self._result(name, x, bool(st.get("success", False)), _status(st),
+                            np.array(r["x"], float).ravel(), float(r["f"]),
+                            np.array(r["lam_p"], float).ravel())
+
+    def _first(self, X: list[np.ndarray], guesses: list[np.ndarray]) -> list[MPCSolution | str]:
+        """The primary solver at every state; fatrop through the worker processes."""
+        name = self.primary
+        if name != "fatrop" or not self._processes:
+            return [self._try(name, x, g) for x, g in zip(X, guesses)]
+        if self._pool is None:
+            self._pool = _SolverPool(self._nlpsol("fatrop"), (self._lbw, self._ubw),
+                                     self._processes, self.timeout)
+        try:
+            res = self._pool.solve_many(list(zip(X, guesses)))
+        except (OSError, EOFError) as exc:  # no worker process could start: run here
+            self.pool_error = f"solver processes unavailable ({exc}); fatrop runs in-process"
+            self._pool.close()
+            self._pool, self._processes = None, 0
+            return [self._try(name, x, g) for x, g in zip(X, guesses)]
+        return [self._result(name, x, *r) for x, r in zip(X, res)]
 
     def _guesses(self, x: np.ndarray) -> list[np.ndarray]:
         """Initial guesses of the multi-start fallback: rollouts of F_delta from x under
-        constant inputs (the equilibrium input, then the corners of U), deterministic."""
+        constant inputs (the equilibrium input, then random inputs of U), deterministic."""
         U = self.problem.input_box
         rng = np.random.default_rng(12345)
         inputs = [np.array(self.problem.equilibrium_input)]
@@ -326,14 +549,17 @@ class Demonstrator:
             out.append(np.concatenate(w))
         return out
 
-    def _solve(self, x: np.ndarray, guess: np.ndarray | None = None) -> MPCSolution:
-        guess = self._cold if guess is None else guess
-        tried = []
-        for name in dict.fromkeys([self.primary, "ipopt"]):
-            sol = self._try(name, x, guess)
+    def _finish(self, x: np.ndarray, guess: np.ndarray, first: MPCSolution | str) -> MPCSolution:
+        """The fallbacks after the primary solver: ipopt from the same guess, then ipopt
+        from several guesses (the cheapest local optimum wins); SolveFailure if none."""
+        if isinstance(first, MPCSolution):
+            return first
+        tried = [f"{self.primary}: {first}"]
+        if self.primary != "ipopt":
+            sol = self._try("ipopt", x, guess)
             if isinstance(sol, MPCSolution):
                 return sol
-            tried.append(f"{name}: {sol}")
+            tried.append(f"ipopt: {sol}")
         best = None
         for g in [self._cold] + self._guesses(x):
             sol = self._try("ipopt", x, g)
@@ -345,6 +571,10 @@ class Demonstrator:
         tried.append(f"ipopt multi-start ({_MULTISTART + 1} guesses): no convergence")
         raise SolveFailure(f"the MPC did not converge at x = {_fmt(x)} ({'; '.join(tried)})",
                            state=x.copy(), status=tried[0])
+
+    def _solve(self, x: np.ndarray, guess: np.ndarray | None = None) -> MPCSolution:
+        guess = self._cold if guess is None else guess
+        return self._finish(x, guess, self._first([x], [guess])[0])
 
     def _state(self, x) -> np.ndarray:
         x = np.asarray(x, float).ravel()
@@ -423,24 +653,18 @@ class Demonstrator:
     def solve_batch(self, X) -> list[MPCSolution | SolveFailure]:
         """solve() at every row of X (B, n), cold; failures are returned, not raised.
 
-        With fatrop the solves of 4 or more states run through casadi's
-        ``Function.map(B, 'thread', 2)`` (measured about 1.9x on 2 cores); a mapped
-        answer is accepted only if its KKT residual is below 1e-6, else that state is
-        solved again alone, with the fallbacks.
+        With fatrop the solves are shared by the worker processes (2 on 2 cores, each
+        solve's success flag checked); the fallbacks then run here for the failures.
         """
         X = np.atleast_2d(np.asarray(X, float))
         if X.ndim != 2 or X.shape[1] != self.n:
             raise BadInput(f"states need {self.n} columns, got shape {X.shape}")
-        for x in X:
-            self._state(x)
-        mapped = self._map_solve(X) if self.primary == "fatrop" and len(X) >= 4 else None
+        xs = [self._state(x) for x in X]
+        first = self._first(xs, [self._cold] * len(xs))
         out: list[MPCSolution | SolveFailure] = []
-        for i, x in enumerate(X):
-            if mapped is not None and mapped[i] is not None:
-                out.append(mapped[i])
-                continue
+        for x, f in zip(xs, first):
             try:
-                out.append(self._solve(x.copy()))
+                out.append(self._finish(x, self._cold, f))
             except SolveFailure as exc:
                 out.append(exc)
         return out
@@ -457,52 +681,6 @@ class Demonstrator:
             except NoDecrease as exc:
                 out.append(exc)
         return out
-
-    def _map_solve(self, X: np.ndarray) -> list[MPCSolution | None]:
-        B = len(X)
-        fm = self._maps.get(B)
-        if fm is None:
-            if len(self._maps) > 16:
-                self._maps.clear()
-            fm = self._nlpsol("fatrop").map(B, "thread", 2)
-            self._maps[B] = fm
-        if self._kkt is None:
-            self._kkt = self._kkt_function()
-        try:
-            r = fm(x0=np.tile(self._cold[:, None], B), p=X.T, lbx=np.tile(self._lbw[:, None], B),
-                   ubx=np.tile(self._ubw[:, None], B), lbg=0, ubg=0)
-        except RuntimeError:
-            return [None] * B
-        W = np.array(r["x"], float)
-        F = np.array(r["f"], float).ravel()
-        LP = np.array(r["lam_p"], float)
-        res = np.array(self._kkt.map(B)(W, X.T, r["lam_g"], r["lam_x"]), float).ravel()
-        out: list[MPCSolution | None] = []
-        for i in range(B):
-            ok = (res[i] < 1e-6 and math.isfinite(F[i]) and np.all(np.isfinite(W[:, i]))
-                  and np.all(np.isfinite(LP[:, i])))
-            out.append(MPCSolution(X[i].copy(), W[:, i].copy(), float(F[i]), LP[:, i].copy(),
-                                   "fatrop", f"Solve_Succeeded (mapped, KKT residual "
-                                   f"{res[i]:.1e})", self.n, self.m) if ok else None)
-        return out
-
-    def _kkt_function(self):
-        """The KKT residual of a candidate (w, lam_g, lam_x) at p: primal feasibility,
-        stationarity of the Lagrangian, sign and complementarity of the bound multipliers
-        (casadi's convention: lam_x > 0 at an upper bound, < 0 at a lower bound)."""
-        import casadi as ca
-
-        w, p, g, f = self._nlp["x"], self._nlp["p"], self._nlp["g"], self._nlp["f"]
-        lg = ca.SX.sym("lg", self._ng)
-        lx = ca.SX.sym("lx", self._nw)
-        stat = ca.gradient(f + ca.dot(lg, g), w) + lx
-        lb = ca.DM(np.where(np.isfinite(self._lbw), self._lbw, -1e20))
-        ub = ca.DM(np.where(np.isfinite(self._ubw), self._ubw, 1e20))
-        comp = ca.fmax(lx, 0) * ca.fmin(ub - w, 1) + ca.fmax(-lx, 0) * ca.fmin(w - lb, 1)
-        scale = 1 + ca.norm_inf(ca.gradient(f, w))
-        res = ca.fmax(ca.norm_inf(g), (ca.norm_inf(stat) + ca.norm_inf(comp)) / scale)
-        res = ca.fmax(res, ca.norm_inf(ca.fmax(lb - w, 0) + ca.fmax(w - ub, 0)))
-        return ca.Function("kkt", [w, p, lg, lx], [res])
 
     @property
     def default_steps(self) -> int:

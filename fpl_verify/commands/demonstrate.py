@@ -26,6 +26,9 @@ def configure(p) -> None:
     p.add_argument("--samples", type=int, default=100,
                    help="random states of I besides its corners (default 100)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--lqr-samples", type=int, default=10000,
+                   help="further random states of I for the (cheap) LQR runs; the MPC is then "
+                   "run from up to 50 states where an LQR fails (default 10000)")
     p.add_argument("--lam", type=float, default=None,
                    help="lambda of U_lambda (default: the problem's learning.lambda)")
     p.add_argument("--solver", default="auto", choices=["auto", "fatrop", "ipopt", "sqpmethod"],
@@ -56,12 +59,13 @@ def run(args) -> int:
     problem = load_problem(args.problem)
     if args.check == (args.x0 is not None):
         raise BadInput("give exactly one of --check or --x0")
-    if args.samples < 0 or args.samples > 100_000:
-        raise BadInput("--samples must lie between 0 and 100000")
+    if not (0 <= args.samples <= 100_000 and 0 <= args.lqr_samples <= 10_000_000):
+        raise BadInput("--samples must lie in [0, 1e5] and --lqr-samples in [0, 1e7]")
     if args.x0 is not None:
         return _query(args, problem)
     report = health_check(problem, samples=args.samples, seed=args.seed, lam=args.lam,
-                          solver=args.solver, progress=not (args.quiet or args.json))
+                          solver=args.solver, lqr_samples=args.lqr_samples,
+                          progress=not (args.quiet or args.json))
     if args.json:
         print(json.dumps(report, indent=1))
     else:
@@ -109,7 +113,7 @@ def _v(x) -> str:
 
 
 def health_check(problem, *, samples: int = 100, seed: int = 0, lam=None, solver: str = "auto",
-                 progress: bool = False) -> dict:
+                 lqr_samples: int = 0, progress: bool = False) -> dict:
     """The closed-loop check; a JSON-ready dict (see format_report)."""
     import time
 
@@ -165,19 +169,41 @@ def health_check(problem, *, samples: int = 100, seed: int = 0, lam=None, solver
     reached = sum(r["reached"] for r in runs)
     decreasing = sum(r["decreasing"] for r in runs)
     excursion = np.max([r["max_abs_state"] for r in ok], axis=0) if ok else np.zeros(problem.n)
-    lqr = []
+    # The LQR from the same states, then from lqr_samples more (cheap, vectorised); the
+    # MPC is run again from (up to 50 of) the extra states where an LQR fails.
+    Xl = problem.initial_set.sample(np.random.default_rng([seed, 1]), lqr_samples)
+    lqr, lqr_fail = [], []
     for name, step, hold in (("LQR, discrete at the MPC step (ZOH)", h, h),
                              ("LQR, continuous", None, None),
                              ("LQR, continuous gain held for the MPC step", None, h)):
         design = lqr_design(problem, discrete_step=step)
-        pr = simulate_policy(lqr_policy(problem, K=design.K), X, sample=h, hold=hold,
-                             horizon=problem.horizon)
+        pol = lqr_policy(problem, K=design.K)
+        pr = simulate_policy(pol, X, sample=h, hold=hold, horizon=problem.horizon)
         fails = [labels[i] for i in np.flatnonzero(~pr.reached)]
-        lqr.append({"name": name, "reached": int(pr.reached.sum()), "runs": len(X),
-                    "left_domain": int(pr.left_domain.sum()), "failures": fails[:10],
-                    "failed_states": [X[i].tolist() for i in np.flatnonzero(~pr.reached)[:5]],
-                    "gain": design.K.tolist(), "are_residual": design.residual,
-                    "stable_linearisation": design.stable})
+        entry = {"name": name, "reached": int(pr.reached.sum()), "runs": len(X),
+                 "left_domain": int(pr.left_domain.sum()), "failures": fails[:10],
+                 "failed_states": [X[i].tolist() for i in np.flatnonzero(~pr.reached)[:5]],
+                 "gain": design.K.tolist(), "are_residual": design.residual,
+                 "stable_linearisation": design.stable}
+        if lqr_samples:
+            pe = simulate_policy(pol, Xl, sample=h, hold=hold, horizon=problem.horizon)
+            entry["extra_runs"] = lqr_samples
+            entry["extra_reached"] = int(pe.reached.sum())
+            if hold is None or step is not None:  # the two consistent designs
+                lqr_fail += [i for i in np.flatnonzero(~pe.reached) if i not in lqr_fail]
+        lqr.append(entry)
+    mpc_on_lqr = None
+    if lqr_fail:
+        pick = np.array(lqr_fail[:50])
+        tr2 = []
+        for i in range(0, len(pick), chunk):
+            tr2 += dem.trajectories(Xl[pick[i:i + chunk]])
+        good = [t for t in tr2 if not isinstance(t, Exception)]
+        mpc_on_lqr = {"states": len(pick), "reached": sum(t.reached_goal for t in good),
+                      "decreasing": sum(t.decreasing for t in good),
+                      "errors": len(tr2) - len(good),
+                      "failed_states": [Xl[j].tolist() for j, t in zip(pick, tr2)
+                                        if isinstance(t, Exception) or not t.reached_goal][:5]}
     worst_time = sorted((r for r in ok if r["reached"]), key=lambda r: -r["time"])[:3]
     worst_ratio = sorted((r for r in ok if r["max_value_ratio"] is not None),
                          key=lambda r: -r["max_value_ratio"])[:3]
@@ -204,6 +230,8 @@ def health_check(problem, *, samples: int = 100, seed: int = 0, lam=None, solver
         "worst_time": worst_time,
         "worst_value_ratio": worst_ratio,
         "lqr": lqr,
+        "lqr_samples": lqr_samples,
+        "mpc_from_lqr_failures": mpc_on_lqr,
         "seconds": seconds,
         "passed": reached == len(runs) and decreasing == len(runs),
         "run_details": runs,
@@ -256,8 +284,15 @@ def format_report(rep: dict) -> str:
         more = f", fails from {', '.join(L['failures'][:5])}" if L["failures"] else ""
         if len(L["failures"]) > 5:
             more += ", ..."
-        lines.append(f"  {L['name']}: reaches G {L['reached']}/{L['runs']}, leaves X "
-                     f"{L['left_domain']}{more}")
+        extra = ""
+        if "extra_runs" in L:
+            extra = f"; from {L['extra_runs']} further states: {L['extra_reached']}"
+        lines.append(f"  {L['name']}: reaches G {L['reached']}/{L['runs']}{more}{extra}")
+    m2 = rep.get("mpc_from_lqr_failures")
+    if m2:
+        lines.append(f"  MPC from {m2['states']} of the further states where the discrete or "
+                     f"continuous LQR fails: reaches G {m2['reached']}/{m2['states']}, V* "
+                     f"decreasing {m2['decreasing']}/{m2['states']}")
     lines.append("PASSED: the MPC reaches G from every state with V* decreasing" if rep["passed"]
                  else "NOT PASSED: adjust the MPC weights (the paper's design step 2) and rerun")
     return "\n".join(lines)
