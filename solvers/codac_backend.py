@@ -21,6 +21,11 @@ The algorithm (the delta-complete family dReal belongs to, DESIGN.md section 4):
 Points where an expression is undefined (log or sqrt of a negative number,
 division by zero) are not solutions: the interval evaluation removes them.
 
+Rounding: codac's intervals are outward-rounded only while the FPU rounds upward,
+which ``import codac`` switches on for the whole process. This module imports
+codac with the caller's mode restored and runs each computation inside
+``rounding.upward()`` (see :mod:`.rounding`).
+
 Work split: after ``parallel_after`` seconds of sequential search, the open
 boxes are farmed to a pool of processes (codac's own ``set_nb_threads`` did
 not speed anything up, DESIGN.md); each task runs for ``slice_seconds`` and
@@ -39,23 +44,29 @@ from fpl_verify.expr import fold
 
 from .base import Backend, enclose, exact_exponent, finite_box, powers_ok, sqrt_depth
 from .query import CANDIDATE, UNKNOWN, UNSAT, Answer, Query
+from .rounding import import_codac, upward
 
 # A box crossing process boundaries: ((lo, hi) per variable, depth).
 WireBox = tuple[tuple[tuple[float, float], ...], int]
 
 
 def _codac():
-    import codac
-
-    return codac
+    return import_codac()  # without leaving the process in round-upward mode
 
 
 class Compiled:
     """A query in codac's terms: functions, allowed intervals, contractors, initial box.
 
-    Built once per process (codac objects do not cross process boundaries)."""
+    Built once per process (codac objects do not cross process boundaries). Codac's
+    arithmetic is only outward-rounded in round-upward mode (:mod:`.rounding`): the
+    constructor and :meth:`certified` set it themselves; call :meth:`contract` inside
+    ``rounding.upward()`` (as :func:`search` does)."""
 
     def __init__(self, query: Query, forms: str = "both"):
+        with upward():
+            self._build(query, forms)
+
+    def _build(self, query: Query, forms: str) -> None:
         c = _codac()
         self.c = c
         n = len(query.variables)
@@ -121,7 +132,8 @@ class Compiled:
         self.relations = [con.relation for con in query.constraints]
 
     def contract(self, box) -> int:
-        """Contract ``box`` in place with every constraint; the number of contractions."""
+        """Contract ``box`` in place with every constraint; the number of contractions.
+        Only sound in round-upward mode (``with rounding.upward():``)."""
         k = 0
         for ctc in self.contractors:
             ctc.contract(box)
@@ -135,11 +147,12 @@ class Compiled:
         if self.refuted is not None:
             return False
         c = self.c
-        p = c.IntervalVector([[v, v] for v in point])
-        for k, g, _ in self.functions:
-            y = g.eval(p)
-            if y.is_empty() or not _strictly_holds(y, self.relations[k]):
-                return False
+        with upward():
+            p = c.IntervalVector([[v, v] for v in point])
+            for k, g, _ in self.functions:
+                y = g.eval(p)
+                if y.is_empty() or not _strictly_holds(y, self.relations[k]):
+                    return False
         return True
 
 
@@ -183,6 +196,11 @@ def search(
     evaluation at the midpoint), or ``wanted + patience`` candidates were found.
     Returns a dict: candidates [(point, box, certified)], open (WireBox list not yet
     explored), boxes, contractions, max_depth, leaves (boxes that reached width delta)."""
+    with upward():
+        return _search(compiled, boxes, delta, stop_at, wanted, patience, leaf_passes)
+
+
+def _search(compiled, boxes, delta, stop_at, wanted, patience, leaf_passes) -> dict:
     c = compiled.c
     stack = [(c.IntervalVector([list(iv) for iv in b]), d) for b, d in reversed(boxes)]
     out = {"candidates": [], "boxes": 0, "contractions": 0, "max_depth": 0, "leaves": 0}

@@ -23,6 +23,7 @@ from fpl_verify.solvers import (
 )
 from fpl_verify.solvers.base import enclose, exact, run_isolated
 from fpl_verify.solvers.codac_backend import Compiled
+from fpl_verify.solvers.rounding import get_mode, import_codac, set_mode, upward, upward_mode
 
 from fpl_verify.errors import BadInput, SolverFailure
 
@@ -208,7 +209,7 @@ def test_codac_encloses_decimal_constants():
     # The value of x - 1/10 at x = 0 must contain -1/10 itself, not the double 0.1.
     q = Query((x,), (0,), (1,), (Constraint(x - R(1, 10), "<="),))
     compiled = Compiled(q)
-    import codac
+    codac = import_codac()
 
     (_, g, _), = compiled.functions
     v = g.eval(codac.IntervalVector([[0.0, 0.0]]))
@@ -275,12 +276,41 @@ def test_codac_and_z3_never_contradict_on_random_queries():
     assert decided >= 5  # the sample exercises unsat proofs, not only candidates
 
 
+def test_rounding_mode_is_upward_inside_codac_and_restored_after(monkeypatch):
+    codac_module = import_codac()
+    caller = get_mode()
+    if caller is None or upward_mode() is None:
+        pytest.skip("libm's fegetround is not reachable here")
+    nearest = 0  # FE_TONEAREST in glibc
+    seen = []
+    original = Compiled.contract
+
+    def probe(self, box):
+        seen.append(get_mode())
+        return original(self, box)
+
+    monkeypatch.setattr(Compiled, "contract", probe)
+    set_mode(nearest)
+    try:
+        # why it matters: in round-to-nearest, codac's 1/3 is one double, not an enclosure
+        third = codac_module.Interval(1.0) / codac_module.Interval(3.0)
+        assert not (Fraction(third.lb()) < Fraction(1, 3) < Fraction(third.ub()))
+        with upward():
+            third = codac_module.Interval(1.0) / codac_module.Interval(3.0)
+        assert Fraction(third.lb()) < Fraction(1, 3) < Fraction(third.ub())
+        assert codac().solve(POLYNOMIAL["disk misses line"][0]).status == UNSAT
+        assert seen and set(seen) == {upward_mode()}
+        assert get_mode() == nearest  # the caller's mode, restored
+    finally:
+        set_mode(caller)
+
+
 def test_codac_contraction_never_removes_a_solution():
     """Both contractor forms on non-smooth and transcendental constraints: every sampled
     point that satisfies the constraints survives the contraction of a box holding it."""
-    import codac
     import numpy as np
 
+    codac = import_codac()
     cons = (Constraint(sp.Max(x, R(1, 2)) - y - R(1, 2), "<="),
             Constraint(sp.Min(x * y, x + R(3, 10)) + sp.Abs(y - x**2) - R(1, 5), ">="),
             Constraint(sp.sin(3 * x) * sp.cos(y) - R(1, 10), ">="))
@@ -297,7 +327,8 @@ def test_codac_contraction_never_removes_a_solution():
         vals = np.array(f(pts[:, 0], pts[:, 1]))
         ok = (vals[0] <= -1e-12) & (vals[1] >= 1e-12) & (vals[2] >= 1e-12)
         box = codac.IntervalVector([[lo[0], hi[0]], [lo[1], hi[1]]])
-        compiled.contract(box)
+        with upward():
+            compiled.contract(box)
         for p in pts[ok]:
             assert not box.is_empty() and box.contains(codac.Vector(list(p)))
             kept += 1
