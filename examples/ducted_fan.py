@@ -56,11 +56,11 @@ def make_problem(terms: str = "trig") -> Problem:
         states=states,
         inputs=(u_c, u_s),
         dynamics=dynamics,
-        domain=Box((-2, -1.5, -1.5, -3, -3), (2, 1.5, 1.5, 3, 3)),
+        domain=Box((-2, -1.5, -2, -6, -10), (2, 1.5, 2, 6, 10)),
         input_box=Box((-1, -1), (1, 1)),
         initial_set=Box.symmetric(0.5, 5),
         goal_set=Box.symmetric(0.2, 5),
-        horizon=15.0,
+        horizon=40.0,
         mpc=MPCSettings((0.02, 0.02, 1, 1, 1, 1, 1), (15,) * 5, 0.3, 15, "rk4"),
         coordinates=CoordinateChange(
             (V0, 0, float(BETA0), 0, 0),

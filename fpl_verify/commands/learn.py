@@ -14,6 +14,9 @@ def configure(p) -> None:
     p.add_argument("-o", "--output", required=True, help="policy file to write")
     p.add_argument("--basis", default=None,
                    help="'affine', 'linear', or omit for the problem's own basis")
+    p.add_argument("--terms", default=None,
+                   help="basis terms, ';'-separated expressions over the states, e.g. 'v;gamma;sin(beta)'")
+    p.add_argument("--degree", type=int, default=None, help="monomial degree of --terms (default 1)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-iter", type=int, default=200, help="iteration budget (default 200)")
     p.add_argument("--max-seconds", type=float, default=float("inf"), help="time budget")
@@ -32,17 +35,29 @@ def configure(p) -> None:
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 
-def _basis(problem, spec):
+def _basis(problem, spec, terms=None, degree=None):
     from ..basis import Basis
+    from ..errors import BadInput
 
+    if terms is not None:
+        from ..expr import parse
+
+        syms = {s.name: s for s in problem.states} | dict(problem.constants)
+        parsed = []
+        for i, text in enumerate(t for t in terms.split(";") if t.strip()):
+            try:
+                parsed.append(parse(text, syms))
+            except BadInput as exc:
+                raise BadInput(f"--terms item {i + 1} ({text.strip()!r}): {exc}") from None
+        return Basis(problem.states, tuple(parsed), degree or 1, spec != "linear")
+    if degree is not None:
+        raise BadInput("--degree needs --terms")
     if spec == "affine":
         return Basis.affine(problem)
     if spec == "linear":
         return Basis.linear(problem)
     if spec is None:
         return Basis.default(problem)
-    from ..errors import BadInput
-
     raise BadInput(f"--basis must be 'affine' or 'linear', got {spec!r}")
 
 
@@ -62,7 +77,7 @@ def run(args) -> int:
     from ..loop import SUCCESS, FalsifierVerifier, learn
 
     problem = load_problem(args.problem)
-    basis = _basis(problem, args.basis)
+    basis = _basis(problem, args.basis, args.terms, args.degree)
     say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
     demonstrator = Demonstrator(problem, lam=args.lam)
     falsifier = FalsifierVerifier(samples=args.samples, searches=args.searches,
