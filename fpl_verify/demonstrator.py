@@ -455,6 +455,8 @@ class Demonstrator:
         self._nlp = {"x": ca.vertcat(*w), "p": par, "f": J, "g": ca.vertcat(*g)}
         self._lbw, self._ubw = np.array(lbw), np.array(ubw)
         self._nw = len(lbw)
+        self._uidx = np.concatenate([np.arange(n + j * (n + m), n + j * (n + m) + m)
+                                     for j in range(N)])
         self._ng = n * (N + 1)
         # The cold guess: the equilibrium at every stage (a deterministic function of x).
         blk = np.concatenate([p.equilibrium_state, p.equilibrium_input])
@@ -500,6 +502,10 @@ class Demonstrator:
             return status
         if not (math.isfinite(f) and np.all(np.isfinite(w)) and np.all(np.isfinite(lam_p))):
             return status + " (non-finite output)"
+        # Interior-point answers lie up to ~1e-8 outside the input bounds: clip them, so
+        # that u* is in U (the box rows of U_lambda hold for u* exactly).
+        w = w.copy()
+        w[self._uidx] = np.clip(w[self._uidx], self._lbw[self._uidx], self._ubw[self._uidx])
         return MPCSolution(x.copy(), w, f, lam_p, name, status, self.n, self.m)
 
     def _try(self, name: str, x: np.ndarray, guess: np.ndarray) -> MPCSolution | str:
