@@ -283,59 +283,81 @@ class _SolverPool:
         return w
 
     def solve_many(self, jobs: list[tuple[np.ndarray, np.ndarray]]) -> list[tuple]:
-        """Results (success, status, w, f, lam_p) in the order of ``jobs``."""
+        """Results (success, status, w, f, lam_p) in the order of ``jobs``.
+
+        Each worker has up to two requests in flight (so that it never waits for this
+        process between solves); the one it is working on must be answered within
+        ``timeout`` seconds of its start, else the worker is killed, that job fails with
+        "no answer" and the worker's other job is sent again to a fresh worker.
+        """
+        from collections import deque
         from multiprocessing.connection import wait
 
         out: list[tuple | None] = [None] * len(jobs)
-        todo = list(range(len(jobs)))[::-1]
-        busy: dict[int, tuple[int, float]] = {}  # worker -> (job, deadline)
+        todo = deque(range(len(jobs)))
         nworkers = min(self.size, len(jobs))
+        depth = 2 if len(jobs) > nworkers else 1
+        inflight: dict[int, deque] = {k: deque() for k in range(nworkers)}
+        started: dict[int, float] = {}  # worker -> when its head job started
         for k in range(nworkers):  # start them all, then wait for them
             self._worker(k)
         for k in range(nworkers):
-            try:
-                self._workers[k].wait_ready()
-            except (OSError, EOFError):
-                self._workers[k].kill()
-                self._workers[k] = None
-                self._worker(k).wait_ready()
-        while todo or busy:
+            self._ensure_ready(k)
+
+        def drop(k: int, why: str) -> None:
+            q = inflight[k]
+            if q:
+                out[q.popleft()] = (False, why, None, math.nan, None)
+            todo.extendleft(reversed(q))  # resend the rest
+            q.clear()
+            started.pop(k, None)
+            self._workers[k].kill()
+            self._workers[k] = None
+
+        while todo or any(inflight.values()):
             for k in range(nworkers):
-                if k not in busy and todo:
-                    i = todo.pop()
-                    w = self._worker(k)
+                while todo and len(inflight[k]) < depth:
+                    i = todo.popleft()
                     try:
-                        w.wait_ready()
-                        w.conn.send(jobs[i])
+                        self._ensure_ready(k)
+                        self._workers[k].conn.send(jobs[i])
                     except (OSError, EOFError):
-                        out[i] = (False, "the solver process died", None, math.nan, None)
-                        w.kill()
-                        self._workers[k] = None
-                        continue
-                    busy[k] = (i, time.monotonic() + self.timeout)
+                        todo.appendleft(i)
+                        drop(k, "the solver process died")
+                        break
+                    if not inflight[k]:
+                        started[k] = time.monotonic()
+                    inflight[k].append(i)
+            busy = [k for k in range(nworkers) if inflight[k]]
             if not busy:
                 continue
             conns = {self._workers[k].conn: k for k in busy}
-            left = max(0.0, min(d for _, d in busy.values()) - time.monotonic())
+            left = max(0.0, min(started[k] for k in busy) + self.timeout - time.monotonic())
             for c in wait(list(conns), timeout=left):
                 k = conns[c]
-                i, _ = busy.pop(k)
                 try:
-                    out[i] = c.recv()
+                    res = c.recv()
                 except (EOFError, OSError):
-                    out[i] = (False, "the solver process died", None, math.nan, None)
-                    self._workers[k].kill()
-                    self._workers[k] = None
+                    drop(k, "the solver process died")
+                    continue
+                out[inflight[k].popleft()] = res
+                if inflight[k]:
+                    started[k] = time.monotonic()
             now = time.monotonic()
-            for k, (i, deadline) in list(busy.items()):
-                if now > deadline:
-                    self._workers[k].kill()
-                    self._workers[k] = None
+            for k in busy:
+                if inflight[k] and now > started[k] + self.timeout:
                     self.killed += 1
-                    busy.pop(k)
-                    out[i] = (False, f"no answer within {self.timeout:g} s (killed)", None,
-                              math.nan, None)
+                    drop(k, f"no answer within {self.timeout:g} s (killed)")
         return out  # type: ignore[return-value]
+
+    def _ensure_ready(self, k: int) -> None:
+        w = self._worker(k)
+        try:
+            w.wait_ready()
+        except (OSError, EOFError):  # one restart, then give up
+            w.kill()
+            self._workers[k] = None
+            self._worker(k).wait_ready()
 
     def close(self) -> None:
         for k, w in enumerate(self._workers):
