@@ -15,18 +15,21 @@ dV*/dp by the envelope theorem) and the polyhedron of eq. (U-extraction)
 with F the continuous-time dynamics. F is affine in u, F(x, u) = F(x, 0) + B(x) u, so
 U_lambda(x) is one row a.u <= beta plus the 2m rows of the box U.
 
-Solvers (measured, benchmarks/demonstrator.py): fatrop is 3-5x faster than ipopt with
-the same solutions on the car and the ducted fan; sqpmethod+qrqp is as fast on the car
-but fails on a sixth of the ducted fan's states. Every solve's ``stats()['success']`` is
-checked; a failure falls back to ipopt, then to ipopt cold-started from several initial
-guesses (the cheapest local optimum wins), and only then raises.
+Solvers (measured, benchmarks/demonstrator.py): fatrop is 2-4x faster than ipopt with
+the same optima (V* within 1e-13) on 1 to 4 cars and the ducted fan; sqpmethod+qrqp is
+as fast on one car but slower on the rest and fails more often. Every solve's
+``stats()['success']`` is checked; a failure falls back to ipopt, then to ipopt
+cold-started from several initial guesses (the cheapest local optimum wins), and only
+then raises. fatrop has no time limit and can loop forever (measured: from about 3% of
+random states of the ducted fan's X, none of 2000 of its I), so it runs in worker
+processes that are killed after ``timeout`` seconds; the two workers also share the
+solves of a batch.
 
 Warm starts: started from the shifted previous solution, the MPC turns the car round
-from some corners of I (it settles at heading +-pi, an equilibrium outside G), and the
-cold solve (from the equilibrium guess) is both the better optimum there and barely
-slower (0.48 against 0.41 ms on the car). So every solve of :meth:`Demonstrator.query`
-and :meth:`Demonstrator.trajectory` is cold unless a warm start is asked for: V* is
-then a function of the state alone, not of the history of the run.
+from some corners of I (it settles at heading +-pi, an equilibrium outside G); the
+cold solve from the equilibrium guess reaches G from all of them and costs about 1.3x
+a warm one. So every solve is cold unless a warm start is asked for: V* is then a
+function of the state alone, not of the history of a run.
 """
 
 from __future__ import annotations
@@ -187,6 +190,13 @@ def _worker_main(fd: int) -> None:  # pragma: no cover - runs in the child proce
 
     import casadi as ca
 
+    try:  # Linux: die with the parent, even while stuck in a solve
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+    except Exception:
+        pass
     conn = Connection(fd)
     solver = ca.Function.deserialize(conn.recv_bytes().decode())
     lbx, ubx = conn.recv()
@@ -275,6 +285,16 @@ class _SolverPool:
         self.size, self.timeout = size, timeout
         self._workers: list[_Worker | None] = [None] * size
         self.killed = 0  # workers killed after a timeout (hangs)
+        import weakref
+
+        weakref.finalize(self, _SolverPool._kill_all, self._workers)
+
+    @staticmethod
+    def _kill_all(workers: list) -> None:
+        for k, w in enumerate(workers):
+            if w is not None:
+                w.kill()
+                workers[k] = None
 
     def _worker(self, k: int) -> _Worker:
         w = self._workers[k]
@@ -283,6 +303,13 @@ class _SolverPool:
         return w
 
     def solve_many(self, jobs: list[tuple[np.ndarray, np.ndarray]]) -> list[tuple]:
+        try:
+            return self._solve_many(jobs)
+        except BaseException:  # e.g. Ctrl-C: answers may still be in flight, start afresh
+            _SolverPool._kill_all(self._workers)
+            raise
+
+    def _solve_many(self, jobs: list[tuple[np.ndarray, np.ndarray]]) -> list[tuple]:
         """Results (success, status, w, f, lam_p) in the order of ``jobs``.
 
         Each worker has up to two requests in flight (so that it never waits for this
@@ -504,7 +531,7 @@ class Demonstrator:
         elif name == "sqpmethod":
             opts = common | {"qpsol": "qrqp", "convexify_strategy": "eigen-clip",
                              "print_header": False, "print_iteration": False,
-                             "print_status": False, "tol_du": 1e-10, "tol_pr": 1e-10,
+                             "print_status": False,  # tighter tolerances: "too small" steps
                              "qpsol_options": {"print_iter": False, "print_header": False,
                                                "error_on_fail": False}}
             s = ca.nlpsol("mpc_sqp", "sqpmethod", self._nlp, opts)

@@ -42,7 +42,7 @@ def _switches(sol, others, box) -> bool:
     return any(not np.array_equal(ref, o.at_bound(box)) for o in others)
 
 
-@pytest.mark.parametrize("which", ["car", "fan"])
+@pytest.mark.parametrize("which", ["car", pytest.param("fan", marks=pytest.mark.slow)])
 def test_grad_v_matches_central_differences(which, car_dem, fan_dem):
     """grad V* = -lam_p against central differences of V* (h = 1e-5), relative 1e-5.
 
@@ -241,3 +241,13 @@ def test_cli_query_and_check(examples_dir, capsys):
                  "--json", "--quiet"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["runs"] == 18 and rep["mpc_reached"] == 18
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "sqpmethod"])
+def test_every_solver_finds_the_same_optimum(solver, car_problem, car_dem):
+    X = car_problem.initial_set.sample(np.random.default_rng(3), 4)
+    with Demonstrator(car_problem, solver=solver, processes=0) as dem:
+        for x in X:
+            a, b = dem.solve(x), car_dem.solve(x)
+            assert a.value == pytest.approx(b.value, rel=1e-6)
+            assert np.allclose(a.grad, b.grad, rtol=1e-4, atol=1e-6)
