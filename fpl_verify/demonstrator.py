@@ -817,12 +817,20 @@ class Demonstrator:
         return out
 
 
-def check_points(problem: Problem, samples: int, seed: int) -> tuple[np.ndarray, list[str]]:
-    """The health check's initial states: the 2^n corners of I (warm starts failed there),
-    then ``samples`` uniform states of I. Returns (X (2^n + samples, n), labels)."""
+def check_points(problem: Problem, samples: int, seed: int,
+                 max_corners: int = 256) -> tuple[np.ndarray, list[str]]:
+    """The health check's initial states: the corners of I (warm starts failed there; all
+    2^n of them, or ``max_corners`` distinct random ones when 2^n is larger), then
+    ``samples`` uniform states of I. Returns (X (k, n), labels)."""
     I = problem.initial_set
-    corners = I.corners() if problem.n <= 12 else np.empty((0, problem.n))
-    X = np.vstack([corners, I.sample(np.random.default_rng(seed), samples)])
+    rng = np.random.default_rng(seed)
+    if 2 ** problem.n <= max_corners:
+        corners = I.corners()
+    else:
+        bits = np.unique(rng.integers(0, 2, size=(4 * max_corners, problem.n)), axis=0)
+        bits = bits[rng.permutation(len(bits))[:max_corners]]
+        corners = np.where(bits == 1, I.upper, I.lower)
+    X = np.vstack([corners, I.sample(rng, samples)])
     labels = [f"corner {i}" for i in range(len(corners))] + [f"random {i}" for i in range(samples)]
     return X, labels
 

@@ -120,6 +120,7 @@ def health_check(problem, *, samples: int = 100, seed: int = 0, lam=None, solver
     import numpy as np
 
     from ..demonstrator import Demonstrator, check_points
+    from ..errors import FplError
     from ..lqr import lqr_design, lqr_policy, simulate_policy
     from ..progress import Progress
 
@@ -176,7 +177,11 @@ def health_check(problem, *, samples: int = 100, seed: int = 0, lam=None, solver
     for name, step, hold in (("LQR, discrete at the MPC step (ZOH)", h, h),
                              ("LQR, continuous", None, None),
                              ("LQR, continuous gain held for the MPC step", None, h)):
-        design = lqr_design(problem, discrete_step=step)
+        try:
+            design = lqr_design(problem, discrete_step=step)
+        except FplError as exc:  # e.g. no stabilising Riccati solution
+            lqr.append({"name": name, "error": str(exc)})
+            continue
         pol = lqr_policy(problem, K=design.K)
         pr = simulate_policy(pol, X, sample=h, hold=hold, horizon=problem.horizon)
         fails = [labels[i] for i in np.flatnonzero(~pr.reached)]
@@ -281,6 +286,9 @@ def format_report(rep: dict) -> str:
                      f"(largest |x_i| beyond X: {', '.join(over)}; X is "
                      f"{_v(rep['domain_lo'])} .. {_v(rep['domain_hi'])})")
     for L in rep["lqr"]:
+        if "error" in L:
+            lines.append(f"  {L['name']}: no LQR ({L['error']})")
+            continue
         more = f", fails from {', '.join(L['failures'][:5])}" if L["failures"] else ""
         if len(L["failures"]) > 5:
             more += ", ..."
