@@ -32,6 +32,8 @@ from fractions import Fraction
 
 import sympy as sp
 
+from fpl_verify.errors import BadInput
+
 from .query import CANDIDATE, UNKNOWN, Answer, Query
 
 DEFAULT_DELTA = 1e-3
@@ -69,9 +71,9 @@ class Backend(ABC):
         exact backends ignore it. ``timeout``: seconds of wall time (a budget, not a promise
         to the millisecond)."""
         if not (delta > 0 and math.isfinite(delta)):
-            raise ValueError("delta must be a positive number")
+            raise BadInput(f"delta must be a positive number, got {delta}")
         if not timeout > 0:
-            raise ValueError("timeout must be positive")
+            raise BadInput(f"timeout must be positive, got {timeout}")
         start = time.perf_counter()
         refused = self.accepts(query)
         if refused:

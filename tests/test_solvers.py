@@ -453,6 +453,10 @@ def test_registry_lists_every_backend_with_a_reason():
         get_backend("mathsat")
     be = get_backend("codac")
     assert be.sound and be.name == "codac" and be.version().startswith("codac")
+    with pytest.raises(BadInput, match="delta"):
+        be.solve(POLYNOMIAL["cubic none"][0], delta=0)
+    with pytest.raises(BadInput, match="timeout"):
+        be.solve(POLYNOMIAL["cubic none"][0], timeout=-1)
 
 
 def test_unavailable_dreal_names_why():
