@@ -555,6 +555,8 @@ class Demonstrator:
         # that u* is in U (the box rows of U_lambda hold for u* exactly).
         w = w.copy()
         w[self._uidx] = np.clip(w[self._uidx], self._lbw[self._uidx], self._ubw[self._uidx])
+        w.setflags(write=False)
+        lam_p.setflags(write=False)
         return MPCSolution(x.copy(), w, f, lam_p, name, status, self.n, self.m)
 
     def _try(self, name: str, x: np.ndarray, guess: np.ndarray) -> MPCSolution | str:
