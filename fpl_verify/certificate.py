@@ -15,10 +15,12 @@ must all be unsat. Together: a trace from I cannot leave S through a face of B
 c_in <= V, so it reaches ``{V <= c_in} within S``, which lies in G (goal), within
 ``(c_out - c_in) / eps`` time units.
 
-Numbers: every number of the file is the double it spells. The levels, eps and
-the box bounds enter the queries as the exact rational value of that double;
-V is the file's text parsed by the whitelist grammar (decimals exact). So a
-re-check proves exactly what the file says.
+Numbers: the box bounds enter the queries as the exact rational value of their
+double (the variable bounds of every query are those doubles); the levels and
+eps as the decimal the file spells; V is the file's text parsed by the whitelist
+grammar (decimals exact). So a re-check proves exactly what the file says. The
+synthesis keeps these numbers short (a few significant digits, box bounds on a
+dyadic grid): exact solvers such as z3 slow down badly on long rationals.
 """
 
 from __future__ import annotations
@@ -49,9 +51,16 @@ UNKNOWN_VERDICT = "UNKNOWN"  # a query was not decided (timeout, refused, unknow
 
 
 def exact_number(value: float) -> sp.Rational:
-    """The exact rational value of a double (sound: no decimal rounding involved)."""
+    """The exact rational value of a double (box bounds: the same number the query's
+    variable bounds are)."""
     p, q = Fraction(float(value)).as_integer_ratio()
     return sp.Rational(p, q)
+
+
+def decimal_number(value: float) -> sp.Rational:
+    """The decimal a double prints as (``repr``), exactly: the number the file spells.
+    Used for the levels and eps, which appear only inside expressions."""
+    return sp.Rational(repr(float(value)))
 
 
 # --- obligations -----------------------------------------------------------------------
@@ -334,9 +343,55 @@ def derivative(V: sp.Expr, states: Sequence[sp.Symbol], f: Sequence[sp.Expr]) ->
     return sp.Add(*[sp.diff(V, x) * fx for x, fx in zip(states, f) if sp.diff(V, x) != 0])
 
 
-def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr]) -> list[Obligation]:
-    """Every query of the four obligations for the closed loop ``f`` (sympy, over the
-    states), in the order start, wall, goal, decrease. All must be unsat."""
+@dataclass(frozen=True)
+class Piece:
+    """The closed loop on one saturation region: ``f`` where every ``region`` constraint
+    holds (inputs fixed at a bound or left free)."""
+
+    label: str
+    f: tuple[sp.Expr, ...]
+    region: tuple[Constraint, ...] = ()
+
+
+def saturation_pieces(policy) -> list[Piece]:
+    """The closed loop ``F(x, sat_U(pi(x)))`` split into its 3^m saturation regions.
+
+    For each input: ``pi_j(x) <= lo_j`` (u_j = lo_j), ``lo_j <= pi_j(x) <= hi_j``
+    (u_j = pi_j(x)) or ``pi_j(x) >= hi_j`` (u_j = hi_j). The regions cover the box, so a
+    condition holds everywhere iff it holds on each piece; each piece is free of
+    min/max, which exact solvers (z3's nlsat) and contractors handle far better."""
+    import itertools
+
+    problem = policy.problem
+    U = problem.input_box
+    raw = policy.raw_expressions()
+    names = [u.name for u in problem.inputs]
+    out = []
+    for case in itertools.product(("lo", "free", "hi"), repeat=problem.m):
+        us, region, label = [], [], []
+        for j, c in enumerate(case):
+            lo, hi = exact_number(U.lo[j]), exact_number(U.hi[j])
+            if c == "lo":
+                us.append(lo)
+                region.append(Constraint(raw[j] - lo, "<="))
+            elif c == "hi":
+                us.append(hi)
+                region.append(Constraint(hi - raw[j], "<="))
+            else:
+                us.append(raw[j])
+                region += [Constraint(lo - raw[j], "<="), Constraint(raw[j] - hi, "<=")]
+            label.append(f"{names[j]}={c}")
+        sub = dict(zip(problem.inputs, us))
+        out.append(Piece(",".join(label), tuple(e.xreplace(sub) for e in problem.f),
+                         tuple(region)))
+    return out
+
+
+def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr] | Sequence[Piece]
+                ) -> list[Obligation]:
+    """Every query of the four obligations, in the order start, wall, goal, decrease.
+    All must be unsat. ``f`` is the closed loop (sympy, over the states), or its
+    :func:`saturation_pieces` (one decrease query per piece)."""
     xs = tuple(problem.states)
     if tuple(s.name for s in cert.states) != tuple(s.name for s in xs):
         raise BadInput("the certificate's states " + str([s.name for s in cert.states])
@@ -344,7 +399,7 @@ def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr]) -> li
     V = cert.V.xreplace(dict(zip(cert.states, xs)))
     n = len(xs)
     B, I, G, X = cert.box, problem.initial_set, problem.goal_set, problem.domain
-    c_in, c_out, eps = map(exact_number, (cert.c_in, cert.c_out, cert.eps))
+    c_in, c_out, eps = map(decimal_number, (cert.c_in, cert.c_out, cert.eps))
     out: list[Obligation] = []
 
     # start: I within B (exact), and no x in I with V(x) > c_out.
@@ -408,11 +463,19 @@ def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr]) -> li
                 xs, tuple(lo), tuple(hi), (rel, Constraint(V - c_in, "<=")), name)))
 
     # decrease: no x in B with c_in <= V <= c_out and grad V . f > -eps.
-    Vdot = derivative(V, xs, f)
-    out.append(Obligation("decrease", "decrease", Query(xs, B.lo, B.hi, (
-        Constraint(c_in - V, "<="), Constraint(V - c_out, "<="),
-        Constraint(Vdot + eps, ">")), "decrease")))
+    pieces = list(f) if f and isinstance(f[0], Piece) else [Piece("", tuple(f))]
+    for piece in pieces:
+        name = f"decrease[{piece.label}]" if piece.label else "decrease"
+        Vdot = derivative(V, xs, piece.f)
+        out.append(Obligation("decrease", name, Query(xs, B.lo, B.hi, piece.region + (
+            Constraint(c_in - V, "<="), Constraint(V - c_out, "<="),
+            Constraint(Vdot + eps, ">")), name)))
     return out
+
+
+def policy_obligations(cert: Certificate, policy) -> list[Obligation]:
+    """The obligations for a policy's closed loop, its decrease split by saturation."""
+    return obligations(cert, policy.problem, saturation_pieces(policy))
 
 
 # --- reading a certificate file -----------------------------------------------------------

@@ -28,6 +28,7 @@ smallest decrease found by sampling the annulus.
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -48,7 +49,7 @@ from .certificate import (
     Obligation,
     ObligationResult,
     load_certificate,
-    obligations,
+    policy_obligations,
     resolve_policy_path,
 )
 from .errors import BadInput, SolverFailure
@@ -121,6 +122,54 @@ def lqr_policy(problem: Problem, Q: np.ndarray | None = None, R: np.ndarray | No
     return Policy(problem, Basis.affine(problem), theta, {"origin": f"lqr(scale={scale})"})
 
 
+# --- short numbers ---------------------------------------------------------------------------
+
+
+def round_sig(x: float, digits: int, direction: str = "near") -> float:
+    """x to ``digits`` significant decimal digits, rounded down, up or to nearest."""
+    if x == 0 or not math.isfinite(x):
+        return float(x)
+    e = math.floor(math.log10(abs(x))) - digits + 1
+    q = x / 10.0**e
+    q = {"down": math.floor, "up": math.ceil}.get(direction, round)(q)
+    out = float(f"{int(q)}e{e}")
+    # guard the direction against the decimal-to-binary conversion
+    if direction == "down" and out > x:
+        out = math.nextafter(out, -math.inf)
+    if direction == "up" and out < x:
+        out = math.nextafter(out, math.inf)
+    return out
+
+
+def tidy_matrix(P: np.ndarray, digits: int = 6) -> np.ndarray:
+    """A symmetric matrix with short entries (entries below 1e-9 of the largest become 0)."""
+    P = 0.5 * (P + P.T)
+    big = float(np.max(np.abs(P)))
+    out = np.array([[0.0 if abs(v) < 1e-9 * big else round_sig(float(v), digits) for v in row]
+                    for row in P])
+    return 0.5 * (out + out.T)
+
+
+def tidy_vector(x: np.ndarray, digits: int = 8) -> np.ndarray:
+    return np.array([0.0 if abs(v) < 1e-12 else round_sig(float(v), digits) for v in x])
+
+
+def outward_box(lo: np.ndarray, hi: np.ndarray, within: Box | None = None) -> Box:
+    """[lo, hi] rounded outward to a dyadic grid (about 1/1000 of each width), so every
+    bound is a double with a short exact value; clipped to ``within`` (whose bounds are
+    kept exactly) if given."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    out_lo, out_hi = [], []
+    for i, (a, b) in enumerate(zip(lo, hi)):
+        step = 2.0 ** math.floor(math.log2(max(b - a, 1e-12) / 1000))
+        a2, b2 = math.floor(a / step) * step, math.ceil(b / step) * step
+        if within is not None:
+            a2, b2 = max(a2, within.lo[i]), min(b2, within.hi[i])
+        out_lo.append(a2)
+        out_hi.append(b2)
+    return Box(tuple(out_lo), tuple(out_hi))
+
+
 # --- levels, box and margin of a quadratic V -----------------------------------------------
 
 
@@ -147,10 +196,10 @@ def quadratic_levels(problem: Problem, P: np.ndarray, center: np.ndarray
     room = np.minimum(G.upper - center, center - G.lower)
     if np.any(room <= 0):
         return "the center of V is not inside G"
-    c_in = GOAL_SHRINK * float(np.min(room**2 / np.diag(Pinv)))
+    c_in = round_sig(GOAL_SHRINK * float(np.min(room**2 / np.diag(Pinv))), 4, "down")
     C = I.corners() - center
-    c_out = START_MARGIN * float(np.max(np.einsum("bi,ij,bj->b", C, P, C)))
-    c_out = max(c_out, 1.5 * c_in)
+    c_out = round_sig(START_MARGIN * float(np.max(np.einsum("bi,ij,bj->b", C, P, C))), 4, "up")
+    c_out = max(c_out, round_sig(1.5 * c_in, 4, "up"))
     half = BOX_MARGIN * np.sqrt(c_out) * d
     lo, hi = center - half, center + half
     bad = np.flatnonzero((lo < X.lower) | (hi > X.upper))
@@ -159,7 +208,7 @@ def quadratic_levels(problem: Problem, P: np.ndarray, center: np.ndarray
         return (f"the sublevel set V <= c_out that covers I leaves the domain X in "
                 f"{problem.states[i].name} (it spans [{lo[i]:.4g}, {hi[i]:.4g}], X is "
                 f"[{X.lo[i]:.4g}, {X.hi[i]:.4g}])")
-    return c_in, c_out, Box(tuple(lo), tuple(hi))
+    return c_in, c_out, outward_box(lo, hi, X)
 
 
 def sample_annulus_quadratic(P: np.ndarray, center: np.ndarray, c_in: float, c_out: float,
@@ -182,6 +231,7 @@ def screen_quadratic(policy: Policy, P: np.ndarray, center: np.ndarray, origin: 
                      rng: np.random.Generator, count: int = 20000) -> Screening:
     """Levels, box and eps for a quadratic V, checked on ``count`` annulus samples."""
     problem = policy.problem
+    P, center = tidy_matrix(P), tidy_vector(center)
     lv = quadratic_levels(problem, P, center)
     if isinstance(lv, str):
         return Screening(origin, None, lv)
@@ -198,7 +248,7 @@ def screen_quadratic(policy: Policy, P: np.ndarray, center: np.ndarray, origin: 
         return Screening(origin, None, f"V increases at sampled points of the annulus "
                          f"(max grad V . f = {worst:.4g} at x = {_fmt(Z[order[0]])})",
                          Z[order])
-    eps = EPS_FRACTION * -worst
+    eps = round_sig(EPS_FRACTION * -worst, 3, "down")
     cert = Certificate.quadratic(problem.states, P, center, B, c_in, c_out, eps, origin)
     return Screening(origin, cert)
 
@@ -286,13 +336,92 @@ def sdp_quadratic(policy: Policy, center: np.ndarray, A_cl: np.ndarray, points: 
     return Pv, float(t.value)
 
 
+# --- the FPU rounding mode ---------------------------------------------------------------------
+#
+# Importing codac (GAOL) switches the whole process to upward rounding, and its interval
+# arithmetic is outward rounded only while that mode is set (measured: back in
+# round-to-nearest, Interval(1)/Interval(3) is the single double 1/3). Upward rounding
+# elsewhere perturbs the rest of the toolkit (float('4251e-6') parses one ulp high). So
+# the verifier imports a backend and runs each solve with the backend's own mode set,
+# and puts the caller's mode back afterwards.
+
+_FE_UPWARD = {"x86_64": 0x800, "amd64": 0x800, "i386": 0x800, "i686": 0x800,
+              "aarch64": 0x400000, "arm64": 0x400000}
+_BACKEND_MODES: dict[str, int] = {}
+
+
+def _libm():
+    import ctypes
+    import ctypes.util
+
+    global _LIBM
+    try:
+        return _LIBM
+    except NameError:
+        pass
+    try:
+        lib = ctypes.CDLL(ctypes.util.find_library("m") or "libm.so.6")
+        lib.fegetround.restype = ctypes.c_int
+        lib.fesetround.argtypes = [ctypes.c_int]
+        _LIBM = lib
+    except (OSError, AttributeError):
+        _LIBM = None
+    return _LIBM
+
+
+def rounding_mode() -> int | None:
+    lib = _libm()
+    return None if lib is None else int(lib.fegetround())
+
+
+def set_rounding_mode(mode: int | None) -> None:
+    lib = _libm()
+    if lib is not None and mode is not None:
+        lib.fesetround(int(mode))
+
+
+def get_backend_guarded(name: str):
+    """``solvers.get_backend(name)``, keeping the caller's rounding mode; the mode the
+    backend's import set (codac: upward) is remembered for its solves."""
+    import platform
+    import sys
+
+    from .solvers import get_backend
+
+    before = rounding_mode()
+    fresh = name == "codac" and "codac" not in sys.modules
+    try:
+        be = get_backend(name)
+    finally:
+        after = rounding_mode()
+        if name == "codac":
+            if fresh and after is not None and after != before:
+                _BACKEND_MODES[name] = after
+            elif name not in _BACKEND_MODES:
+                up = _FE_UPWARD.get(platform.machine().lower())
+                if up is not None:
+                    _BACKEND_MODES[name] = up
+        set_rounding_mode(before)
+    return be
+
+
+def solve_guarded(be, query: Query, *, delta: float, timeout: float) -> Answer:
+    """``be.solve`` with the backend's rounding mode set, the caller's restored after."""
+    before = rounding_mode()
+    mode = _BACKEND_MODES.get(be.name)
+    if mode is not None:
+        set_rounding_mode(mode)
+    try:
+        return be.solve(query, delta=delta, timeout=timeout)
+    finally:
+        set_rounding_mode(before)
+
+
 # --- running obligations through a backend ---------------------------------------------------
 
 
 def _solve_one(backend_name: str, query: Query, delta: float, timeout: float) -> Answer:
-    from .solvers import get_backend
-
-    return get_backend(backend_name).solve(query, delta=delta, timeout=timeout)
+    return solve_guarded(get_backend_guarded(backend_name), query, delta=delta, timeout=timeout)
 
 
 def split_query(query: Query, parts: int) -> list[Query]:
@@ -363,9 +492,7 @@ def solve_obligations(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND
     ``workers`` > 1 runs queries in that many processes; ``split`` > 1 cuts each
     decrease query's box into that many pieces (all must be unsat). A backend
     crash raises :class:`SolverFailure`; a refusal or timeout is an unknown answer."""
-    from .solvers import get_backend
-
-    be = get_backend(backend)
+    be = get_backend_guarded(backend)
     results: dict[int, ObligationResult] = {}
     jobs: list[tuple[int, Query]] = []
     for k, ob in enumerate(obls):
@@ -412,7 +539,7 @@ def solve_obligations(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND
                                 f"{type(exc).__name__}: {exc}") from None
     else:
         for k, q in jobs:
-            record(k, q, be.solve(q, delta=delta, timeout=timeout))
+            record(k, q, solve_guarded(be, q, delta=delta, timeout=timeout))
 
     for k, pairs in answers.items():
         ob = obls[k]
@@ -446,10 +573,8 @@ def check_certificate(cert: Certificate, policy: Policy, *, backend: str = DEFAU
                       progress: Callable[[str], None] | None = None) -> Certificate:
     """Prove (or refute) every obligation of ``cert`` for ``policy``'s closed loop.
     Returns the certificate with the answers, the backend, its version and delta."""
-    from .solvers import get_backend
-
-    be = get_backend(backend)
-    obls = obligations(cert, policy.problem, policy.closed_loop())
+    be = get_backend_guarded(backend)
+    obls = policy_obligations(cert, policy)
     results = solve_obligations(obls, backend, delta=delta, timeout=timeout, workers=workers,
                                 split=split, progress=progress)
     if not be.sound:
@@ -511,14 +636,13 @@ def user_certificate(policy: Policy, V: sp.Expr | str, *, rng: np.random.Generat
         r = minimize(lambda x: -fV(x[None])[0], x0, bounds=list(zip(I.lo, I.hi)),
                      method="L-BFGS-B")
         top = max(top, -float(r.fun))
-    c_out = top * START_MARGIN + 1e-9 * max(1.0, abs(top))
+    c_out = round_sig(top * START_MARGIN + 1e-9 * max(1.0, abs(top)), 4, "up")
     # B: the samples of X with V <= c_out, their bounding box enlarged, inside X.
     Z = X.sample(rng, 20 * samples)
     inside = Z[fV(Z) <= c_out]
     inside = np.vstack([inside, I.corners() if problem.n <= 12 else I.sample(rng, 1)])
     pad = 0.05 * X.width
-    B = Box(tuple(np.maximum(inside.min(0) - pad, X.lower)),
-            tuple(np.minimum(inside.max(0) + pad, X.upper)))
+    B = outward_box(inside.min(0) - pad, inside.max(0) + pad, X)
     # c_in: below V's minimum over B outside G (sampled on the faces of G and outside).
     faces = []
     for i in range(problem.n):
@@ -530,7 +654,7 @@ def user_certificate(policy: Policy, V: sp.Expr | str, *, rng: np.random.Generat
     out = out[~G.contains(out)]
     cand = np.vstack(faces + [out])
     low = float(fV(cand).min())
-    c_in = GOAL_SHRINK * low
+    c_in = round_sig(GOAL_SHRINK * low, 4, "down")
     if not 0 < c_in < c_out:
         return (f"V has no level set inside G below the level covering I (min over B outside G "
                 f"{low:.4g}, max over I {top:.4g})")
@@ -545,7 +669,8 @@ def user_certificate(policy: Policy, V: sp.Expr | str, *, rng: np.random.Generat
     if d.max() >= 0:
         return (f"V increases at sampled points of the annulus (max grad V . f = "
                 f"{d.max():.4g} at x = {_fmt(Z[np.argmax(d)])})")
-    return Certificate(tuple(xs), V, B, c_in, c_out, EPS_FRACTION * float(-d.max()),
+    return Certificate(tuple(xs), V, B, c_in, c_out,
+                       round_sig(EPS_FRACTION * float(-d.max()), 3, "down"),
                        origin="user")
 
 
@@ -646,9 +771,7 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
     ``rounds`` bounds the candidates sent to the backend; ``samples`` the annulus
     samples per screening. Never returns VERIFIED unless every obligation query is
     unsat from a sound backend."""
-    from .solvers import get_backend
-
-    get_backend(backend)  # an unknown or unavailable backend fails here
+    get_backend_guarded(backend)  # an unknown or unavailable backend fails here
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     say = log or (lambda s: None)
@@ -737,6 +860,41 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
         return finish(UNKNOWN_VERDICT, None, f"no quadratic certificate candidate survived "
                       f"sampling ({reasons})")
     return finish(last.verdict, last, _failure_reason(last))
+
+
+def synthesize_candidate(policy: Policy, *, V: sp.Expr | str | None = None,
+                         samples: int = 20000, seed: int = 0, sdp_rounds: int = 10
+                         ) -> Certificate | str:
+    """A certificate candidate that survives sampling, without any solver (for export and
+    inspection), or the reason there is none."""
+    rng = np.random.default_rng(seed)
+    if V is not None:
+        return user_certificate(policy, V, rng=rng, samples=samples)
+    center = closed_loop_equilibrium(policy)
+    A_cl = closed_loop_jacobian(policy, center)
+    if np.max(np.linalg.eigvals(A_cl).real) >= 0:
+        return "the closed loop's linearisation at its equilibrium is not stable"
+    pool = np.zeros((0, policy.problem.n))
+    reason = "no candidate"
+    for origin, P in lyapunov_candidates(policy, center, A_cl):
+        scr = screen_quadratic(policy, P, center, origin, rng, samples)
+        if scr.certificate is not None:
+            return scr.certificate
+        reason = scr.reason
+        if len(scr.violations):
+            pool = np.vstack([pool, scr.violations[:20]])
+    for _ in range(sdp_rounds):
+        sol = sdp_quadratic(policy, center, A_cl, pool)
+        if isinstance(sol, str):
+            return sol
+        scr = screen_quadratic(policy, sol[0], center, f"sdp(rate {sol[1]:.3g})", rng, samples)
+        if scr.certificate is not None:
+            return scr.certificate
+        reason = scr.reason
+        if not len(scr.violations):
+            break
+        pool = np.vstack([pool, scr.violations[:30]])
+    return reason
 
 
 def _grow(pool: np.ndarray, cert: Certificate) -> np.ndarray:
