@@ -92,11 +92,27 @@ def _number(text: str) -> sp.Rational:
     return sp.Rational(text)
 
 
-def _bounded(e: sp.Expr, col: int) -> sp.Expr:
-    """Refuse numeric sub-results outside the range of a double (no giant integers)."""
-    if e.is_Number and e != 0 and not (LIMIT_SMALL <= abs(e) <= LIMIT_LARGE):
-        raise BadInput(f"constant near column {col + 1} is out of range")
+def _in_range(c: sp.Expr) -> bool:
+    return not (c.is_Number and c != 0 and not (LIMIT_SMALL <= abs(c) <= LIMIT_LARGE))
+
+
+def _bounded(e: sp.Expr, col: int, distributed: bool = False) -> sp.Expr:
+    """Refuse numeric sub-results outside the range of a double (no giant integers):
+    a number, a product's numeric coefficient (``x/1e-300/1e-300`` is ``10^600 x``), and
+    with ``distributed`` (a number times a sum, which sympy multiplies out) the
+    coefficient of every term."""
+    terms = e.args if distributed and e.is_Add else (e,)
+    for t in terms:
+        c = t.as_coeff_Mul()[0] if t.is_Mul else t
+        if not _in_range(c):
+            raise BadInput(f"constant near column {col + 1} is out of range")
     return e
+
+
+def _number_check(value: sp.Expr, what: str) -> sp.Expr:
+    if not _in_range(value):
+        raise BadInput(f"{what} is out of range (magnitude beyond 1e300 or below 1e-300)")
+    return value
 
 
 LIMIT_LARGE = sp.Integer(10) ** 300
@@ -157,7 +173,8 @@ class _Parser:
             rhs = self.unary()
             if op == "/" and rhs == 0:
                 raise BadInput("division by the constant zero")
-            e = _bounded(e * rhs if op == "*" else e / rhs, self.peek()[2])
+            spread = (e.is_Number and rhs.is_Add) or (rhs.is_Number and e.is_Add)
+            e = _bounded(e * rhs if op == "*" else e / rhs, self.peek()[2], spread)
         return e
 
     def unary(self) -> sp.Expr:
@@ -182,10 +199,13 @@ class _Parser:
                 raise BadInput(
                     f"integer exponent {exponent} at column {col + 1} exceeds {MAX_INT_EXPONENT}"
                 )
-            if base == 0 and exponent.is_Number and exponent <= 0:
-                raise BadInput(f"0 raised to a non-positive power at column {col + 1}")
-            if base.is_Number and exponent.is_Number and base != 0:
-                if abs(float(exponent) * math.log(abs(float(base)))) > 690:
+            if base == 0 and exponent.is_Number and exponent < 0:  # 0^0 = 1 (as IEEE pow)
+                raise BadInput(f"0 raised to a negative power at column {col + 1}")
+            # a numeric base, or the coefficient sympy splits off ((2 x)^64 = 2^64 x^64):
+            # refused before the exact power is computed (it could have millions of digits)
+            coeff = base.as_coeff_Mul()[0] if base.is_Mul else base
+            if coeff.is_Number and exponent.is_Number and coeff != 0:
+                if abs(float(exponent) * math.log(abs(float(coeff)))) > 690:
                     raise BadInput(f"power at column {col + 1} is out of range")
             return _bounded(sp.Pow(base, exponent), col)
         return base
@@ -238,7 +258,8 @@ def parse(text: object, symbols: Mapping[str, sp.Expr]) -> sp.Expr:
             raise BadInput(f"expected an expression string or a number, got {type(text).__name__}")
         if text != text or text in (float("inf"), float("-inf")):
             raise BadInput("number is not finite")
-        return sp.Rational(repr(text)) if isinstance(text, float) else sp.Integer(text)
+        value = sp.Rational(repr(text)) if isinstance(text, float) else sp.Integer(text)
+        return _number_check(value, f"number {text!r}")
     if len(text) > MAX_TEXT_LENGTH:
         raise BadInput(f"expression is longer than {MAX_TEXT_LENGTH} characters")
     if not text.strip():
@@ -246,6 +267,11 @@ def parse(text: object, symbols: Mapping[str, sp.Expr]) -> sp.Expr:
     e = _Parser(text, symbols).parse()
     if e.has(sp.zoo, sp.oo, -sp.oo, sp.nan):
         raise BadInput("expression evaluates to an infinity or NaN")
+    # sympy simplifies sqrt(-x^2) to I*|x| and (-8)^(1/3) to 2*(-1)^(1/3): not real
+    if e.has(sp.I) or any(p.base.is_Number and p.base < 0 and not p.exp.is_Integer
+                          for p in e.atoms(sp.Pow)):
+        raise BadInput("expression is not real (an even root or a fractional power of a "
+                       "negative number)")
     return e
 
 
@@ -271,6 +297,8 @@ def to_text(e: sp.Expr) -> str:
         return e.name
     if e is sp.pi:
         return "pi"
+    if e is sp.E:  # sympy turns exp(1) into the constant E
+        return "exp(1)"
     if e.is_Integer:
         return str(int(e))
     if e.is_Rational:
@@ -317,6 +345,8 @@ def fold(
             r = symbol(x)
         elif x is sp.pi:
             r = ops["pi"]() if "pi" in ops else number(sp.Float(sp.pi, 30))
+        elif x is sp.E:  # exp(1), which sympy evaluates to the constant E
+            r = ops["exp"](number(sp.Integer(1)))
         elif x.is_Number:
             r = number(x)
         elif x.is_Add:

@@ -101,12 +101,19 @@ def loads_strict(text: str) -> object:
     return obj
 
 
+_DOUBLE_MAX = float(np.finfo(float).max)
+
+
 def _check_floats(obj) -> None:
+    """Every number is a finite double: no overflowing literal, no integer beyond the
+    range of a double (``float(10**400)`` would raise deep inside a loader)."""
     stack = [obj]
     while stack:
         o = stack.pop()
         if isinstance(o, float) and not np.isfinite(o):
             raise BadInput("numbers must be finite (overflowing literal)")
+        if isinstance(o, int) and not isinstance(o, bool) and abs(o) > _DOUBLE_MAX:
+            raise BadInput("numbers must be finite (an integer beyond the range of a double)")
         if isinstance(o, dict):
             stack.extend(o.values())
         elif isinstance(o, list):
@@ -440,8 +447,12 @@ def _policy_from_dict(d: Mapping, file: str | None, base_dir: Path | None) -> Po
             raise exc.located(path_prefix=f"$.basis.terms[{i}]") from None
 
     basis = basis_from_spec(problem, d["basis"], term)
-    return Policy(problem, basis, np.array(d["theta"], dtype=float), d.get("provenance", {}),
-                  d.get("learning"))
+    try:
+        theta = np.array(d["theta"], dtype=float)
+    except (ValueError, TypeError, OverflowError):  # ragged rows
+        raise BadInput("theta must be a matrix: one row of numbers per input, all of the "
+                       "same length", path="$.theta") from None
+    return Policy(problem, basis, theta, d.get("provenance", {}), d.get("learning"))
 
 
 def load_policy(path: str | os.PathLike) -> Policy:

@@ -30,7 +30,7 @@ from .errors import BadInput
 def _floats(values: Sequence[float], where: str) -> tuple[float, ...]:
     try:
         out = tuple(float(v) for v in values)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise BadInput(f"expected a list of numbers ({exc})", path=where) from None
     if not all(math.isfinite(v) for v in out):
         raise BadInput("numbers must be finite", path=where)
