@@ -231,6 +231,10 @@ class Learner:
         if self.method == "native":
             try:
                 return mve_native(G, h, x0=center, keep=box)
+            except SolverFailure:
+                pass  # the working-set scheme can stall on thin polytopes: try all rows
+            try:
+                return mve_native(G, h, x0=center, full_rows=G.shape[0])
             except SolverFailure as native_error:
                 try:
                     return mve_cvxpy(G, h, solver="SCS")
