@@ -35,6 +35,7 @@ MAX_DEPTH = 60
 MAX_NODES = 20_000
 MAX_INT_EXPONENT = 64
 MAX_DECIMAL_EXPONENT = 300
+MAX_DIGITS = 40  # digits of one number literal
 
 UNARY_FUNCTIONS: dict[str, Callable[[sp.Expr], sp.Expr]] = {
     "sin": sp.sin,
@@ -87,13 +88,19 @@ def _number(text: str) -> sp.Rational:
     mantissa, _, exponent = text.lower().partition("e")
     if exponent and abs(int(exponent)) > MAX_DECIMAL_EXPONENT:
         raise BadInput(f"number {text!r} is out of range")
-    if len(mantissa) > 40:
+    if len(mantissa) > MAX_DIGITS:
         raise BadInput(f"number {text!r} has too many digits")
     return sp.Rational(text)
 
 
 def _in_range(c: sp.Expr) -> bool:
-    return not (c.is_Number and c != 0 and not (LIMIT_SMALL <= abs(c) <= LIMIT_LARGE))
+    """A number within the range of a double, its numerator and denominator too
+    (``((2/3)^64)^10`` is about 1e-113 but has a 306-digit denominator)."""
+    if not c.is_Number or c == 0:
+        return True
+    if not (LIMIT_SMALL <= abs(c) <= LIMIT_LARGE):
+        return False
+    return not c.is_Rational or (abs(c.p) <= LIMIT_LARGE and c.q <= LIMIT_LARGE)
 
 
 def _bounded(e: sp.Expr, col: int, distributed: bool = False) -> sp.Expr:
@@ -290,6 +297,36 @@ _PRINT_NAMES = {
 }
 
 
+_CHUNK = 40  # digits per literal: the parser takes at most 40 (MAX_DIGITS)
+
+
+def _integer_text(n: int) -> str:
+    """An integer in literals of at most 40 digits: Horner form in 1e40 when longer
+    (exact: the grammar's decimals are rationals)."""
+    digits = str(abs(n))
+    if len(digits) <= _CHUNK:
+        return str(n)
+    head = len(digits) % _CHUNK or _CHUNK
+    text = digits[:head]
+    for i in range(head, len(digits), _CHUNK):
+        text = f"({text}*1e{_CHUNK} + {int(digits[i:i + _CHUNK])})"
+    return f"(-{text})" if n < 0 else text
+
+
+def _power_text(base: str, n: int) -> str:
+    """``base^n`` for an integer exponent beyond MAX_INT_EXPONENT (``x*x*...`` parses to
+    one): the base-64 digits of n as nested powers, each literal exponent at most 64."""
+    k = abs(n)
+    factors, b = [], f"({base})"
+    while k:
+        k, d = divmod(k, MAX_INT_EXPONENT)
+        if d:
+            factors.append(f"{b}^({d})")
+        b = f"({b}^({MAX_INT_EXPONENT}))"
+    text = "(" + "*".join(factors) + ")"
+    return text if n > 0 else f"({text})^(-1)"
+
+
 def to_text(e: sp.Expr) -> str:
     """Print a sympy expression in the file grammar (round-trips through :func:`parse`)."""
     e = sp.sympify(e)  # trusted: an object already built by the toolkit, never file text
@@ -300,9 +337,9 @@ def to_text(e: sp.Expr) -> str:
     if e is sp.E:  # sympy turns exp(1) into the constant E
         return "exp(1)"
     if e.is_Integer:
-        return str(int(e))
+        return _integer_text(int(e))
     if e.is_Rational:
-        return f"({int(e.p)}/{int(e.q)})"
+        return f"({_integer_text(int(e.p))}/{_integer_text(int(e.q))})"
     if e.is_Float:
         return repr(float(e))
     if e.is_Add:
@@ -313,6 +350,8 @@ def to_text(e: sp.Expr) -> str:
         base, exponent = e.args
         if exponent == sp.Rational(1, 2):
             return f"sqrt({to_text(base)})"
+        if exponent.is_Integer and abs(int(exponent)) > MAX_INT_EXPONENT:
+            return _power_text(to_text(base), int(exponent))
         return f"({to_text(base)})^({to_text(exponent)})"
     for cls, name in _PRINT_NAMES.items():
         if isinstance(e, cls):

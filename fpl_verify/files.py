@@ -120,15 +120,29 @@ def _check_floats(obj) -> None:
             stack.extend(o)
 
 
+def read_bytes_capped(path: str | os.PathLike, limit: int = MAX_FILE_BYTES) -> bytes:
+    """A file's bytes, refusing more than ``limit`` (BadInput, also for unreadable files).
+
+    Reads at most ``limit + 1`` bytes whatever the size the file system reports: files
+    in /proc report 0 and can be endless (/proc/self/pagemap), devices never end."""
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read(limit + 1)
+    except OSError as exc:
+        raise BadInput(f"cannot read file: {exc.strerror or exc}", file=str(path)) from None
+    if len(raw) > limit:
+        raise BadInput(f"file is larger than {limit} bytes", file=str(path))
+    return raw
+
+
 def read_json(path: str | os.PathLike) -> object:
     p = Path(path)
     try:
-        size = p.stat().st_size
-        if size > MAX_FILE_BYTES:
+        if p.stat().st_size > MAX_FILE_BYTES:
             raise BadInput(f"file is larger than {MAX_FILE_BYTES} bytes", file=str(path))
-        raw = p.read_bytes()
     except OSError as exc:
         raise BadInput(f"cannot read file: {exc.strerror}", file=str(path)) from None
+    raw = read_bytes_capped(p)
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
@@ -158,7 +172,8 @@ def write_json_atomic(path: str | os.PathLike, obj: object) -> None:
 
 
 def sha256_file(path: str | os.PathLike) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    """Hash of a file's bytes (at most MAX_FILE_BYTES of them, else BadInput)."""
+    return hashlib.sha256(read_bytes_capped(path)).hexdigest()
 
 
 def sha256_json(obj: object) -> str:

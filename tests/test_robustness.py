@@ -1,0 +1,414 @@
+"""Robustness: the expression parser and the file loaders under random and mutated input.
+
+Random token sequences and strings reach the whitelist parser; structurally
+mutated versions of the example problem, policy and certificate files reach the
+loaders and ``fpl-verify validate``. Every input is either accepted (and then
+validate exits 0) or refused with BadInput (exit 3, exactly one stderr line, no
+traceback); no injection string ever runs. The mutation engine is the one of
+benchmarks/fuzz_files.py (which feeds 10^4 files through the CLI), driven here by
+hypothesis. A solver crash or timeout during ``check``/``recheck`` is exit 4 or an
+inconclusive answer, never a verdict.
+"""
+
+from __future__ import annotations
+
+import builtins
+import contextlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import zlib
+from pathlib import Path
+
+import pytest
+import sympy as sp
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from fpl_verify import cli
+from fpl_verify.errors import BadInput
+from fpl_verify.expr import RESERVED, parse, to_text
+
+sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
+import fuzz_files  # noqa: E402  (the mutation engine, shared with the benchmark)
+
+x1, x2, u = sp.symbols("x1 x2 u", real=True)
+SYMS = {"x1": x1, "x2": x2, "u": u}
+MARKER = "ROBUSTNESS_PWNED"
+
+
+# --- tripwires: nothing in the parser may evaluate text ------------------------------------
+
+
+class Tripped(Exception):
+    pass
+
+
+@contextlib.contextmanager
+def tripwires():
+    """eval, exec, compile, os.system/popen, subprocess and sympy's string parser raise
+    while the block runs; the names called are listed in the yielded list. The import
+    system's own exec/compile (sympy imports some modules lazily) passes through."""
+    import sympy.parsing.sympy_parser as sympy_parser
+
+    called: list[str] = []
+
+    def wire(name, original):
+        def f(*args, **kwargs):
+            caller = sys._getframe(1).f_code.co_filename
+            if caller.startswith("<frozen importlib"):
+                return original(*args, **kwargs)
+            called.append(name)
+            raise Tripped(name)
+        return f
+
+    saved = [(builtins, "eval"), (builtins, "exec"), (builtins, "compile"), (os, "system"),
+             (os, "popen"), (subprocess, "Popen"), (sympy_parser, "parse_expr")]
+    originals = [(obj, name, getattr(obj, name)) for obj, name in saved]
+    for obj, name, value in originals:
+        setattr(obj, name, wire(f"{getattr(obj, '__name__', obj)}.{name}", value))
+    try:
+        yield called
+    finally:
+        for obj, name, value in originals:
+            setattr(obj, name, value)
+
+
+def _parse_guarded(text):
+    """parse(text) under the tripwires: the expression, or None when refused (BadInput).
+    Any other exception, or a tripwire, fails the test."""
+    with tripwires() as called:
+        try:
+            e = parse(text, SYMS)
+        except BadInput as exc:
+            assert str(exc) and "\n" not in str(exc), repr(str(exc))
+            e = None
+    assert not called, (text, called)
+    return e
+
+
+def _check_accepted(text, e):
+    assert isinstance(e, sp.Basic)
+    assert e.free_symbols <= set(SYMS.values()), (text, e.free_symbols)
+    # every name in the text is declared, a function or a constant
+    names = fuzz_files_names(text)
+    assert names <= set(SYMS) | RESERVED, (text, names)
+    # what was accepted prints back into the grammar and parses again
+    assert parse(to_text(e), SYMS).free_symbols == e.free_symbols
+
+
+def fuzz_files_names(text: str) -> set[str]:
+    import re
+
+    return set(re.findall(r"[A-Za-z_][A-Za-z0-9_]*", re.sub(r"\d+\.?\d*[eE][+-]?\d+", "", text)))
+
+
+TOKENS = ["x1", "x2", "u", "w", "zz", "x3", "X1", "pi", "E", "I", "e", "1", "0", "2.5", ".5",
+          "1e3", "1e-3", "1e999", "9" * 45, "+", "-", "*", "/", "^", "**", "(", ")", ",",
+          "sin", "cos", "tan", "exp", "log", "sqrt", "abs", "tanh", "min", "max", "eval",
+          "exec", "__import__", "os", ".", "system", "'", '"', ";", "lambda", ":", "[", "]",
+          "{", "}", "=", "==", "<", "!", "@", "#", "\\", "\x00", "\u00e9", "\u202e", "\n",
+          "import", "open", "Symbol", "sympify", "__class__", "if", "else"]
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(st.sampled_from(TOKENS), max_size=25),
+       st.lists(st.sampled_from(["", " ", "  ", "\t"]), min_size=25, max_size=25))
+def test_random_token_sequences(tokens, spaces):
+    text = "".join(t + s for t, s in zip(tokens, spaces))
+    e = _parse_guarded(text)
+    if e is not None:
+        _check_accepted(text, e)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(max_size=80))
+def test_random_strings(text):
+    e = _parse_guarded(text)
+    if e is not None:
+        _check_accepted(text, e)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.data())
+def test_random_expressions_from_the_fuzzer(data):
+    """The fuzzer's expression generator (mostly well-formed soups of the grammar)."""
+    text = fuzz_files._random_expression(fuzz_files.DataChooser(data), ["x1", "x2", "u"])
+    e = _parse_guarded(text)
+    if e is not None:
+        _check_accepted(text, e)
+
+
+def test_injection_strings_never_run(tmp_path):
+    marker = tmp_path / MARKER
+    for text in fuzz_files.injections(marker) + fuzz_files.GARBAGE:
+        e = _parse_guarded(text)
+        if e is not None:  # a few garbage strings are valid expressions ("0^0", "sin(x1)")
+            _check_accepted(text, e)
+    assert not marker.exists()
+    for text in fuzz_files.injections(marker):
+        assert _parse_guarded(text) is None, text
+
+
+@pytest.mark.parametrize("text", [
+    "x1/1e-300/1e-300",          # a coefficient of 10^600 (lambdify: int too large for a float)
+    "(x1 + 1)*1e300*1e300",      # a number times a sum: sympy multiplies it out
+    "((2*x1)^64)^64",            # 2^4096, computed exactly before any check
+    "((((2*x1)^64)^64)^64)^64",  # a 5-million-digit integer
+    "(-8)^(1/3)",                # 2*(-1)^(1/3): not real
+    "sqrt(-x1^2)",               # I*|x1|
+    "(-2)^x1",
+    "0^-1",
+])
+def test_out_of_range_and_non_real_are_refused(text):
+    assert _parse_guarded(text) is None
+
+
+@pytest.mark.parametrize("text, value", [("(x1 - x1)^0", 1), ("exp(1)*x1", sp.E * x1)])
+def test_constants_sympy_makes(text, value):
+    e = _parse_guarded(text)
+    assert e == value
+    assert parse(to_text(e), SYMS) == e
+
+
+def test_numbers_beyond_the_range_of_a_double_are_refused():
+    for v in (1e-320, 5e-324, 10**400, -(10**301)):
+        with pytest.raises(BadInput):
+            parse(v, SYMS)
+    assert parse(1e300, SYMS) == sp.Integer(10) ** 300
+
+
+# --- the file loaders under mutated files ---------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def seeds(tmp_path_factory):
+    """The example files (and a duffing LQR policy with its certificate, made by
+    ``fpl-verify check --certificate``) in a scratch directory: {name: (kind, path)}."""
+    return fuzz_files.prepare(tmp_path_factory.mktemp("robustness"))
+
+
+def _certificate_seed(seeds):
+    names = [n for n, (kind, _) in seeds.items() if kind == "certificate"]
+    if not names:
+        pytest.skip("no certificate: `fpl-verify check --certificate` did not verify the duffing "
+                    "LQR policy and proofs/ holds none")
+    return names[0]
+
+
+def _load(kind: str, path: Path):
+    """The loader of ``kind``: the object, or the BadInput it raised."""
+    from fpl_verify.files import load_any
+
+    try:
+        k, obj = load_any(path)
+        if k == "certificate":
+            from fpl_verify.certificate import load_certificate
+
+            obj = load_certificate(path)
+        return obj
+    except BadInput as exc:
+        return exc
+
+
+def _validate(path: Path, capsys) -> tuple[int, str, str]:
+    capsys.readouterr()
+    code = cli.main(["validate", str(path)])
+    cap = capsys.readouterr()
+    return code, cap.out, cap.err
+
+
+def _check_mutated(seeds, name, data, capsys, kind=None):
+    seed_kind, seed_path = seeds[name]
+    marker = seed_path.parent / MARKER
+    text = seed_path.read_text()
+    mkind, raw = fuzz_files.mutate(text, fuzz_files.DataChooser(data), marker, kind)
+    case = seed_path.with_name(f"case.{seed_path.name}")
+    case.write_bytes(raw)
+    with tripwires() as called:
+        loaded = _load(seed_kind, case)
+    assert not called, called
+    code, out, err = _validate(case, capsys)
+    assert "Traceback" not in err and "Traceback" not in out
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    if isinstance(loaded, BadInput):
+        assert code == 3, (mkind, code, err[-600:])
+        assert len(lines) == 1, (mkind, err[-600:])
+        assert out == ""
+    else:
+        assert code == 0, (mkind, code, err[-600:])
+        assert f"valid {seed_kind}" in out
+    assert not marker.exists(), mkind
+
+
+SETTINGS = dict(deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
+                                                       HealthCheck.too_slow])
+
+
+@settings(max_examples=60, **SETTINGS)
+@given(data=st.data())
+def test_mutated_car_problem(seeds, data, capsys):
+    _check_mutated(seeds, "car.json", data, capsys)
+
+
+@settings(max_examples=40, **SETTINGS)
+@given(data=st.data())
+def test_mutated_ducted_fan_problem(seeds, data, capsys):
+    _check_mutated(seeds, "ducted_fan.json", data, capsys)
+
+
+@settings(max_examples=60, **SETTINGS)
+@given(data=st.data())
+def test_mutated_car_policy(seeds, data, capsys):
+    _check_mutated(seeds, "car.policy.json", data, capsys)
+
+
+@settings(max_examples=60, **SETTINGS)
+@given(data=st.data())
+def test_mutated_embedded_policy(seeds, data, capsys):
+    """car.policy.json with its problem embedded: mutations reach the problem loader."""
+    _check_mutated(seeds, "car_embedded.policy.json", data, capsys)
+
+
+@settings(max_examples=60, **SETTINGS)
+@given(data=st.data())
+def test_mutated_certificate(seeds, data, capsys):
+    _check_mutated(seeds, _certificate_seed(seeds), data, capsys)
+
+
+@pytest.mark.parametrize("kind", fuzz_files.MUTATION_KINDS)
+def test_every_mutation_kind_on_every_seed(seeds, kind, capsys):
+    """Each mutation kind at least a few times on each seed (deterministic seeds)."""
+    for name in sorted(seeds):
+        ch = fuzz_files.RandomChooser(zlib.crc32(f"{name} {kind}".encode()))
+        _check_mutated_with(seeds, name, ch, capsys, kind)
+
+
+def _check_mutated_with(seeds, name, ch, capsys, kind):
+    seed_kind, seed_path = seeds[name]
+    marker = seed_path.parent / MARKER
+    mkind, raw = fuzz_files.mutate(seed_path.read_text(), ch, marker, kind)
+    case = seed_path.with_name(f"case.{seed_path.name}")
+    case.write_bytes(raw)
+    loaded = _load(seed_kind, case)
+    code, out, err = _validate(case, capsys)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert "Traceback" not in err
+    if isinstance(loaded, BadInput):
+        assert code == 3 and len(lines) == 1, (name, mkind, code, err[-600:])
+    else:
+        assert code == 0, (name, mkind, code, err[-600:])
+    assert not marker.exists()
+
+
+def test_unreadable_and_endless_problem_paths_are_refused(seeds, tmp_path, capsys):
+    """A policy naming /proc/self/pagemap (reports size 0, reads fail or never end) or a
+    device: refused in one line, without reading without bound."""
+    d = json.loads(seeds["car.policy.json"][1].read_text())
+    for target in ("/proc/self/pagemap", "/dev/zero", "/dev/null", str(tmp_path)):
+        d["problem"]["path"] = target
+        f = tmp_path / "p.policy.json"
+        f.write_text(json.dumps(d))
+        code, out, err = _validate(f, capsys)
+        assert code == 3 and len(err.strip().splitlines()) == 1, (target, err)
+
+
+def test_subprocess_never_shows_a_traceback(seeds, tmp_path):
+    """A few mutated files through a real `python -m fpl_verify validate`."""
+    ch = fuzz_files.RandomChooser(7)
+    for i, name in enumerate(["car.json", "car.policy.json", "car.json"]):
+        kind, seed_path = seeds[name]
+        _, raw = fuzz_files.mutate(seed_path.read_text(), ch, tmp_path / MARKER,
+                                   ["injection", "bytes", "nest"][i])
+        case = seed_path.with_name(f"sub{i}.{seed_path.name}")
+        case.write_bytes(raw)
+        r = subprocess.run([sys.executable, "-m", "fpl_verify", "validate", str(case)],
+                           capture_output=True, text=True, timeout=120,
+                           env={k: v for k, v in os.environ.items() if k != "FPL_VERIFY_DEBUG"})
+        assert r.returncode in (0, 3), r.stderr
+        assert "Traceback" not in r.stderr
+        if r.returncode == 3:
+            assert len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / MARKER).exists()
+
+
+# --- a solver crash or timeout during check / recheck -------------------------------------------
+
+
+@pytest.fixture()
+def bound_certificate(seeds, tmp_path):
+    """A copy of the duffing certificate with its policy and problem, in tmp_path."""
+    name = _certificate_seed(seeds)
+    src = seeds[name][1]
+    for f in ("duffing.json", "duffing.policy.json"):
+        shutil.copy(src.parent / f, tmp_path / f)
+    shutil.copy(src, tmp_path / "proof.json")
+    return tmp_path / "proof.json"
+
+
+def _patch_backend(monkeypatch, behaviour):
+    """Every backend's procedure crashes, or answers unknown after a timeout."""
+    from fpl_verify.solvers import base
+    from fpl_verify.solvers.query import UNKNOWN, Answer
+
+    def crash(self, query, delta, timeout):
+        raise RuntimeError("simulated solver crash")
+
+    def timed_out(self, query, delta, timeout):
+        return Answer(UNKNOWN, self.name, reason=f"timeout after {timeout:g} s")
+
+    fn = crash if behaviour == "crash" else timed_out
+    for cls in _subclasses(base.Backend):
+        if "_solve" in vars(cls):
+            monkeypatch.setattr(cls, "_solve", fn)
+
+
+def _subclasses(cls):
+    out = []
+    for c in cls.__subclasses__():
+        out += [c] + _subclasses(c)
+    return out
+
+
+def _load_backends():
+    from fpl_verify.verifier import get_backend_guarded
+
+    get_backend_guarded("codac")  # imports the backend module (and its class)
+
+
+@pytest.mark.parametrize("behaviour", ["crash", "timeout"])
+def test_recheck_solver_failure_is_exit_4(bound_certificate, monkeypatch, capsys, behaviour):
+    _load_backends()
+    capsys.readouterr()
+    assert cli.main(["recheck", str(bound_certificate)]) == 0  # the real proof holds
+    _patch_backend(monkeypatch, behaviour)
+    for argv in (["recheck", str(bound_certificate)],
+                 ["check", "--certificate", str(bound_certificate)]):
+        capsys.readouterr()
+        code = cli.main(argv)
+        cap = capsys.readouterr()
+        assert code == 4, (argv, behaviour, cap.out, cap.err)
+        assert "VERIFIED" not in cap.out.replace("NOT VERIFIED", "")
+        assert "Traceback" not in cap.err
+
+
+@pytest.mark.parametrize("behaviour", ["crash", "timeout"])
+def test_check_solver_failure_is_never_a_verdict(bound_certificate, monkeypatch, capsys,
+                                                 behaviour):
+    """check POLICY: a crash is exit 4 (one stderr line); a timeout is not VERIFIED (exit 2,
+    UNKNOWN) and never exit 0 or 1."""
+    _load_backends()
+    policy = bound_certificate.parent / "duffing.policy.json"
+    _patch_backend(monkeypatch, behaviour)
+    capsys.readouterr()
+    code = cli.main(["check", str(policy), "--samples", "0", "--searches", "0", "--quiet"])
+    cap = capsys.readouterr()
+    assert "Traceback" not in cap.err
+    if behaviour == "crash":
+        assert code == 4, (code, cap.out, cap.err)
+        assert len(cap.err.strip().splitlines()) == 1
+    else:
+        assert code == 2, (code, cap.out, cap.err)
+        assert cap.out.startswith("UNKNOWN")
