@@ -122,17 +122,84 @@ def lqr_policy(problem: Problem, Q: np.ndarray | None = None, R: np.ndarray | No
     return Policy(problem, Basis.affine(problem), theta, {"origin": f"lqr(scale={scale})"})
 
 
+# --- the tube of traces from I -------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Tube:
+    """Simulated closed-loop traces from I (corners, then random states), RK4.
+
+    ``points`` (k, n): states along the traces before they first enter G (where a
+    certificate needs V to decrease); ``lo``, ``hi`` (n,): the box of every state seen;
+    ``left``: (x0, t, x) of the first trace that left the domain X, else None (S must
+    contain every trace from I, so then no certificate with B inside X exists)."""
+
+    points: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    left: tuple | None = None
+    unreached: int = 0
+    traces: int = 0
+
+
+def simulate_tube(policy: Policy, rng: np.random.Generator, traces: int = 400,
+                  keep: int = 4000) -> Tube:
+    problem = policy.problem
+    I, G, X = problem.initial_set, problem.goal_set, problem.domain
+    f = closed_loop_rhs(policy)
+    corners = I.corners() if problem.n <= 8 else I.sample(rng, 256)
+    X0 = np.vstack([corners, I.sample(rng, max(traces - len(corners), 0))])
+    T = float(problem.horizon)
+    dt = min(0.02, T / 500)
+    steps = int(math.ceil(T / dt))
+    Z = X0.copy()
+    alive = ~G.contains(Z)
+    lo, hi = Z.min(0), Z.max(0)
+    pts = [Z[alive]]
+    left = None
+    every = max(1, steps // 200)
+    for k in range(steps):
+        k1 = f(Z)
+        k2 = f(Z + dt / 2 * k1)
+        k3 = f(Z + dt / 2 * k2)
+        k4 = f(Z + dt * k3)
+        Z = Z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        if not np.all(np.isfinite(Z)):
+            bad = int(np.flatnonzero(~np.all(np.isfinite(Z), 1))[0])
+            left = (X0[bad], (k + 1) * dt, Z[bad])
+            break
+        lo, hi = np.minimum(lo, Z.min(0)), np.maximum(hi, Z.max(0))
+        out = ~X.contains(Z)
+        if out.any() and left is None:
+            j = int(np.flatnonzero(out)[0])
+            left = (X0[j], (k + 1) * dt, Z[j].copy())
+        alive &= ~G.contains(Z)
+        if k % every == 0:
+            pts.append(Z[alive])
+        if not alive.any():
+            break
+    P = np.vstack(pts)
+    if len(P) > keep:
+        P = P[rng.choice(len(P), keep, replace=False)]
+    return Tube(P, lo, hi, left, int(alive.sum()), len(X0))
+
+
 # --- short numbers ---------------------------------------------------------------------------
 
 
 def round_sig(x: float, digits: int, direction: str = "near") -> float:
     """x to ``digits`` significant decimal digits, rounded down, up or to nearest."""
+    import decimal
+
     if x == 0 or not math.isfinite(x):
         return float(x)
-    e = math.floor(math.log10(abs(x))) - digits + 1
-    q = x / 10.0**e
-    q = {"down": math.floor, "up": math.ceil}.get(direction, round)(q)
-    out = float(f"{int(q)}e{e}")
+    d = decimal.Decimal(x)  # exact
+    exp = d.adjusted() - digits + 1
+    mode = {"down": decimal.ROUND_FLOOR, "up": decimal.ROUND_CEILING}.get(
+        direction, decimal.ROUND_HALF_EVEN)
+    q = d.quantize(decimal.Decimal(1).scaleb(exp), rounding=mode,
+                   context=decimal.Context(prec=digits + 5, Emin=-9999, Emax=9999))
+    out = float(q)
     # guard the direction against the decimal-to-binary conversion
     if direction == "down" and out > x:
         out = math.nextafter(out, -math.inf)
@@ -808,7 +875,20 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
                       f"the eigenvalue {eig[k]:.4g} with non-negative real part: the "
                       "equilibrium in G is not asymptotically stable, no Lyapunov "
                       "certificate exists")
-    pool = np.zeros((0, policy.problem.n))  # counterexample points for the SDP
+    tube = simulate_tube(policy, rng)
+    if tube.left is not None:
+        x0, t, x = tube.left
+        return finish(UNKNOWN_VERDICT, None,
+                      f"the simulated trace from x0 = {_fmt(x0)} leaves the domain X at "
+                      f"t = {t:.3g} s (x = {_fmt(x)}): a certificate's S must contain every "
+                      "trace from I inside X, so none exists for this policy and X (widen X "
+                      "where the model is valid, or change the policy)")
+    say(f"tube: {tube.traces} traces from I, {len(tube.points)} points, states within "
+        f"{_fmt(tube.lo)} .. {_fmt(tube.hi)}")
+    # counterexample points for the SDP: a subsample of the tube to start with
+    pool = tube.points[rng.choice(len(tube.points), min(300, len(tube.points)),
+                                  replace=False)] if len(tube.points) else \
+        np.zeros((0, policy.problem.n))
     sent = 0
     for origin, P in lyapunov_candidates(policy, center, A_cl):
         scr = screen_quadratic(policy, P, center, origin, rng, samples)
