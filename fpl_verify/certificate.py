@@ -507,14 +507,21 @@ def certificate_from_dict(d: Mapping, file: str | None = None) -> Certificate:
         if "P" in d["V"]:
             if "center" not in d["V"]:
                 raise BadInput("a quadratic V needs its center", path="$.V.center")
-            P = np.array(d["V"]["P"], dtype=float)
+            try:
+                P = np.array(d["V"]["P"], dtype=float)
+            except (ValueError, TypeError):  # ragged rows
+                raise BadInput("P must be a square matrix of numbers", path="$.V.P") from None
             center = tuple(float(c) for c in d["V"]["center"])
             n = len(states)
             if P.shape != (n, n) or len(center) != n:
                 raise BadInput(f"P must be {n} x {n} and center of length {n}", path="$.V.P")
             if not np.allclose(P, P.T, rtol=0, atol=0):
                 raise BadInput("P must be symmetric", path="$.V.P")
-            if sp.expand(V - quadratic_form(states, P, center)) != 0:
+            try:
+                Vq = quadratic_form(states, P, center)
+            except (TypeError, ValueError, OverflowError):  # 2 P_ij overflows to inf
+                raise BadInput("P's entries are out of range", path="$.V.P") from None
+            if sp.expand(V - Vq) != 0:
                 raise BadInput("V's text is not the quadratic form of P about the center",
                                path="$.V.text")
         solver = d["solver"]
