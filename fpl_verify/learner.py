@@ -229,12 +229,19 @@ class Learner:
     def _mve(self, G, h, center) -> Ellipsoid:
         box = np.arange(2 * self.K)
         if self.method == "native":
+            # The working-set scheme, then all rows, then without the start point and at a
+            # looser tolerance: each retry costs a fraction of a second, cvxpy minutes.
+            attempts = [dict(x0=center, keep=box),
+                        dict(x0=center, full_rows=G.shape[0]),
+                        dict(full_rows=G.shape[0]),
+                        dict(full_rows=G.shape[0], tol=1e-8)]
+            for kw in attempts[:-1]:
+                try:
+                    return mve_native(G, h, **kw)
+                except SolverFailure:
+                    pass
             try:
-                return mve_native(G, h, x0=center, keep=box)
-            except SolverFailure:
-                pass  # the working-set scheme can stall on thin polytopes: try all rows
-            try:
-                return mve_native(G, h, x0=center, full_rows=G.shape[0])
+                return mve_native(G, h, **attempts[-1])
             except SolverFailure as native_error:
                 try:
                     return mve_cvxpy(G, h, solver="SCS")
