@@ -92,6 +92,15 @@ def write_table(rows: list[dict], args, path: Path) -> None:
     path.with_suffix(".json").write_text(json.dumps(rows, indent=1) + "\n")
 
 
+def _merged(rows: list[dict], output: Path) -> list[dict]:
+    """This run's rows over the rows of an earlier run (same #cars and policy kind)."""
+    earlier = output.with_suffix(".json")
+    old = json.loads(earlier.read_text()) if earlier.exists() else []
+    mine = {(r["cars"], r["kind"]) for r in rows}
+    out = [r for r in old if (r["cars"], r["kind"]) not in mine] + rows
+    return sorted(out, key=lambda r: (r["cars"], r["K"]))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rows", default="1l,1a,2l,2a,3l,3a,4l,4a",
@@ -114,7 +123,7 @@ def main() -> None:
               f"demonstrations, witness {row['witness_s']:.1f} s, falsification "
               f"{row['falsify_s']:.1f} s, total {row['total_s']:.1f} s", flush=True)
         rows.append(row)
-        write_table(rows, args, Path(args.output))
+        write_table(_merged(rows, Path(args.output)), args, Path(args.output))
     print(Path(args.output).read_text())
 
 
