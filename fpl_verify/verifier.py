@@ -405,83 +405,40 @@ def sdp_quadratic(policy: Policy, center: np.ndarray, A_cl: np.ndarray, points: 
 
 # --- the FPU rounding mode ---------------------------------------------------------------------
 #
-# Importing codac (GAOL) switches the whole process to upward rounding, and its interval
-# arithmetic is outward rounded only while that mode is set (measured: back in
-# round-to-nearest, Interval(1)/Interval(3) is the single double 1/3). Upward rounding
-# elsewhere perturbs the rest of the toolkit (float('4251e-6') parses one ulp high). So
-# the verifier imports a backend and runs each solve with the backend's own mode set,
-# and puts the caller's mode back afterwards.
-
-_FE_UPWARD = {"x86_64": 0x800, "amd64": 0x800, "i386": 0x800, "i686": 0x800,
-              "aarch64": 0x400000, "arm64": 0x400000}
-_BACKEND_MODES: dict[str, int] = {}
-
-
-def _libm():
-    import ctypes
-    import ctypes.util
-
-    global _LIBM
-    try:
-        return _LIBM
-    except NameError:
-        pass
-    try:
-        lib = ctypes.CDLL(ctypes.util.find_library("m") or "libm.so.6")
-        lib.fegetround.restype = ctypes.c_int
-        lib.fesetround.argtypes = [ctypes.c_int]
-        _LIBM = lib
-    except (OSError, AttributeError):
-        _LIBM = None
-    return _LIBM
+# Importing codac (GAOL) switches the process to upward rounding, which its interval
+# arithmetic needs, and which perturbs everything else (float('4251e-6') parses one ulp
+# high). The codac backend imports codac and solves inside ``solvers.rounding.upward()``;
+# the verifier additionally restores the caller's mode around every backend call, so
+# that no backend can leave the rest of the toolkit rounding upward.
 
 
 def rounding_mode() -> int | None:
-    lib = _libm()
-    return None if lib is None else int(lib.fegetround())
+    from .solvers.rounding import get_mode
 
-
-def set_rounding_mode(mode: int | None) -> None:
-    lib = _libm()
-    if lib is not None and mode is not None:
-        lib.fesetround(int(mode))
+    return get_mode()
 
 
 def get_backend_guarded(name: str):
-    """``solvers.get_backend(name)``, keeping the caller's rounding mode; the mode the
-    backend's import set (codac: upward) is remembered for its solves."""
-    import platform
-    import sys
-
+    """``solvers.get_backend(name)``, the caller's rounding mode kept."""
     from .solvers import get_backend
+    from .solvers.rounding import get_mode, set_mode
 
-    before = rounding_mode()
-    fresh = name == "codac" and "codac" not in sys.modules
+    before = get_mode()
     try:
-        be = get_backend(name)
+        return get_backend(name)
     finally:
-        after = rounding_mode()
-        if name == "codac":
-            if fresh and after is not None and after != before:
-                _BACKEND_MODES[name] = after
-            elif name not in _BACKEND_MODES:
-                up = _FE_UPWARD.get(platform.machine().lower())
-                if up is not None:
-                    _BACKEND_MODES[name] = up
-        set_rounding_mode(before)
-    return be
+        set_mode(before)
 
 
 def solve_guarded(be, query: Query, *, delta: float, timeout: float) -> Answer:
-    """``be.solve`` with the backend's rounding mode set, the caller's restored after."""
-    before = rounding_mode()
-    mode = _BACKEND_MODES.get(be.name)
-    if mode is not None:
-        set_rounding_mode(mode)
+    """``be.solve``, the caller's rounding mode restored afterwards."""
+    from .solvers.rounding import get_mode, set_mode
+
+    before = get_mode()
     try:
         return be.solve(query, delta=delta, timeout=timeout)
     finally:
-        set_rounding_mode(before)
+        set_mode(before)
 
 
 # --- running obligations through a backend ---------------------------------------------------
