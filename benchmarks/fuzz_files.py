@@ -15,7 +15,13 @@ Outcomes are counted per command, exit code and mutation kind. A case is a
   refused as bad input, exit 3, not crash the tool), or with anything but 0 or 3,
 * a policy that validates is refused (exit 3) or crashes (exit 4) in falsify,
 * a case runs longer than ``--timeout`` seconds (a hang),
-* the marker file that the injection strings try to create exists.
+* the marker file that the injection strings try to create exists,
+* recheck says VERIFIED but sampling finds a point that violates an obligation
+  (a cheap cross-check; the soundness corpus is tests/, not this benchmark).
+
+Certificate seeds are also *rebound* (a quarter of their cases): the policy they
+prove is mutated and the certificate's hashes updated, so that ``recheck`` re-proves
+the obligations for a changed policy rather than refusing a changed file.
 
 The mutation engine (``mutate``) takes a *chooser* so that the same code serves
 this seeded benchmark (``RandomChooser``) and the hypothesis tests
@@ -378,6 +384,38 @@ def mutate(text: str, ch, marker, kind: str | None = None) -> tuple[str, bytes]:
     return kind, out.encode()
 
 
+def rebind(cert_path: Path, ch, marker) -> tuple[str, bytes]:
+    """``rebind``: mutate the policy a certificate proves (mostly a number of theta), write
+    it next to that policy as ``case.<name>``, and point the certificate at it with the
+    hashes it now has, so that ``recheck`` re-proves the obligations for the changed
+    policy instead of refusing the changed file."""
+    from fpl_verify.errors import BadInput
+    from fpl_verify.files import load_policy, problem_to_dict, sha256_file, sha256_json
+
+    cert = json.loads(cert_path.read_text())
+    pol_path = (cert_path.parent / cert["policy"]["path"]).resolve()
+    doc = json.loads(pol_path.read_text())
+    theta = doc.get("theta")
+    if ch.chance(0.6) and isinstance(theta, list) and theta and isinstance(theta[0], list):
+        i = ch.integer(0, len(theta) - 1)
+        j = ch.integer(0, len(theta[i]) - 1)
+        v = theta[i][j]
+        theta[i][j] = ch.choice([-v, 0.0, v * 0.9, v * 1.1, v * 10, v * 1e-3, v + 1, v - 1,
+                                 ch.choice(NUMBERS)])
+    else:
+        doc = _mutate_doc(doc, ch, marker, ch.choice(["number", "array", "retype", "delete",
+                                                      "expression", "injection"]))
+    case_pol = pol_path.with_name(f"case.{pol_path.name}")
+    case_pol.write_text(json.dumps(doc, indent=1))
+    cert["policy"]["path"] = os.path.relpath(case_pol, cert_path.parent)
+    cert["policy"]["sha256"] = sha256_file(case_pol)
+    try:
+        cert["problem"]["sha256"] = sha256_json(problem_to_dict(load_policy(case_pol).problem))
+    except BadInput:
+        pass
+    return "rebind", json.dumps(cert, indent=1).encode()
+
+
 # --- the seed files ---------------------------------------------------------------------------
 
 
@@ -504,8 +542,52 @@ def run_case(kind: str, path: Path, timeout: float, falsify_args: list[str] | No
         for command, argv in (("recheck", ["recheck", str(path)]),
                               ("check", ["check", "--certificate", str(path)])):
             r3 = run_cli(argv, timeout)
-            records.append({"command": command, **r3, "problems": problems_of(command, r3)})
+            p = problems_of(command, r3)
+            if command == "recheck" and r3["code"] == 0:
+                try:
+                    why = spot_check(path)
+                except Exception as exc:  # noqa: BLE001 - recheck loaded it: so must this
+                    why = f"spot check failed: {type(exc).__name__}: {exc}"
+                if why:
+                    p.append(f"VERIFIED but {why}")
+            records.append({"command": command, **r3, "problems": p})
     return records
+
+
+def spot_check(cert_path: Path, samples: int = 20000) -> str | None:
+    """For a certificate recheck called VERIFIED: sample the four obligations in floating
+    point (a cheap soundness cross-check); the first violation found, or None.
+
+    Tolerances are relative (1e-9): a sampled point on a level set may round either way."""
+    import numpy as np
+
+    from fpl_verify.verifier import derivative_fn, load_bound
+
+    cert, policy = load_bound(cert_path)
+    problem = policy.problem
+    rng = np.random.default_rng(0)
+    B, I, G = cert.box, problem.initial_set, problem.goal_set
+    tol = 1e-9 * max(1.0, cert.c_out)
+    XI = np.vstack([I.sample(rng, 2000), np.array(I.corners()[:256], float)])
+    if np.any(cert.value(XI) > cert.c_out + tol):
+        return "start: a sampled x in I has V > c_out"
+    X = rng.uniform(B.lower, B.upper, size=(samples, B.dim))
+    faces = X.copy()
+    axis = rng.integers(0, B.dim, samples)
+    side = rng.integers(0, 2, samples).astype(bool)
+    faces[np.arange(samples), axis] = np.where(side, B.upper[axis], B.lower[axis])
+    if np.any(cert.value(faces) <= cert.c_out - tol):
+        return "wall: a sampled x on a face of B has V <= c_out"
+    V = cert.value(X)
+    inner = X[V <= cert.c_in - tol]
+    if len(inner) and not np.all((inner >= G.lower) & (inner <= G.upper)):
+        return "goal: a sampled x in B with V <= c_in lies outside G"
+    ring = X[(V >= cert.c_in) & (V <= cert.c_out)]
+    if len(ring):
+        dV = derivative_fn(policy, cert.V)(ring)
+        if np.any(dV > -cert.eps + 1e-9 * max(1.0, cert.eps)):
+            return "decrease: a sampled x has grad V . f > -eps"
+    return None
 
 
 def run_subprocess(path: Path, timeout: float) -> dict:
@@ -533,8 +615,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--subprocess", type=int, default=100,
                     help="of which this many also through a real subprocess (default 100)")
     ap.add_argument("--timeout", type=float, default=20.0, help="seconds per command (hang)")
-    ap.add_argument("--falsify-limit", type=int, default=400,
-                    help="at most this many validated policies through falsify (default 400; "
+    ap.add_argument("--falsify-limit", type=int, default=5000,
+                    help="at most this many validated policies through falsify (default 5000; "
                          "a changed plant recompiles the simulator, ~3 s)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "fuzz.md"))
     ap.add_argument("--keep", action="store_true", help="keep the work directory")
@@ -554,6 +636,7 @@ def main(argv: list[str] | None = None) -> int:
     counts: Counter = Counter()  # (command, exit code)
     by_kind: dict[str, Counter] = defaultdict(Counter)  # mutation kind -> validate exit
     by_seed: dict[str, Counter] = defaultdict(Counter)
+    recheck_kind: dict[str, Counter] = defaultdict(Counter)  # mutation kind -> recheck exit
     failures: list[dict] = []
     seconds: Counter = Counter()
     falsified = 0
@@ -561,7 +644,10 @@ def main(argv: list[str] | None = None) -> int:
     for i in range(args.cases):
         name = ch.choice(names)
         kind_of_file, seed_path = seeds[name]
-        mkind, data = mutate(texts[name], ch, marker)
+        if kind_of_file == "certificate" and ch.chance(0.25):
+            mkind, data = rebind(seed_path, ch, marker)
+        else:
+            mkind, data = mutate(texts[name], ch, marker)
         case = seed_path.with_name(f"case.{seed_path.name}")
         case.write_bytes(data)
         files += 1
@@ -573,6 +659,8 @@ def main(argv: list[str] | None = None) -> int:
         for r in records:
             counts[(r["command"], r["code"])] += 1
             seconds[r["command"]] += r.get("seconds", 0.0)
+            if r["command"] == "recheck":
+                recheck_kind[mkind][r["code"]] += 1
             if r["command"] == "validate":
                 by_kind[mkind][r["code"]] += 1
                 by_seed[name][r["code"]] += 1
@@ -596,8 +684,8 @@ def main(argv: list[str] | None = None) -> int:
     tracebacks = sum(any(p == "traceback" or p.startswith("exception escaped")
                          for p in f["problems"]) for f in failures)
     hangs = sum("hang" in f["problems"] for f in failures)
-    write_report(Path(args.out), args, files, counts, by_kind, by_seed, failures, seconds,
-                 total, tracebacks, hangs, names, seeds)
+    write_report(Path(args.out), args, files, counts, by_kind, by_seed, recheck_kind, failures,
+                 seconds, total, tracebacks, hangs, names, seeds)
     print(f"{files} files, {sum(counts.values())} command runs, {len(failures)} failures "
           f"({tracebacks} tracebacks, {hangs} hangs) in {total:.0f}s; report: {args.out}")
     for f in failures[:30]:
@@ -610,8 +698,8 @@ def main(argv: list[str] | None = None) -> int:
     return 1 if failures else 0
 
 
-def write_report(out: Path, args, files, counts, by_kind, by_seed, failures, seconds, total,
-                 tracebacks, hangs, names, seeds) -> None:
+def write_report(out: Path, args, files, counts, by_kind, by_seed, recheck_kind, failures,
+                 seconds, total, tracebacks, hangs, names, seeds) -> None:
     cmd = (f".venv/bin/python benchmarks/fuzz_files.py --cases {args.cases} --seed {args.seed} "
            f"--subprocess {args.subprocess} --timeout {args.timeout:g} "
            f"--falsify-limit {args.falsify_limit}")
@@ -651,7 +739,7 @@ def write_report(out: Path, args, files, counts, by_kind, by_seed, failures, sec
               "## validate outcomes per mutation kind", "",
               "| mutation | files | accepted (exit 0) | refused (exit 3) | other |",
               "|---|---|---|---|---|"]
-    for k in MUTATION_KINDS:
+    for k in MUTATION_KINDS + ("rebind",):
         c = by_kind.get(k, Counter())
         n = sum(c.values())
         if n:
@@ -664,7 +752,17 @@ def write_report(out: Path, args, files, counts, by_kind, by_seed, failures, sec
         t = sum(c.values())
         lines.append(f"| `{n}` | {t} | {c.get(0, 0)} | {c.get(3, 0)} | "
                      f"{t - c.get(0, 0) - c.get(3, 0)} |")
-    lines += ["", "## Failures", ""]
+    lines += ["", "## recheck outcomes per mutation kind (certificate files)", "",
+              "| mutation | files | VERIFIED (0) | NOT VERIFIED (1) | refused (3) | "
+              "solver failure or UNKNOWN (4) |", "|---|---|---|---|---|---|"]
+    for k in MUTATION_KINDS + ("rebind",):
+        c = recheck_kind.get(k, Counter())
+        if sum(c.values()):
+            lines.append(f"| {k} | {sum(c.values())} | {c.get(0, 0)} | {c.get(1, 0)} | "
+                         f"{c.get(3, 0)} | {c.get(4, 0)} |")
+    lines += ["", "Every recheck VERIFIED was also spot-checked by sampling the four obligations "
+              "in floating point (20000 points of B, 2000 of I and its corners).",
+              "", "## Failures", ""]
     if not failures:
         lines.append("None.")
     for f in failures[:100]:

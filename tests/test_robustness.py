@@ -303,6 +303,53 @@ def _check_mutated_with(seeds, name, ch, capsys, kind):
     assert not marker.exists()
 
 
+@settings(max_examples=25, **SETTINGS)
+@given(data=st.data())
+def test_rebound_certificate_is_rechecked_never_crashes(seeds, data, capsys):
+    """The policy a certificate proves is mutated and the hashes updated: recheck re-proves
+    it and answers with a verdict line (0, 1), a refusal (3) or a solver failure (4); a
+    VERIFIED survives sampling of the four obligations."""
+    name = _certificate_seed(seeds)
+    cert_path = seeds[name][1]
+    marker = cert_path.parent / MARKER
+    _, raw = fuzz_files.rebind(cert_path, fuzz_files.DataChooser(data), marker)
+    case = cert_path.with_name(f"case.{cert_path.name}")
+    case.write_bytes(raw)
+    capsys.readouterr()
+    code = cli.main(["recheck", str(case)])
+    cap = capsys.readouterr()
+    assert code in (0, 1, 3, 4), (code, cap.out, cap.err)
+    assert "Traceback" not in cap.err and "internal error" not in cap.err, cap.err
+    assert len(cap.out.strip().splitlines()) == 1 and cap.out.startswith(str(case)), cap.out
+    if code == 0:
+        assert fuzz_files.spot_check(case) is None
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("edit", ["ragged P", "huge P", "huge center", "huge integer"])
+def test_certificate_numbers_refused(seeds, capsys, edit):
+    """Found by the fuzzer: these were internal errors (exit 4)."""
+    name = _certificate_seed(seeds)
+    cert_path = seeds[name][1]
+    d = json.loads(cert_path.read_text())
+    if edit == "ragged P":
+        d["V"]["P"][0].append(1.0)
+    elif edit == "huge P":
+        d["V"]["P"][0][1] = d["V"]["P"][1][0] = 1e308
+    elif edit == "huge center":
+        d["V"]["center"][0] = 1e308
+    else:
+        d["box"]["hi"][0] = 10**400
+    case = cert_path.with_name(f"case.{cert_path.name}")
+    case.write_text(json.dumps(d))
+    for argv in (["validate", str(case)], ["recheck", str(case)]):
+        capsys.readouterr()
+        code = cli.main(argv)
+        cap = capsys.readouterr()
+        assert code == 3, (edit, argv, cap.out, cap.err)
+        assert "internal error" not in cap.err
+
+
 def test_unreadable_and_endless_problem_paths_are_refused(seeds, tmp_path, capsys):
     """A policy naming /proc/self/pagemap (reports size 0, reads fail or never end) or a
     device: refused in one line, without reading without bound."""
