@@ -15,9 +15,15 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# The main job: learn the one-car policy from the MPC (the paper's loop, 10^6
+# simulations per candidate), then check it: falsifier, then a Lyapunov proof.
+# check exits 0 (VERIFIED) or 2 (LIKELY CORRECT / UNKNOWN): both end the demo.
 demo: $(STAMP)
+	mkdir -p out
 	$(BIN)/fpl-verify validate examples/car.json
-	$(BIN)/fpl-verify falsify examples/car.policy.json
+	$(BIN)/fpl-verify learn examples/car.json -o out/car.policy.json
+	$(BIN)/fpl-verify check out/car.policy.json --certificate out/car.certificate.json; \
+	  rc=$$?; [ $$rc -eq 0 ] || [ $$rc -eq 2 ]
 
 lint: $(STAMP)
 	$(BIN)/ruff check fpl_verify solvers tests benchmarks examples
