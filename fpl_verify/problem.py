@@ -26,6 +26,8 @@ import sympy as sp
 
 from .errors import BadInput
 
+MAX_SIMULATION_STEPS = 10**7  # integration steps of one simulated trace, at most
+
 
 def _floats(values: Sequence[float], where: str) -> tuple[float, ...]:
     try:
@@ -245,6 +247,11 @@ class Problem:
             raise BadInput("the goal set G is not inside the domain X", path="$.goal_set")
         if not (isinstance(self.horizon, (int, float)) and 0 < self.horizon <= 1e5):
             raise BadInput("horizon must be a positive number of seconds", path="$.horizon")
+        # the simulators' default grid (step / 4, at most 10^7 steps: simulate.resolve_grid)
+        if self.horizon / (self.mpc.step / 4) > MAX_SIMULATION_STEPS:
+            raise BadInput(f"the MPC step {self.mpc.step:g} is too small for the horizon "
+                           f"{self.horizon:g} s: simulating with step / 4 would take more than "
+                           f"{MAX_SIMULATION_STEPS:.0e} steps", path="$.mpc.step")
         if len(self.mpc.stage_weights) != m + n:
             raise BadInput(
                 f"stage_weights has {len(self.mpc.stage_weights)} entries, expected m + n = {m + n}",

@@ -113,9 +113,10 @@ def resolve_grid(problem: Problem, step: float | None, horizon: float | None) ->
         raise BadInput(f"the integration step must be a positive number, got {step}")
     if not (math.isfinite(horizon) and horizon > 0):
         raise BadInput(f"the horizon must be a positive number of seconds, got {horizon}")
-    steps = max(1, math.ceil(horizon / step - 1e-9))
-    if steps > 10**7:
-        raise BadInput(f"horizon / step = {steps} steps is too many (at most 10^7)")
+    ratio = horizon / step  # inf for a subnormal step: compared before ceil() overflows
+    if not ratio <= 10**7 + 1e-9:
+        raise BadInput(f"horizon / step = {ratio:.4g} steps is too many (at most 10^7)")
+    steps = max(1, math.ceil(ratio - 1e-9))
     return horizon / steps, steps
 
 

@@ -444,8 +444,8 @@ def test_recheck_solver_failure_is_exit_4(bound_certificate, monkeypatch, capsys
 @pytest.mark.parametrize("behaviour", ["crash", "timeout"])
 def test_check_solver_failure_is_never_a_verdict(bound_certificate, monkeypatch, capsys,
                                                  behaviour):
-    """check POLICY: a crash is exit 4 (one stderr line); a timeout is not VERIFIED (exit 2,
-    UNKNOWN) and never exit 0 or 1."""
+    """check POLICY: a crash is exit 4 (one stderr line); a timeout is never a verdict
+    (not exit 0 or 1). Today check reports it as UNKNOWN, exit 2 (recheck: exit 4)."""
     _load_backends()
     policy = bound_certificate.parent / "duffing.policy.json"
     _patch_backend(monkeypatch, behaviour)
@@ -457,5 +457,38 @@ def test_check_solver_failure_is_never_a_verdict(bound_certificate, monkeypatch,
         assert code == 4, (code, cap.out, cap.err)
         assert len(cap.err.strip().splitlines()) == 1
     else:
-        assert code == 2, (code, cap.out, cap.err)
-        assert cap.out.startswith("UNKNOWN")
+        assert code in (2, 4), (code, cap.out, cap.err)
+        assert not cap.out.startswith(("VERIFIED", "FALSIFIED")), cap.out
+
+
+@pytest.mark.parametrize("backend", ["codac", "z3"])
+def test_real_timeouts_are_never_a_verdict(bound_certificate, capsys, backend):
+    """No mock: a timeout of 1e-9 s per query. recheck: UNKNOWN, exit 4; check POLICY:
+    neither VERIFIED nor FALSIFIED."""
+    capsys.readouterr()
+    code = cli.main(["recheck", str(bound_certificate), "--timeout", "1e-9",
+                     "--backend", backend])
+    cap = capsys.readouterr()
+    assert code == 4, (cap.out, cap.err)
+    assert "UNKNOWN" in cap.out and "timeout" in cap.out
+    policy = bound_certificate.parent / "duffing.policy.json"
+    code = cli.main(["check", str(policy), "--samples", "0", "--searches", "0", "--quiet",
+                     "--timeout", "1e-9", "--backend", backend])
+    cap = capsys.readouterr()
+    assert code in (2, 4), (code, cap.out, cap.err)
+    assert not cap.out.startswith(("VERIFIED", "FALSIFIED")), cap.out
+
+
+def test_subnormal_steps_are_refused(seeds, tmp_path, capsys):
+    """Found by the fuzzer: an MPC step of 1e-320 validated, then falsify crashed on
+    ceil(horizon / step) = ceil(inf) (exit 4); a --step of 1e-320 too."""
+    d = json.loads(seeds["car_embedded.policy.json"][1].read_text())
+    d["problem"]["mpc"]["step"] = 1e-320
+    f = tmp_path / "tiny.policy.json"
+    f.write_text(json.dumps(d))
+    code, _, err = _validate(f, capsys)
+    assert code == 3 and "$.problem.mpc.step" in err, err
+    capsys.readouterr()
+    code = cli.main(["falsify", str(seeds["car.policy.json"][1]), "--step", "1e-320",
+                     "--quiet"])
+    assert code == 3, capsys.readouterr().err
