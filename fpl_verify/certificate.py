@@ -7,13 +7,15 @@ margin ``eps > 0``. With ``S = {x in B : V(x) <= c_out}`` the four obligations a
 * start:    I is inside S (``I within B`` on the bounds, and no x in I has V > c_out);
 * wall:     no x on a face of B has V <= c_out (and B lies inside X, on the bounds);
 * goal:     no x in B with V <= c_in lies outside G (one query per face of G);
-* decrease: no x in B with c_in <= V <= c_out has ``grad V(x) . f(x) > -eps``.
+* decrease: no x in B with c_in <= V <= c_out has
+  ``grad V(x) . f(x) > -eps - rate (V(x) - c_in)`` (``rate >= 0``; 0 is the plain form).
 
 Each is a list of conjunctive :class:`~fpl_verify.solvers.query.Query` objects that
 must all be unsat. Together: a trace from I cannot leave S through a face of B
 (wall) or through V = c_out (decrease), V falls at rate at least eps while
 c_in <= V, so it reaches ``{V <= c_in} within S``, which lies in G (goal), within
-``(c_out - c_in) / eps`` time units.
+``(c_out - c_in) / eps`` time units; with ``rate > 0`` ``W = V - c_in + eps/rate``
+obeys ``W' <= -rate W``, which gives the bound ``ln(1 + rate (c_out - c_in) / eps) / rate``.
 
 Numbers: the box bounds enter the queries as the exact rational value of their
 double (the variable bounds of every query are those doubles); the levels and
@@ -26,6 +28,7 @@ dyadic grid): exact solvers such as z3 slow down badly on long rationals.
 from __future__ import annotations
 
 import datetime as _dt
+import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -175,9 +178,10 @@ class Certificate:
     policy_sha256: str | None = None
     problem_sha256: str | None = None
     provenance: Mapping = field(default_factory=dict)
+    rate: float = 0.0  # the decrease's proportional part (see the module docstring)
 
     def __post_init__(self):
-        for name in ("c_in", "c_out", "eps"):
+        for name in ("c_in", "c_out", "eps", "rate"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v)):
                 raise BadInput(f"{name} must be a finite number", path=f"$.{name}")
@@ -187,6 +191,8 @@ class Certificate:
                            f"c_out = {self.c_out})", path="$.c_in")
         if not self.eps > 0:
             raise BadInput(f"eps must be positive, got {self.eps}", path="$.eps")
+        if self.rate < 0:
+            raise BadInput(f"rate must be non-negative, got {self.rate}", path="$.rate")
         if self.box.dim != len(self.states):
             raise BadInput(f"box has dimension {self.box.dim}, expected {len(self.states)}",
                            path="$.box")
@@ -204,12 +210,13 @@ class Certificate:
     # --- construction ---
     @classmethod
     def quadratic(cls, states: Sequence[sp.Symbol], P: np.ndarray, center: Sequence[float],
-                  box: Box, c_in: float, c_out: float, eps: float, origin: str = "") -> Certificate:
+                  box: Box, c_in: float, c_out: float, eps: float, origin: str = "",
+                  rate: float = 0.0) -> Certificate:
         """V = (x - center)' P (x - center), its text canonical (it round-trips the file)."""
         P = 0.5 * (np.asarray(P, float) + np.asarray(P, float).T)
         center = tuple(float(c) for c in center)
         V = quadratic_form(states, P, center)
-        return cls(tuple(states), V, box, c_in, c_out, eps, P, center, origin)
+        return cls(tuple(states), V, box, c_in, c_out, eps, P, center, origin, rate=rate)
 
     def with_results(self, results: Sequence[ObligationResult], *, backend: str,
                      backend_version: str, delta: float, timeout: float) -> Certificate:
@@ -230,8 +237,12 @@ class Certificate:
 
     @property
     def reach_time(self) -> float:
-        """The bound (c_out - c_in) / eps on the time to reach {V <= c_in} within G."""
-        return (self.c_out - self.c_in) / self.eps
+        """The bound on the time to reach {V <= c_in} (inside G): (c_out - c_in) / eps,
+        or ln(1 + rate (c_out - c_in) / eps) / rate when rate > 0."""
+        gap = self.c_out - self.c_in
+        if self.rate > 0:
+            return math.log1p(self.rate * gap / self.eps) / self.rate
+        return gap / self.eps
 
     @property
     def verdict(self) -> str:
@@ -260,6 +271,7 @@ class Certificate:
             "c_in": self.c_in,
             "c_out": self.c_out,
             "eps": self.eps,
+            "rate": self.rate,
             "reach_time": self.reach_time,
             "solver": {"backend": self.backend, "version": self.backend_version,
                        "delta": self.delta, "timeout": self.timeout},
@@ -399,7 +411,7 @@ def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr] | Sequ
     V = cert.V.xreplace(dict(zip(cert.states, xs)))
     n = len(xs)
     B, I, G, X = cert.box, problem.initial_set, problem.goal_set, problem.domain
-    c_in, c_out, eps = map(decimal_number, (cert.c_in, cert.c_out, cert.eps))
+    c_in, c_out, eps, rate = map(decimal_number, (cert.c_in, cert.c_out, cert.eps, cert.rate))
     out: list[Obligation] = []
 
     # start: I within B (exact), and no x in I with V(x) > c_out.
@@ -462,14 +474,15 @@ def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr] | Sequ
             out.append(Obligation("goal", name, Query(
                 xs, tuple(lo), tuple(hi), (rel, Constraint(V - c_in, "<=")), name)))
 
-    # decrease: no x in B with c_in <= V <= c_out and grad V . f > -eps.
+    # decrease: no x in B with c_in <= V <= c_out and grad V . f > -eps - rate (V - c_in).
+    margin = eps + rate * (V - c_in) if rate != 0 else eps
     pieces = list(f) if f and isinstance(f[0], Piece) else [Piece("", tuple(f))]
     for piece in pieces:
         name = f"decrease[{piece.label}]" if piece.label else "decrease"
         Vdot = derivative(V, xs, piece.f)
         out.append(Obligation("decrease", name, Query(xs, B.lo, B.hi, piece.region + (
             Constraint(c_in - V, "<="), Constraint(V - c_out, "<="),
-            Constraint(Vdot + eps, ">")), name)))
+            Constraint(Vdot + margin, ">")), name)))
     return out
 
 
@@ -530,7 +543,8 @@ def certificate_from_dict(d: Mapping, file: str | None = None) -> Certificate:
             states, V, box, d["c_in"], d["c_out"], d["eps"], P, center, d["V"].get("origin", ""),
             solver["backend"], solver["version"], float(solver["delta"]),
             float(solver["timeout"]), results, d["policy"].get("path"),
-            d["policy"].get("sha256"), d["problem"].get("sha256"), d.get("provenance", {}))
+            d["policy"].get("sha256"), d["problem"].get("sha256"), d.get("provenance", {}),
+            d.get("rate", 0.0))
     except BadInput as exc:
         raise exc.located(file=file) from None
 

@@ -65,6 +65,7 @@ START_MARGIN = 1.001  # c_out: this factor above V's maximum over I
 BOX_MARGIN = 1.02  # B: the sublevel set's bounding box, enlarged by this factor
 DOMAIN_SHRINK = 0.97  # the SDP keeps {V <= 1} inside this fraction of X
 EPS_FRACTION = 0.5  # eps: this fraction of the smallest sampled decrease
+RATE_FRACTION = 0.5  # rate: this fraction of the largest the samples allow
 
 
 # --- the closed loop, numerically ---------------------------------------------------------
@@ -316,8 +317,21 @@ def screen_quadratic(policy: Policy, P: np.ndarray, center: np.ndarray, origin: 
                          f"(max grad V . f = {worst:.4g} at x = {_fmt(Z[order[0]])})",
                          Z[order])
     eps = round_sig(EPS_FRACTION * -worst, 3, "down")
-    cert = Certificate.quadratic(problem.states, P, center, B, c_in, c_out, eps, origin)
+    Vz = np.einsum("bi,ij,bj->b", D, P, D)
+    rate = margin_rate(Vdot, Vz, c_in, eps)
+    cert = Certificate.quadratic(problem.states, P, center, B, c_in, c_out, eps, origin, rate)
     return Screening(origin, cert)
+
+
+def margin_rate(Vdot: np.ndarray, V: np.ndarray, c_in: float, eps: float) -> float:
+    """The rate of the decrease condition ``V' <= -eps - rate (V - c_in)``: this fraction of
+    the largest one the annulus samples allow (rounded down; 0 if none)."""
+    above = V > c_in * (1 + 1e-6)
+    if not above.any():
+        return 0.0
+    ratios = (-Vdot[above] - eps) / (V[above] - c_in)
+    r = RATE_FRACTION * float(np.min(ratios))
+    return round_sig(r, 3, "down") if r > 0 and math.isfinite(r) else 0.0
 
 
 def _fmt(x) -> str:
@@ -644,7 +658,8 @@ def user_certificate(policy: Policy, V: sp.Expr | str, *, rng: np.random.Generat
                 if scr.certificate is None:
                     return scr.reason
                 c = scr.certificate
-                return Certificate(tuple(xs), V, c.box, c.c_in, c.c_out, c.eps, origin="user")
+                return Certificate(tuple(xs), V, c.box, c.c_in, c.c_out, c.eps, origin="user",
+                                   rate=c.rate)
         except np.linalg.LinAlgError:
             pass
     from .certificate import _lambdified
@@ -693,9 +708,9 @@ def user_certificate(policy: Policy, V: sp.Expr | str, *, rng: np.random.Generat
     if d.max() >= 0:
         return (f"V increases at sampled points of the annulus (max grad V . f = "
                 f"{d.max():.4g} at x = {_fmt(Z[np.argmax(d)])})")
-    return Certificate(tuple(xs), V, B, c_in, c_out,
-                       round_sig(EPS_FRACTION * float(-d.max()), 3, "down"),
-                       origin="user")
+    eps = round_sig(EPS_FRACTION * float(-d.max()), 3, "down")
+    return Certificate(tuple(xs), V, B, c_in, c_out, eps, origin="user",
+                       rate=margin_rate(d, fV(Z), c_in, eps))
 
 
 def derivative_fn(policy: Policy, V: sp.Expr) -> Callable[[np.ndarray], np.ndarray]:
@@ -731,7 +746,7 @@ class Attempt:
             self.certificate.results else "SCREENED OUT"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class VerificationResult:
     verdict: str  # VERIFIED, NOT VERIFIED (counterexamples), UNKNOWN
     certificate: Certificate | None  # the proof, or the last checked candidate
@@ -739,6 +754,9 @@ class VerificationResult:
     attempts: tuple[Attempt, ...] = ()
     seconds: float = 0.0
     backend: str = DEFAULT_BACKEND
+    # (k, n) states where synthesis failed without a solver candidate (V increasing at a
+    # sampled point, the unstable direction at the equilibrium, a trace's start state)
+    hints: np.ndarray | None = None
 
     @property
     def verified(self) -> bool:
@@ -752,16 +770,19 @@ class VerificationResult:
                      if r.status == CANDIDATE and r.point is not None)
 
     def abstract_states(self) -> np.ndarray:
-        """The counterexample points as states (k, n), for the learning loop."""
-        pts = [r.point for r in self.counterexamples()]
-        n = self.certificate.box.dim if self.certificate is not None else 0
-        return np.array(pts, float).reshape(-1, n)
+        """The counterexample points, then the hints, as states (k, n) for the learning
+        loop (abstract: no trace needs to pass there)."""
+        pts = [np.asarray(r.point, float) for r in self.counterexamples()]
+        if self.hints is not None:
+            pts += list(np.asarray(self.hints, float))
+        return np.array(pts, float) if pts else np.zeros((0, 0))
 
     def summary(self) -> str:
         if self.verified:
             c = self.certificate
             return (f"VERIFIED by {c.backend} (delta {c.delta:g}): {c.kind} V ({c.origin}), "
-                    f"c_in {c.c_in:.4g} < c_out {c.c_out:.4g}, eps {c.eps:.3g}: every trace "
+                    f"c_in {c.c_in:.4g} < c_out {c.c_out:.4g}, eps {c.eps:.3g}, rate "
+                    f"{c.rate:.3g}: every trace "
                     f"from I reaches G within {c.reach_time:.4g} s; "
                     f"{len(c.results)} obligations in {c.seconds:.1f}s")
         return f"{self.verdict}: {self.reason}"
@@ -807,9 +828,12 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
         return check_certificate(cert, policy, backend=backend, delta=delta, timeout=timeout,
                                  workers=workers, split=split, progress=say)
 
+    hints: list[np.ndarray] = []
+
     def finish(verdict: str, cert: Certificate | None, reason: str) -> VerificationResult:
+        h = np.array(hints[-20:], float).reshape(-1, policy.problem.n) if hints else None
         return VerificationResult(verdict, cert, reason, tuple(attempts),
-                                  time.perf_counter() - t0, backend)
+                                  time.perf_counter() - t0, backend, h)
 
     if V is not None:
         cert = user_certificate(policy, V, rng=rng, samples=samples)
@@ -827,6 +851,9 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
     eig = np.linalg.eigvals(A_cl)
     if np.max(eig.real) >= 0:
         k = int(np.argmax(eig.real))
+        w = np.linalg.eig(A_cl)[1][:, k].real
+        w = w / max(np.max(np.abs(w) / (0.5 * policy.problem.goal_set.width)), 1e-300)
+        hints += [center + w, center - w]
         return finish(NOT_VERIFIED, None,
                       f"the closed loop's linearisation at its equilibrium {_fmt(center)} has "
                       f"the eigenvalue {eig[k]:.4g} with non-negative real part: the "
@@ -835,6 +862,7 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
     tube = simulate_tube(policy, rng)
     if tube.left is not None:
         x0, t, x = tube.left
+        hints.append(np.asarray(x0, float))
         return finish(UNKNOWN_VERDICT, None,
                       f"the simulated trace from x0 = {_fmt(x0)} leaves the domain X at "
                       f"t = {t:.3g} s (x = {_fmt(x)}): a certificate's S must contain every "
@@ -854,6 +882,7 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
             attempts.append(Attempt(origin, None, scr.reason))
             if len(scr.violations):
                 pool = np.vstack([pool, scr.violations[:20]])
+                hints.extend(scr.violations[:3])
             continue
         last = check(scr.certificate)
         sent += 1
@@ -880,6 +909,7 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
             attempts.append(Attempt(origin, None, scr.reason))
             if not len(scr.violations):
                 break
+            hints.extend(scr.violations[:3])
             pool = np.vstack([pool, scr.violations[:30]])
             continue
         last = check(scr.certificate)

@@ -282,3 +282,17 @@ def test_round_sig_rounds_in_the_asked_direction(x, digits):
     from decimal import Decimal
 
     assert len(Decimal(repr(near)).normalize().as_tuple().digits) <= digits  # short text
+
+
+def test_formal_loop_verifier(duffing_problem):
+    from fpl_verify.verifier import FormalLoopVerifier
+
+    v = FormalLoopVerifier(backend="codac", timeout=30, rounds=1)
+    good = v(_duffing(duffing_problem), seed=0)
+    assert good.accepted and good.kind == "trace"
+    bad = v(_duffing(duffing_problem, [[0.0, 2.75, 2.75]]), seed=0)
+    assert not bad.accepted and bad.kind == "abstract"
+    assert bad.traces and all(t.shape == (1, 2) for t in bad.traces)
+    # the hints lie near the equilibrium, inside the domain
+    pts = np.vstack(bad.traces)
+    assert duffing_problem.domain.contains(pts).all()
