@@ -248,7 +248,7 @@ class Problem:
         if not (isinstance(self.horizon, (int, float)) and 0 < self.horizon <= 1e5):
             raise BadInput("horizon must be a positive number of seconds", path="$.horizon")
         # the simulators' default grid (step / 4, at most 10^7 steps: simulate.resolve_grid)
-        if self.horizon / (self.mpc.step / 4) > MAX_SIMULATION_STEPS:
+        if 4 * self.horizon > MAX_SIMULATION_STEPS * self.mpc.step:  # (no step / 4 = 0)
             raise BadInput(f"the MPC step {self.mpc.step:g} is too small for the horizon "
                            f"{self.horizon:g} s: simulating with step / 4 would take more than "
                            f"{MAX_SIMULATION_STEPS:.0e} steps", path="$.mpc.step")

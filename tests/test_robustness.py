@@ -93,13 +93,13 @@ def _check_accepted(text, e):
     assert isinstance(e, sp.Basic)
     assert e.free_symbols <= set(SYMS.values()), (text, e.free_symbols)
     # every name in the text is declared, a function or a constant
-    names = fuzz_files_names(text)
+    names = _names_in(text)
     assert names <= set(SYMS) | RESERVED, (text, names)
     # what was accepted prints back into the grammar and parses again
     assert parse(to_text(e), SYMS).free_symbols == e.free_symbols
 
 
-def fuzz_files_names(text: str) -> set[str]:
+def _names_in(text: str) -> set[str]:
     import re
 
     return set(re.findall(r"[A-Za-z_][A-Za-z0-9_]*", re.sub(r"\d+\.?\d*[eE][+-]?\d+", "", text)))
@@ -479,11 +479,12 @@ def test_real_timeouts_are_never_a_verdict(bound_certificate, capsys, backend):
     assert not cap.out.startswith(("VERIFIED", "FALSIFIED")), cap.out
 
 
-def test_subnormal_steps_are_refused(seeds, tmp_path, capsys):
+@pytest.mark.parametrize("step", [1e-320, 5e-324])
+def test_subnormal_steps_are_refused(seeds, tmp_path, capsys, step):
     """Found by the fuzzer: an MPC step of 1e-320 validated, then falsify crashed on
-    ceil(horizon / step) = ceil(inf) (exit 4); a --step of 1e-320 too."""
+    ceil(horizon / step) = ceil(inf) (exit 4); 5e-324 / 4 is 0; a --step of 1e-320 too."""
     d = json.loads(seeds["car_embedded.policy.json"][1].read_text())
-    d["problem"]["mpc"]["step"] = 1e-320
+    d["problem"]["mpc"]["step"] = step
     f = tmp_path / "tiny.policy.json"
     f.write_text(json.dumps(d))
     code, _, err = _validate(f, capsys)
