@@ -296,10 +296,23 @@ def sample_annulus_quadratic(P: np.ndarray, center: np.ndarray, c_in: float, c_o
 
 
 def screen_quadratic(policy: Policy, P: np.ndarray, center: np.ndarray, origin: str,
-                     rng: np.random.Generator, count: int = 20000) -> Screening:
-    """Levels, box and eps for a quadratic V, checked on ``count`` annulus samples."""
+                     rng: np.random.Generator, count: int = 20000, *,
+                     proportional: bool = True) -> Screening:
+    """Levels, box, eps (and rate, if ``proportional``) for a quadratic V, checked on
+    ``count`` annulus samples. P's entries are kept to 3 significant digits when that
+    survives the samples (exact solvers are much faster on short numbers), else 6."""
+    first = _screen(policy, tidy_matrix(P, 3), tidy_vector(center), origin, rng, count,
+                    proportional)
+    if first.certificate is not None:
+        return first
+    second = _screen(policy, tidy_matrix(P, 6), tidy_vector(center), origin, rng, count,
+                     proportional)
+    return second if second.certificate is not None or not len(first.violations) else first
+
+
+def _screen(policy: Policy, P: np.ndarray, center: np.ndarray, origin: str,
+            rng: np.random.Generator, count: int, proportional: bool) -> Screening:
     problem = policy.problem
-    P, center = tidy_matrix(P), tidy_vector(center)
     lv = quadratic_levels(problem, P, center)
     if isinstance(lv, str):
         return Screening(origin, None, lv)
@@ -318,7 +331,7 @@ def screen_quadratic(policy: Policy, P: np.ndarray, center: np.ndarray, origin: 
                          Z[order])
     eps = round_sig(EPS_FRACTION * -worst, 3, "down")
     Vz = np.einsum("bi,ij,bj->b", D, P, D)
-    rate = margin_rate(Vdot, Vz, c_in, eps)
+    rate = margin_rate(Vdot, Vz, c_in, eps) if proportional else 0.0
     cert = Certificate.quadratic(problem.states, P, center, B, c_in, c_out, eps, origin, rate)
     return Screening(origin, cert)
 
@@ -846,6 +859,9 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
         return finish(cert.verdict, cert, "" if cert.verdict == VERIFIED else
                       _failure_reason(cert))
 
+    # The proportional decrease gives a short reach-time bound but costs exact solvers
+    # dearly, and codac too past 3 states (measured on the car: 745k boxes against 540k).
+    proportional = backend in ("codac", "dreal") and policy.problem.n <= 3
     center = closed_loop_equilibrium(policy)
     A_cl = closed_loop_jacobian(policy, center)
     eig = np.linalg.eigvals(A_cl)
@@ -876,7 +892,8 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
         np.zeros((0, policy.problem.n))
     sent = 0
     for origin, P in lyapunov_candidates(policy, center, A_cl):
-        scr = screen_quadratic(policy, P, center, origin, rng, samples)
+        scr = screen_quadratic(policy, P, center, origin, rng, samples,
+                               proportional=proportional)
         if scr.certificate is None:
             say(f"{origin}: screened out: {scr.reason}")
             attempts.append(Attempt(origin, None, scr.reason))
@@ -903,7 +920,8 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
             break
         P, rate = sol
         origin = f"sdp(rate {rate:.3g}, {len(pool)} points)"
-        scr = screen_quadratic(policy, P, center, origin, rng, samples)
+        scr = screen_quadratic(policy, P, center, origin, rng, samples,
+                               proportional=proportional)
         if scr.certificate is None:
             say(f"{origin}: screened out: {scr.reason}")
             attempts.append(Attempt(origin, None, scr.reason))
