@@ -132,8 +132,21 @@ def car_small(timeout: float) -> dict:
             a = solve_guarded(be, query, delta=1e-3, timeout=timeout)
             split[procs] = {"answer": a.status, "seconds": round(time.perf_counter() - t0, 3),
                             "boxes": a.stats.get("boxes")}
+        # the verifier's own split: the piece's box cut into 8, over 2 worker processes
+        from fpl_verify.certificate import Obligation
+        from fpl_verify.verifier import solve_obligations
+
+        t0 = time.perf_counter()
+        ob = Obligation("decrease", hardest, query)
+        r = solve_obligations([ob], "codac", timeout=timeout, workers=2, split=8)[0]
+        split["boxes8_workers2"] = {"answer": r.status,
+                                    "seconds": round(time.perf_counter() - t0, 3),
+                                    "boxes": r.stats.get("boxes")}
         if split[1]["answer"] == split[2]["answer"] == "unsat":
             split["speedup_2_over_1"] = round(split[1]["seconds"] / split[2]["seconds"], 3)
+        if split[1]["answer"] == r.status == "unsat":
+            split["speedup_split8_over_1"] = round(
+                split[1]["seconds"] / split["boxes8_workers2"]["seconds"], 3)
         out["work_split"] = {"query": hardest, **{str(k): v for k, v in split.items()}}
         print(f"\nwork split on {hardest}: {json.dumps(out['work_split'])}")
     return out

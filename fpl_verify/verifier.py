@@ -472,7 +472,19 @@ def solve_guarded(be, query: Query, *, delta: float, timeout: float) -> Answer:
 
 
 def _solve_one(backend_name: str, query: Query, delta: float, timeout: float) -> Answer:
-    return solve_guarded(get_backend_guarded(backend_name), query, delta=delta, timeout=timeout)
+    """One query in a worker process (codac on one process: the pool is the split)."""
+    if backend_name == "codac":
+        from .solvers import get_backend
+        from .solvers.rounding import get_mode, set_mode
+
+        before = get_mode()
+        try:
+            be = get_backend("codac", processes=1)
+        finally:
+            set_mode(before)
+    else:
+        be = get_backend_guarded(backend_name)
+    return solve_guarded(be, query, delta=delta, timeout=timeout)
 
 
 def split_query(query: Query, parts: int) -> list[Query]:
