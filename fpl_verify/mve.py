@@ -64,7 +64,7 @@ _TAU = 0.99
 # polytopes in benchmarks/mve.py touched 2.7K-4.5K rows).
 _WS_FACTOR = 5.0
 # Stop when the merit max(gap / K, residual) has not halved for this many iterations.
-_STALL = 6
+_STALL = 25
 
 __all__ = [
     "Ellipsoid",
