@@ -19,11 +19,23 @@ Synthesis, in order (DESIGN.md section 3):
    backend's candidate points are the counterexamples that grow the sample set;
 3. or a V the user gives (text in the file grammar).
 
+Before any of this, traces from I are simulated (RK4, the corners of I first): a
+certificate's S must contain all of them inside X, so a trace that leaves X ends
+the search with that reason, and the traces' states seed the SDP.
+
 Levels for a quadratic V are closed forms: ``c_in = min_i g_i^2 / (P^-1)_ii``
 (the largest ellipsoid in G, shrunk), ``c_out = max`` of V over I's corners
 (exact: V is convex), B = the ellipsoid's bounding box ``x_c +- sqrt(c_out
 (P^-1)_ii)`` (enlarged slightly, refused if it leaves X); eps is half the
-smallest decrease found by sampling the annulus.
+smallest decrease found by sampling the annulus (and, for interval backends on
+up to 3 states, a proportional part ``rate`` for a logarithmic reach-time bound).
+Every number is kept short (P to 3 or 6 significant digits, levels to 4, B on a
+dyadic grid): z3 is many times slower on long rationals.
+
+Every candidate is screened by sampling first; only survivors reach a backend.
+The verdict is VERIFIED only when every obligation query is unsat from a sound
+backend; a candidate answer is an abstract counterexample (reported with the
+obligation evaluated there in floating point); unknown answers give UNKNOWN.
 """
 
 from __future__ import annotations
