@@ -27,7 +27,7 @@ The mutation engine (``mutate``) takes a *chooser* so that the same code serves
 this seeded benchmark (``RandomChooser``) and the hypothesis tests
 (tests/test_robustness.py draws through ``hypothesis`` instead).
 
-Run (about 15-25 minutes on 2 busy cores; writes benchmarks/results/fuzz.md)::
+Run (about 10 minutes on 2 busy cores; writes benchmarks/results/fuzz.md)::
 
     .venv/bin/python benchmarks/fuzz_files.py --cases 10000 --seed 0
 """
@@ -592,6 +592,7 @@ def spot_check(cert_path: Path, samples: int = 20000) -> str | None:
 
 def run_subprocess(path: Path, timeout: float) -> dict:
     env = dict(os.environ, FPL_VERIFY_DEBUG="0")
+    t0 = time.perf_counter()
     try:
         p = subprocess.run([sys.executable, "-m", "fpl_verify", "validate", str(path)],
                            capture_output=True, text=True, timeout=timeout + 30, env=env,
@@ -599,6 +600,7 @@ def run_subprocess(path: Path, timeout: float) -> dict:
         r = {"code": p.returncode, "out": p.stdout, "err": p.stderr, "escaped": ""}
     except subprocess.TimeoutExpired:
         r = {"code": "hang", "out": "", "err": "", "escaped": ""}
+    r["seconds"] = time.perf_counter() - t0
     bad = problems_of("validate", r)
     if isinstance(r["code"], int) and r["code"] < 0:
         bad.append(f"killed by signal {-r['code']}")

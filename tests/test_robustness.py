@@ -278,6 +278,17 @@ def test_mutated_certificate(seeds, data, capsys):
     _check_mutated(seeds, _certificate_seed(seeds), data, capsys)
 
 
+@settings(max_examples=30, **SETTINGS)
+@given(data=st.data())
+def test_mutated_shipped_proof(seeds, data, capsys):
+    """The certificates shipped in proofs/ (copied with examples/, so that their relative
+    references resolve)."""
+    names = sorted(n for n in seeds if n.startswith("proofs/") and seeds[n][0] == "certificate")
+    if not names:
+        pytest.skip("proofs/ holds no certificate")
+    _check_mutated(seeds, data.draw(st.sampled_from(names)), data, capsys)
+
+
 @pytest.mark.parametrize("kind", fuzz_files.MUTATION_KINDS)
 def test_every_mutation_kind_on_every_seed(seeds, kind, capsys):
     """Each mutation kind at least a few times on each seed (deterministic seeds)."""
