@@ -185,9 +185,18 @@ def chebyshev(A, b) -> tuple[np.ndarray | None, float]:
     cost = np.zeros(K + 1)
     cost[-1] = -1.0
     A_ub = np.hstack([An, np.ones((An.shape[0], 1))])
-    res = linprog(
-        cost, A_ub=A_ub, b_ub=bn, bounds=[(None, None)] * K + [(0, None)], method="highs"
-    )
+    bounds = [(None, None)] * K + [(0, None)]
+    res = linprog(cost, A_ub=A_ub, b_ub=bn, bounds=bounds, method="highs")
+    if res.status == 4 or (res.status != 0 and res.status not in (2, 3)):
+        # HiGHS gave up (seen: status 15, "model_status is Unknown" on a nearly empty
+        # 3-car polytope): try its dual simplex and its interior-point method.
+        for method in ("highs-ds", "highs-ipm"):
+            res = linprog(cost, A_ub=A_ub, b_ub=bn, bounds=bounds, method=method)
+            if res.status in (0, 2, 3):
+                break
+        else:
+            if "primal_status is Infeasible" in str(res.message):
+                return None, -math.inf  # every method finds no feasible point
     if res.status == 2:
         return None, -math.inf
     if res.status == 3:
