@@ -34,3 +34,25 @@ def duffing_problem():
     from fpl_verify.files import load_problem
 
     return load_problem(EXAMPLES / "duffing.json")
+
+
+@pytest.fixture(autouse=True)
+def _rounding_mode_is_restored():
+    """Every test must leave the FPU in round-to-nearest: ``import codac`` switches it
+    upward for the thread, which would make every later float computation round up."""
+    from fpl_verify.solvers.rounding import get_mode
+
+    before = get_mode()
+    yield
+    after = get_mode()
+    assert after == before, f"the test left the rounding mode at {after} (was {before})"
+
+
+def load_example(name: str):
+    """Import examples/<name>.py by path (a benchmark script may share its name)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"fpl_example_{name}", EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

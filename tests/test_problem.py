@@ -70,10 +70,9 @@ def test_rhs_batches_and_casadi_agree():
 
 def test_examples_python_and_json_compile_to_the_same_dynamics(car_problem, fan_problem,
                                                                duffing_problem):
-    import car
-    import ducted_fan
-    import duffing
+    from conftest import load_example
 
+    car, ducted_fan, duffing = (load_example(n) for n in ("car", "ducted_fan", "duffing"))
     rng = np.random.default_rng(2)
     for from_json, module in ((car_problem, car), (fan_problem, ducted_fan),
                               (duffing_problem, duffing)):
@@ -87,7 +86,9 @@ def test_examples_python_and_json_compile_to_the_same_dynamics(car_problem, fan_
 
 
 def test_car_cars_parameter():
-    import car
+    from conftest import load_example
+
+    car = load_example("car")
 
     p4 = car.make_problem(4)
     assert (p4.n, p4.m) == (16, 8)

@@ -211,8 +211,11 @@ def test_codac_encloses_decimal_constants():
     compiled = Compiled(q)
     codac = import_codac()
 
+    from fpl_verify.solvers.rounding import upward
+
     (_, g, _), = compiled.functions
-    v = g.eval(codac.IntervalVector([[0.0, 0.0]]))
+    with upward():  # codac computes in round-upward mode; the caller's mode comes back
+        v = g.eval(codac.IntervalVector([[0.0, 0.0]]))
     assert Fraction(v.lb()) < Fraction(-1, 10) < Fraction(v.ub())
 
 
