@@ -78,7 +78,8 @@ def write_table(rows: list[dict], args, path: Path) -> None:
     ]
     for r in rows:
         p = PAPER.get((r["cars"], r["K"]), ("-",) * 4)
-        speedup = f"{p[3] / r['total_s']:.0f}x" if p[3] != "-" and r["total_s"] > 0 else "-"
+        speedup = (f"{p[3] / r['total_s']:.0f}x" if p[3] != "-" and r["total_s"] > 0
+                   and r["outcome"] == "SUCCESS" else "-")  # only a finished row compares
         lines.append(
             f"{r['cars']} | {r['K']} | {r['kind']} | {r['outcome']} | {r['iterations']} | "
             f"{r['demonstrations']} | {r['witness_s']:.1f} | {r['falsify_s']:.1f} | "
