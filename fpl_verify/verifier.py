@@ -558,9 +558,22 @@ def _crashed(answer: Answer, backend_name: str) -> bool:
     return answer.status == UNKNOWN and answer.reason.startswith(f"{backend_name} failed:")
 
 
+def _work_split(backend: str, obls: Sequence[Obligation], workers: int | None,
+                split: int | None) -> tuple[int, int]:
+    """Defaults: codac queries of 3 or more states run on every core, each decrease query
+    cut into 4 boxes per core (measured on the car, 4 states, 2 cores: one process 230 s,
+    codac's own 2 processes 141 s, 8 boxes over 2 worker processes 120 s)."""
+    n = max((len(o.query.variables) for o in obls if o.query is not None), default=0)
+    if workers is None:
+        workers = (os.cpu_count() or 1) if backend == "codac" and n >= 3 else 1
+    if split is None:
+        split = 4 * workers if workers > 1 else 1
+    return max(1, int(workers)), max(1, int(split))
+
+
 def solve_obligations(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND, *,
                       delta: float = DEFAULT_DELTA, timeout: float = DEFAULT_TIMEOUT,
-                      workers: int = 1, split: int = 1,
+                      workers: int | None = None, split: int | None = None,
                       progress: Callable[[str], None] | None = None) -> list[ObligationResult]:
     """Answer every obligation: exact ones directly, queries through ``backend``.
 
@@ -568,6 +581,7 @@ def solve_obligations(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND
     decrease query's box into that many pieces (all must be unsat). A backend
     crash raises :class:`SolverFailure`; a refusal or timeout is an unknown answer."""
     be = get_backend_guarded(backend)
+    workers, split = _work_split(backend, obls, workers, split)
     results: dict[int, ObligationResult] = {}
     jobs: list[tuple[int, Query]] = []
     for k, ob in enumerate(obls):
@@ -644,7 +658,7 @@ def solve_obligations(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND
 
 def check_certificate(cert: Certificate, policy: Policy, *, backend: str = DEFAULT_BACKEND,
                       delta: float = DEFAULT_DELTA, timeout: float = DEFAULT_TIMEOUT,
-                      workers: int = 1, split: int = 1,
+                      workers: int | None = None, split: int | None = None,
                       progress: Callable[[str], None] | None = None) -> Certificate:
     """Prove (or refute) every obligation of ``cert`` for ``policy``'s closed loop.
     Returns the certificate with the answers, the backend, its version and delta."""
@@ -846,8 +860,9 @@ def _failure_reason(cert: Certificate) -> str:
 
 def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEFAULT_DELTA,
            timeout: float = DEFAULT_TIMEOUT, V: sp.Expr | str | None = None,
-           rounds: int = 4, samples: int = 20000, seed: int = 0, workers: int = 1,
-           split: int = 1, log: Callable[[str], None] | None = None) -> VerificationResult:
+           rounds: int = 4, samples: int = 20000, seed: int = 0, workers: int | None = None,
+           split: int | None = None, log: Callable[[str], None] | None = None
+           ) -> VerificationResult:
     """Find and prove a certificate for ``policy`` (see the module docstring).
 
     ``rounds`` bounds the candidates sent to the backend; ``samples`` the annulus
@@ -1067,7 +1082,8 @@ def load_bound(path: str | os.PathLike) -> tuple[Certificate, Policy]:
 
 
 def recheck(path: str | os.PathLike, *, backend: str | None = None, delta: float | None = None,
-            timeout: float | None = None, workers: int = 1, split: int = 1) -> RecheckResult:
+            timeout: float | None = None, workers: int | None = None,
+            split: int | None = None) -> RecheckResult:
     """Re-prove every obligation of a certificate file from the files alone (no synthesis).
     By default with the backend, delta and timeout the certificate records."""
     t0 = time.perf_counter()
