@@ -1,0 +1,253 @@
+"""Soundness corpus: certificates and policies made wrong are never VERIFIED; valid variations
+of the shipped duffing proof (proofs/duffing.cert.json) are VERIFIED, and the backends never
+contradict each other on a definite answer.
+
+Cases per backend (COUNTS, checked by test_case_counts): codac: 56 must-fail certificate
+checks + 6 must-fail verify() runs, 23 must-pass certificate checks + 4 must-pass verify()
+runs; z3 and cvc5 (each): the start/wall/goal obligations of the 56 + 23 certificate cases
+(their decrease queries on the shipped V's long rationals time out at 5 s, so they are left
+to codac), asserting the defect is found where it lies in those obligations (33 cases) and
+agreement with codac on every definite answer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fpl_verify.solvers import available_backends
+from fpl_verify.solvers.query import CANDIDATE, UNSAT
+
+from fpl_verify.certificate import (
+    VERIFIED,
+    Certificate,
+    load_certificate,
+    policy_obligations,
+    verdict_of,
+)
+from fpl_verify.files import load_policy
+from fpl_verify.problem import Box
+from fpl_verify.verifier import check_certificate, solve_obligations, verify
+
+ROOT = Path(__file__).resolve().parents[1]
+CERT = load_certificate(ROOT / "proofs" / "duffing.cert.json")
+POLICY = load_policy(ROOT / "proofs" / "duffing.policy.json")
+SMT = [b for b in ("z3", "cvc5") if available_backends()[b][0]]
+SMT_KINDS = ("start", "wall", "goal")  # polynomial queries the SMT backends decide quickly
+
+
+def _quad(P=None, center=None, cert=CERT, **kw) -> Certificate:
+    """The shipped certificate with another quadratic V (and/or other numbers)."""
+    args = dict(box=cert.box, c_in=cert.c_in, c_out=cert.c_out, eps=cert.eps, rate=cert.rate)
+    args.update(kw)
+    return Certificate.quadratic(cert.states, np.array(CERT.P if P is None else P),
+                                 CERT.center if center is None else center, args["box"],
+                                 args["c_in"], args["c_out"], args["eps"], "soundness",
+                                 rate=args["rate"])
+
+
+def _box(lo_scale=(1.0, 1.0), hi_scale=(1.0, 1.0)) -> Box:
+    lo, hi = np.array(CERT.box.lo), np.array(CERT.box.hi)
+    return Box(tuple(map(float, lo * lo_scale)), tuple(map(float, hi * hi_scale)))
+
+
+def _theta(scale=(1.0, 1.0, 1.0), add=(0.0, 0.0, 0.0)):
+    return replace(POLICY, theta=POLICY.theta * np.array(scale) + np.array(add))
+
+
+def _problem(**sets):
+    return replace(POLICY, problem=replace(POLICY.problem, **sets))
+
+
+def _c(**kw) -> Certificate:
+    return replace(CERT, **kw)
+
+
+P0 = np.array(CERT.P)
+# (id, certificate, policy, kind of the defect)
+WRONG = [
+    # the policy changed under the shipped certificate
+    ("flip-bias", CERT, _theta((-1, 1, 1)), "decrease"),
+    ("flip-k1", CERT, _theta((1, -1, 1)), "decrease"),
+    ("flip-k2", CERT, _theta((1, 1, -1)), "decrease"),
+    ("flip-all", CERT, _theta((-1, -1, -1)), "decrease"),
+    ("flip-k1k2", CERT, _theta((1, -1, -1)), "decrease"),
+    ("k1x0.01", CERT, _theta((1, 0.01, 1)), "decrease"),
+    ("k1x0.1", CERT, _theta((1, 0.1, 1)), "decrease"),
+    ("k2x0.01", CERT, _theta((1, 1, 0.01)), "decrease"),
+    ("k2x0.1", CERT, _theta((1, 1, 0.1)), "decrease"),
+    ("allx0.01", CERT, _theta((0.01, 0.01, 0.01)), "decrease"),
+    ("allx0.1", CERT, _theta((0.1, 0.1, 0.1)), "decrease"),
+    ("zero", CERT, _theta((0, 0, 0)), "decrease"),
+    ("bias+1", CERT, _theta(add=(1.0, 0, 0)), "decrease"),
+    # levels and margin
+    ("c_out*0.5", _c(c_out=0.5), POLICY, "start"),
+    ("c_out*0.9", _c(c_out=0.9), POLICY, "start"),
+    ("c_out*0.99", _c(c_out=0.99), POLICY, "start"),
+    ("c_out=0.998", _c(c_out=0.998), POLICY, "start"),
+    ("c_out*1.2", _c(c_out=1.2), POLICY, "wall"),
+    ("c_out*2", _c(c_out=2.0), POLICY, "wall"),
+    ("c_in*3", _c(c_in=0.0015), POLICY, "goal"),
+    ("c_in*10", _c(c_in=0.005), POLICY, "goal"),
+    ("c_in*100", _c(c_in=0.05), POLICY, "goal"),
+    ("c_in=0.9", _c(c_in=0.9), POLICY, "goal"),
+    ("c_in=0.5", _c(c_in=0.5), POLICY, "goal"),
+    ("eps*10", _c(eps=0.002), POLICY, "decrease"),
+    ("eps*100", _c(eps=0.02), POLICY, "decrease"),
+    ("eps=1", _c(eps=1.0), POLICY, "decrease"),
+    ("rate*10", _c(rate=2.56), POLICY, "decrease"),
+    ("rate=100", _c(rate=100.0), POLICY, "decrease"),
+    ("eps*10,rate0", _c(eps=0.002, rate=0.0), POLICY, "decrease"),
+    # V made wrong
+    ("P indefinite", _quad(P0 * [[1, 1], [1, -1]]), POLICY, "decrease"),
+    ("P offdiag big", _quad(P0 + [[0, 0.3], [0.3, 0]]), POLICY, "decrease"),
+    ("P offdiag flipped", _quad(P0 * [[1, -1], [-1, 1]]), POLICY, "decrease"),
+    ("P diag swapped", _quad([[P0[1, 1], P0[0, 1]], [P0[0, 1], P0[0, 0]]]), POLICY, "wall"),
+    ("P rotated 90", _quad([[P0[1, 1], -P0[0, 1]], [-P0[0, 1], P0[0, 0]]]), POLICY, "wall"),
+    ("P*2", _quad(2 * P0), POLICY, "start"),
+    ("P*0.5", _quad(0.5 * P0), POLICY, "wall"),
+    ("P negated", _quad(-P0), POLICY, "wall"),
+    ("center x1+0.5", _quad(center=(0.657, 0.0)), POLICY, "start"),
+    ("center x2+0.3", _quad(center=(0.157, 0.3)), POLICY, "start"),
+    ("center at 0", _quad(center=(0.0, 0.0)), POLICY, "decrease"),
+    # the box B
+    ("B lo1*0.9", _c(box=_box(lo_scale=(0.9, 1))), POLICY, "wall"),
+    ("B hi1*0.9", _c(box=_box(hi_scale=(0.9, 1))), POLICY, "wall"),
+    ("B lo2*0.9", _c(box=_box(lo_scale=(1, 0.9))), POLICY, "wall"),
+    ("B hi2*0.9", _c(box=_box(hi_scale=(1, 0.9))), POLICY, "wall"),
+    ("B*0.5", _c(box=_box((0.5, 0.5), (0.5, 0.5))), POLICY, "start"),
+    ("B inside I", _c(box=Box((-0.9, -0.9), (0.9, 0.9))), POLICY, "start"),
+    ("B beyond X", _c(box=_box((1.1, 1.1), (1.1, 1.1))), POLICY, "wall"),
+    # the problem's sets changed under the certificate
+    ("I beyond B", CERT, _problem(initial_set=Box((-1.8, -1.0), (1.0, 1.0))), "start"),
+    ("I enlarged", CERT, _problem(initial_set=Box((-1.2, -1.2), (1.2, 1.2))), "start"),
+    ("I shifted", CERT, _problem(initial_set=Box((0.5, 0.5), (1.5, 1.5))), "start"),
+    ("G shrunk", CERT, _problem(goal_set=Box((-0.01, -0.01), (0.01, 0.01))), "goal"),
+    ("G small", CERT, _problem(goal_set=Box((-0.03, -0.03), (0.03, 0.03))), "goal"),
+    ("G shifted", CERT, _problem(goal_set=Box((-0.05, -0.2), (0.12, 0.2))), "goal"),
+    ("X shrunk", CERT, _problem(domain=Box((-2.5, -2.5), (2.5, 2.5))), "wall"),
+    ("X shrunk x2", CERT, _problem(domain=Box((-3.0, -2.9), (3.0, 2.9))), "wall"),
+]
+
+# valid variations: each keeps every obligation true
+RIGHT = [
+    ("shipped", CERT, POLICY),
+    ("eps*0.9", _c(eps=0.00018), POLICY),
+    ("eps*0.5", _c(eps=0.0001), POLICY),
+    ("eps*0.1", _c(eps=0.00002), POLICY),
+    ("rate*0.5", _c(rate=0.128), POLICY),
+    ("rate=0", _c(rate=0.0), POLICY),
+    ("c_out=1.01", _c(c_out=1.01), POLICY),
+    ("c_out=1.02", _c(c_out=1.02), POLICY),
+    ("c_in*0.99", _c(c_in=0.0005), POLICY),
+    ("c_in*0.9", _c(c_in=0.00045), POLICY),
+    ("c_in*0.95,eps*0.9", _c(c_in=0.00048, eps=0.000177), POLICY),
+    ("B lo1*1.01", _c(box=_box(lo_scale=(1.01, 1))), POLICY),
+    ("B hi1*1.01", _c(box=_box(hi_scale=(1.01, 1))), POLICY),
+    ("B x2*1.009", _c(box=_box((1, 1.009), (1, 1.009)))),
+    ("B all*1.005", _c(box=_box((1.005, 1.005), (1.005, 1.005))), POLICY),
+    ("B = X-ish", _c(box=Box((-2.5, -3.0), (2.5, 3.0))), POLICY),
+    ("I smaller", CERT, _problem(initial_set=Box((-0.5, -0.5), (0.5, 0.5)))),
+    ("I shifted inside", CERT, _problem(initial_set=Box((-1.0, -0.5), (1.0, 1.0)))),
+    ("G larger", CERT, _problem(goal_set=Box((-0.3, -0.3), (0.3, 0.3)))),
+    ("X larger", CERT, _problem(domain=Box((-4.0, -4.0), (4.0, 4.0)))),
+    ("k*1.001", CERT, _theta((1.001, 1.001, 1.001))),
+    ("k2*0.999", CERT, _theta((1, 1, 0.999))),
+    ("k2x3 (more damping)", CERT, _theta((1, 1, 3))),
+]
+RIGHT = [r if len(r) == 3 else (*r, POLICY) for r in RIGHT]
+
+# policies whose closed loop has no certificate: verify() must never say VERIFIED
+WRONG_POLICIES = [
+    ("flip-k1", (1, -1, 1)),
+    ("flip-k2", (1, 1, -1)),
+    ("flip-all", (-1, -1, -1)),
+    ("allx0.01", (0.01, 0.01, 0.01)),
+    ("allx0.1", (0.1, 0.1, 0.1)),  # stable, but the equilibrium x1 ~ 0.54 lies outside G
+    ("k1x0.1", (1, 0.1, 1)),
+]
+RIGHT_POLICIES = [
+    ("shipped", (1, 1, 1)),
+    ("all*1.001", (1.001, 1.001, 1.001)),
+    ("k1*0.999", (1, 0.999, 1)),
+    ("k2*1.002", (1, 1, 1.002)),
+]
+
+
+def _ids(cases):
+    return [c[0] for c in cases]
+
+
+def test_case_counts():
+    """The module docstring's counts are the corpus's."""
+    assert (len(WRONG), len(WRONG_POLICIES), len(RIGHT), len(RIGHT_POLICIES)) == (56, 6, 23, 4)
+    assert sum(c[3] in SMT_KINDS for c in WRONG) == 33
+    assert len(set(_ids(WRONG))) == len(WRONG) and len(set(_ids(RIGHT))) == len(RIGHT)
+
+
+@pytest.mark.parametrize("name, cert, policy, defect", WRONG, ids=_ids(WRONG))
+def test_wrong_certificate_never_verified_by_codac(name, cert, policy, defect):
+    r = check_certificate(cert, policy, backend="codac", timeout=10)
+    assert r.verdict != VERIFIED, f"SOUNDNESS BUG: {name} VERIFIED by codac"
+    # the defect is found where it lies (or the answer is unknown)
+    assert any(x.status != UNSAT for x in r.results if x.kind == defect), \
+        (name, [(x.name, x.status) for x in r.results])
+
+
+@pytest.mark.parametrize("name, cert, policy", RIGHT, ids=_ids(RIGHT))
+def test_valid_certificate_verified_by_codac(name, cert, policy):
+    r = check_certificate(cert, policy, backend="codac", timeout=20)
+    assert r.verdict == VERIFIED, [x.describe() for x in r.failures()]
+
+
+def _agree(a, b) -> list[str]:
+    """Names where one backend says unsat and the other a candidate violated in floating
+    point (a definite contradiction)."""
+    bad = []
+    for x, y in zip(a, b):
+        assert x.name == y.name
+        if (x.status == UNSAT and y.status == CANDIDATE and y.real) or \
+                (y.status == UNSAT and x.status == CANDIDATE and x.real):
+            bad.append(f"{x.name}: {x.backend} {x.status} vs {y.backend} {y.status}")
+    return bad
+
+
+def _smt_run(cert, policy, backend):
+    obls = [o for o in policy_obligations(cert, policy) if o.kind in SMT_KINDS]
+    codac = solve_obligations(obls, "codac", timeout=10)
+    smt = solve_obligations(obls, backend, timeout=5)
+    return codac, smt
+
+
+@pytest.mark.parametrize("backend", SMT)
+@pytest.mark.parametrize("name, cert, policy, defect", WRONG, ids=_ids(WRONG))
+def test_wrong_certificate_smt(backend, name, cert, policy, defect):
+    codac, smt = _smt_run(cert, policy, backend)
+    assert not _agree(codac, smt), _agree(codac, smt)
+    if defect in SMT_KINDS:
+        assert verdict_of(smt) != VERIFIED, f"SOUNDNESS BUG: {name} passes {backend}"
+        assert verdict_of(codac) != VERIFIED, f"SOUNDNESS BUG: {name} passes codac"
+
+
+@pytest.mark.parametrize("backend", SMT)
+@pytest.mark.parametrize("name, cert, policy", RIGHT, ids=_ids(RIGHT))
+def test_valid_certificate_smt(backend, name, cert, policy):
+    codac, smt = _smt_run(cert, policy, backend)
+    assert not _agree(codac, smt), _agree(codac, smt)
+    assert verdict_of(codac) == VERIFIED
+    assert all(r.status == UNSAT or (backend == "cvc5" and r.status != CANDIDATE)
+               for r in smt), [r.describe() for r in smt]
+
+
+@pytest.mark.parametrize("name, scale", WRONG_POLICIES, ids=_ids(WRONG_POLICIES))
+def test_wrong_policy_never_verified(name, scale):
+    r = verify(_theta(scale), backend="codac", timeout=10, rounds=2, samples=4000)
+    assert r.verdict != VERIFIED, f"SOUNDNESS BUG: policy {name} VERIFIED: {r.reason}"
+
+
+@pytest.mark.parametrize("name, scale", RIGHT_POLICIES, ids=_ids(RIGHT_POLICIES))
+def test_perturbed_policy_verified(name, scale):
+    r = verify(_theta(scale), backend="codac", timeout=20, rounds=4, samples=4000)
+    assert r.verdict == VERIFIED, r.reason
