@@ -1,13 +1,16 @@
 """Soundness corpus: certificates and policies made wrong are never VERIFIED; valid variations
 of the shipped duffing proof (proofs/duffing.cert.json) are VERIFIED, and the backends never
-contradict each other on a definite answer.
+contradict each other on a definite answer (unsat against a candidate violated in floating point).
 
-Cases per backend (COUNTS, checked by test_case_counts): codac: 56 must-fail certificate
-checks + 6 must-fail verify() runs, 23 must-pass certificate checks + 4 must-pass verify()
-runs; z3 and cvc5 (each): the start/wall/goal obligations of the 56 + 23 certificate cases
-(their decrease queries on the shipped V's long rationals time out at 5 s, so they are left
-to codac), asserting the defect is found where it lies in those obligations (33 cases) and
-agreement with codac on every definite answer.
+Cases per backend (checked by test_case_counts):
+codac: 56 + 6 must-fail (56 certificate checks, 6 verify() runs), 23 + 4 must-pass (23
+certificate checks, 4 verify() runs), and the 8 short-number cases below as the reference;
+z3: the start/wall/goal obligations of 33 must-fail certificate cases (those whose defect lies
+there) and 23 must-pass ones (the shipped V's long rationals make its decrease queries time out
+at 5 s, so those are left to codac), plus 8 short-number certificates checked in full,
+decrease included (6 must-fail, 2 must-pass);
+cvc5: the same 33 + 23 start/wall/goal runs, plus 2 full short-number checks (1 must-fail,
+1 must-pass, marked slow: about 5 s).
 """
 
 from __future__ import annotations
@@ -176,6 +179,41 @@ RIGHT_POLICIES = [
 ]
 
 
+# the SMT backends take the start/wall/goal obligations (see the module docstring)
+WRONG_SMT = [c for c in WRONG if c[3] in SMT_KINDS]
+
+# --- short numbers: every obligation, decrease included, for z3 (and cvc5) -------------------
+# A hand-made certificate with short decimals and dyadic gains (as in tests/test_verifier.py),
+# on which z3 decides the decrease queries in about a second.
+HAND_THETA = (0.0, -2.75, -2.75)
+HAND_V = "0.6*x1^2 + 0.25*x1*x2 + 0.15*x2^2"
+
+
+def _hand(box=((-1.5, -3.0), (1.5, 3.0)), c_in=0.004, c_out=1.05, eps=0.001) -> Certificate:
+    from fpl_verify.expr import parse
+
+    states = POLICY.problem.states
+    V = parse(HAND_V, {x.name: x for x in states})
+    return Certificate(states, V, Box(*box), c_in, c_out, eps)
+
+
+def _hand_policy(scale=(1, 1, 1)):
+    return replace(POLICY, theta=np.array([HAND_THETA]) * np.array(scale))
+
+
+HAND = [  # (id, certificate, policy, expected: VERIFIED or the failing kind)
+    ("valid", _hand(), _hand_policy(), VERIFIED),
+    ("valid eps/2", _hand(eps=0.0005), _hand_policy(), VERIFIED),
+    ("eps too large", _hand(eps=0.05), _hand_policy(), "decrease"),
+    ("flip k1", _hand(), _hand_policy((1, -1, 1)), "decrease"),
+    ("flip k2", _hand(), _hand_policy((1, 1, -1)), "decrease"),
+    ("c_out too small", _hand(c_out=0.5), _hand_policy(), "start"),
+    ("c_in too large", _hand(c_in=0.1), _hand_policy(), "goal"),
+    ("B shrunk", _hand(box=((-1.0, -2.0), (1.0, 2.0))), _hand_policy(), "wall"),
+]
+HAND_CVC5 = [c for c in HAND if c[0] in ("valid", "eps too large")]
+
+
 def _ids(cases):
     return [c[0] for c in cases]
 
@@ -183,7 +221,9 @@ def _ids(cases):
 def test_case_counts():
     """The module docstring's counts are the corpus's."""
     assert (len(WRONG), len(WRONG_POLICIES), len(RIGHT), len(RIGHT_POLICIES)) == (56, 6, 23, 4)
-    assert sum(c[3] in SMT_KINDS for c in WRONG) == 33
+    assert len(WRONG_SMT) == 33
+    assert [sum(c[3] == VERIFIED for c in h) for h in (HAND, HAND_CVC5)] == [2, 1]
+    assert (len(HAND), len(HAND_CVC5)) == (8, 2)
     assert len(set(_ids(WRONG))) == len(WRONG) and len(set(_ids(RIGHT))) == len(RIGHT)
 
 
@@ -222,13 +262,12 @@ def _smt_run(cert, policy, backend):
 
 
 @pytest.mark.parametrize("backend", SMT)
-@pytest.mark.parametrize("name, cert, policy, defect", WRONG, ids=_ids(WRONG))
+@pytest.mark.parametrize("name, cert, policy, defect", WRONG_SMT, ids=_ids(WRONG_SMT))
 def test_wrong_certificate_smt(backend, name, cert, policy, defect):
     codac, smt = _smt_run(cert, policy, backend)
     assert not _agree(codac, smt), _agree(codac, smt)
-    if defect in SMT_KINDS:
-        assert verdict_of(smt) != VERIFIED, f"SOUNDNESS BUG: {name} passes {backend}"
-        assert verdict_of(codac) != VERIFIED, f"SOUNDNESS BUG: {name} passes codac"
+    assert verdict_of(smt) != VERIFIED, f"SOUNDNESS BUG: {name} passes {backend}"
+    assert verdict_of(codac) != VERIFIED, f"SOUNDNESS BUG: {name} passes codac"
 
 
 @pytest.mark.parametrize("backend", SMT)
@@ -251,3 +290,35 @@ def test_wrong_policy_never_verified(name, scale):
 def test_perturbed_policy_verified(name, scale):
     r = verify(_theta(scale), backend="codac", timeout=20, rounds=4, samples=4000)
     assert r.verdict == VERIFIED, r.reason
+
+
+def _hand_case(name, cert, policy, expected, backend, timeout):
+    ref = check_certificate(cert, policy, backend="codac", timeout=10)
+    r = check_certificate(cert, policy, backend=backend, timeout=timeout)
+    assert not _agree(ref.results, r.results), _agree(ref.results, r.results)
+    if expected == VERIFIED:
+        assert ref.verdict == VERIFIED, [x.describe() for x in ref.failures()]
+        if backend == "z3":
+            assert r.verdict == VERIFIED, [x.describe() for x in r.failures()]
+        else:
+            assert r.verdict != "NOT VERIFIED", [x.describe() for x in r.failures()]
+    else:
+        for res in (ref, r):
+            assert res.verdict != VERIFIED, f"SOUNDNESS BUG: {name} VERIFIED by {res.backend}"
+        assert any(x.status != UNSAT for x in ref.results if x.kind == expected)
+        if backend == "z3":  # z3 decides every query of these short numbers
+            assert any(x.status == CANDIDATE for x in r.results if x.kind == expected), \
+                [x.describe() for x in r.results]
+
+
+@pytest.mark.skipif("z3" not in SMT, reason="z3 does not import")
+@pytest.mark.parametrize("name, cert, policy, expected", HAND, ids=_ids(HAND))
+def test_short_number_certificates_z3_full(name, cert, policy, expected):
+    _hand_case(name, cert, policy, expected, "z3", 10)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif("cvc5" not in SMT, reason="cvc5 does not import")
+@pytest.mark.parametrize("name, cert, policy, expected", HAND_CVC5, ids=_ids(HAND_CVC5))
+def test_short_number_certificates_cvc5_full(name, cert, policy, expected):
+    _hand_case(name, cert, policy, expected, "cvc5", 10)
