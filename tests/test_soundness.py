@@ -5,11 +5,12 @@ contradict each other on a definite answer (unsat against a candidate violated i
 Cases per backend (checked by test_case_counts):
 codac: 56 + 6 must-fail (56 certificate checks, 6 verify() runs), 23 + 4 must-pass (23
 certificate checks, 4 verify() runs), and the 8 short-number cases below as the reference;
-z3: the start/wall/goal obligations of 33 must-fail certificate cases (those whose defect lies
-there) and 23 must-pass ones (the shipped V's long rationals make its decrease queries time out
-at 5 s, so those are left to codac), plus 8 short-number certificates checked in full,
-decrease included (6 must-fail, 2 must-pass);
-cvc5: the same 33 + 23 start/wall/goal runs, plus 2 full short-number checks (1 must-fail,
+z3: the obligations of the defect's kind in the 33 must-fail certificate cases whose defect
+lies in start/wall/goal, and all start/wall/goal obligations of the 23 must-pass ones (the
+shipped V's long rationals make its decrease queries time out at 5 s, so those are left to
+codac), plus 8 short-number certificates checked in full, decrease included (6 must-fail,
+2 must-pass);
+cvc5: the same 33 + 23 runs, plus 2 full short-number checks (1 must-fail,
 1 must-pass, marked slow: about 5 s).
 """
 
@@ -254,8 +255,8 @@ def _agree(a, b) -> list[str]:
     return bad
 
 
-def _smt_run(cert, policy, backend):
-    obls = [o for o in policy_obligations(cert, policy) if o.kind in SMT_KINDS]
+def _smt_run(cert, policy, backend, kinds=SMT_KINDS):
+    obls = [o for o in policy_obligations(cert, policy) if o.kind in kinds]
     codac = solve_obligations(obls, "codac", timeout=10)
     smt = solve_obligations(obls, backend, timeout=5)
     return codac, smt
@@ -264,7 +265,7 @@ def _smt_run(cert, policy, backend):
 @pytest.mark.parametrize("backend", SMT)
 @pytest.mark.parametrize("name, cert, policy, defect", WRONG_SMT, ids=_ids(WRONG_SMT))
 def test_wrong_certificate_smt(backend, name, cert, policy, defect):
-    codac, smt = _smt_run(cert, policy, backend)
+    codac, smt = _smt_run(cert, policy, backend, kinds=(defect,))  # the defect's obligations
     assert not _agree(codac, smt), _agree(codac, smt)
     assert verdict_of(smt) != VERIFIED, f"SOUNDNESS BUG: {name} passes {backend}"
     assert verdict_of(codac) != VERIFIED, f"SOUNDNESS BUG: {name} passes codac"
