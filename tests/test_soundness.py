@@ -232,8 +232,9 @@ def test_case_counts():
 def test_wrong_certificate_never_verified_by_codac(name, cert, policy, defect):
     r = check_certificate(cert, policy, backend="codac", timeout=10)
     assert r.verdict != VERIFIED, f"SOUNDNESS BUG: {name} VERIFIED by codac"
-    # the defect is found where it lies (or the answer is unknown)
-    assert any(x.status != UNSAT for x in r.results if x.kind == defect), \
+    # the defect is found where it lies, at a point that violates the obligation in floating
+    # point: the case is really wrong (not only beyond codac's delta)
+    assert any(x.status == CANDIDATE and x.real for x in r.results if x.kind == defect), \
         (name, [(x.name, x.status) for x in r.results])
 
 
