@@ -4,14 +4,14 @@ contradict each other on a definite answer (unsat against a candidate violated i
 
 Cases per backend (checked by test_case_counts):
 codac: 56 + 6 must-fail (56 certificate checks, 6 verify() runs), 23 + 4 must-pass (23
-certificate checks, 4 verify() runs), and the 8 short-number cases below as the reference;
+certificate checks, 4 verify() runs), and the 15 short-number cases below as the reference;
 z3: the obligations of the defect's kind in the 33 must-fail certificate cases whose defect
 lies in start/wall/goal, and all start/wall/goal obligations of the 23 must-pass ones (the
 shipped V's long rationals make its decrease queries time out at 5 s, so those are left to
-codac), plus 8 short-number certificates checked in full, decrease included (6 must-fail,
-2 must-pass);
-cvc5: the same 33 + 23 runs, plus 2 full short-number checks (1 must-fail,
-1 must-pass, marked slow: about 5 s).
+codac), plus 15 short-number certificates checked in full, decrease included (11 must-fail,
+4 must-pass; 8 on duffing, 7 on a double integrator built here);
+cvc5: the same 33 + 23 runs, plus 4 full short-number checks (2 must-fail, 2 must-pass;
+marked slow: up to about 6 s each).
 """
 
 from __future__ import annotations
@@ -212,7 +212,46 @@ HAND = [  # (id, certificate, policy, expected: VERIFIED or the failing kind)
     ("c_in too large", _hand(c_in=0.1), _hand_policy(), "goal"),
     ("B shrunk", _hand(box=((-1.0, -2.0), (1.0, 2.0))), _hand_policy(), "wall"),
 ]
-HAND_CVC5 = [c for c in HAND if c[0] in ("valid", "eps too large")]
+
+
+def _double_integrator():
+    """A small problem built here: x1' = x2, x2' = u, X = [-4, 4]^2, U = [-10, 10] (the
+    policy below never saturates on B), I and G as for duffing."""
+    import json
+
+    from fpl_verify.files import problem_from_dict
+
+    d = json.loads((ROOT / "examples" / "duffing.json").read_text())
+    d.update(name="double-integrator", dynamics={"x1": "x2", "x2": "u"},
+             domain={"lo": [-4, -4], "hi": [4, 4]}, input_box={"lo": [-10], "hi": [10]})
+    return problem_from_dict(d)
+
+
+DINT = _double_integrator()
+DINT_P = np.array([[1.5, 0.5], [0.5, 0.5]])  # A_cl' P + P A_cl = -1 for u = -x1 - 2 x2
+
+
+def _dint(theta=(0.0, -1.0, -2.0), c_in=0.012, c_out=3.01, eps=0.005):
+    from fpl_verify.basis import Basis, Policy
+
+    # V's maximum over I is 3 (at the corners +-(1, 1)); {V <= 3.01} fits in B; the largest
+    # level set in G is 0.04 / (P^-1)_22 = 0.0133; V' = -|x|^2 <= -V / 1.707
+    cert = Certificate.quadratic(DINT.states, DINT_P, (0.0, 0.0),
+                                 Box((-1.8, -3.1), (1.8, 3.1)), c_in, c_out, eps, "lyapunov")
+    return cert, Policy(DINT, Basis.affine(DINT), np.array([theta]))
+
+
+HAND += [
+    ("dint valid", *_dint(), VERIFIED),
+    ("dint valid eps/5", *_dint(eps=0.001), VERIFIED),
+    ("dint eps too large", *_dint(eps=0.05), "decrease"),
+    ("dint flip k1", *_dint(theta=(0.0, 1.0, -2.0)), "decrease"),
+    ("dint flip k2", *_dint(theta=(0.0, -1.0, 2.0)), "decrease"),
+    ("dint c_out too small", *_dint(c_out=2.0), "start"),
+    ("dint c_in too large", *_dint(c_in=0.1), "goal"),
+]
+HAND_CVC5 = [c for c in HAND if c[0] in ("valid", "eps too large", "dint valid",
+                                         "dint eps too large")]
 
 
 def _ids(cases):
@@ -223,8 +262,8 @@ def test_case_counts():
     """The module docstring's counts are the corpus's."""
     assert (len(WRONG), len(WRONG_POLICIES), len(RIGHT), len(RIGHT_POLICIES)) == (56, 6, 23, 4)
     assert len(WRONG_SMT) == 33
-    assert [sum(c[3] == VERIFIED for c in h) for h in (HAND, HAND_CVC5)] == [2, 1]
-    assert (len(HAND), len(HAND_CVC5)) == (8, 2)
+    assert [sum(c[3] == VERIFIED for c in h) for h in (HAND, HAND_CVC5)] == [4, 2]
+    assert (len(HAND), len(HAND_CVC5)) == (15, 4)
     assert len(set(_ids(WRONG))) == len(WRONG) and len(set(_ids(RIGHT))) == len(RIGHT)
 
 
