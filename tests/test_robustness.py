@@ -455,8 +455,8 @@ def test_recheck_solver_failure_is_exit_4(bound_certificate, monkeypatch, capsys
 @pytest.mark.parametrize("behaviour", ["crash", "timeout"])
 def test_check_solver_failure_is_never_a_verdict(bound_certificate, monkeypatch, capsys,
                                                  behaviour):
-    """check POLICY: a crash is exit 4 (one stderr line); a timeout is never a verdict
-    (not exit 0 or 1). Today check reports it as UNKNOWN, exit 2 (recheck: exit 4)."""
+    """check POLICY: a crash is exit 4 (one stderr line); a timeout is exit 4 too
+    (SOLVER TIMEOUT), never a verdict."""
     _load_backends()
     policy = bound_certificate.parent / "duffing.policy.json"
     _patch_backend(monkeypatch, behaviour)
@@ -468,14 +468,14 @@ def test_check_solver_failure_is_never_a_verdict(bound_certificate, monkeypatch,
         assert code == 4, (code, cap.out, cap.err)
         assert len(cap.err.strip().splitlines()) == 1
     else:
-        assert code in (2, 4), (code, cap.out, cap.err)
+        assert code == 4, (code, cap.out, cap.err)
         assert not cap.out.startswith(("VERIFIED", "FALSIFIED")), cap.out
 
 
 @pytest.mark.parametrize("backend", ["codac", "z3"])
 def test_real_timeouts_are_never_a_verdict(bound_certificate, capsys, backend):
     """No mock: a timeout of 1e-9 s per query. recheck: UNKNOWN, exit 4; check POLICY:
-    neither VERIFIED nor FALSIFIED."""
+    SOLVER TIMEOUT, exit 4, neither VERIFIED nor FALSIFIED."""
     capsys.readouterr()
     code = cli.main(["recheck", str(bound_certificate), "--timeout", "1e-9",
                      "--backend", backend])
@@ -486,7 +486,7 @@ def test_real_timeouts_are_never_a_verdict(bound_certificate, capsys, backend):
     code = cli.main(["check", str(policy), "--samples", "0", "--searches", "0", "--quiet",
                      "--timeout", "1e-9", "--backend", backend])
     cap = capsys.readouterr()
-    assert code in (2, 4), (code, cap.out, cap.err)
+    assert code == 4, (code, cap.out, cap.err)
     assert not cap.out.startswith(("VERIFIED", "FALSIFIED")), cap.out
 
 

@@ -55,7 +55,7 @@ def _check_args(args) -> None:
 
 
 def run(args) -> int:
-    from ..errors import EXIT_COUNTEREXAMPLE, EXIT_INCONCLUSIVE, EXIT_OK, BadInput
+    from ..errors import EXIT_COUNTEREXAMPLE, EXIT_INCONCLUSIVE, EXIT_OK, EXIT_SOLVER_ERROR, BadInput
 
     _check_args(args)
     if args.policy is None:
@@ -108,6 +108,11 @@ def run(args) -> int:
             out["certificate"] = args.certificate
             say(f"certificate written to {args.certificate}")
         text = r.summary()
+    elif _timeouts(r):
+        # A solver that ran out of time is a solver failure (exit 4), never a verdict.
+        verdict, code = "SOLVER TIMEOUT", EXIT_SOLVER_ERROR
+        text = (f"{verdict}: {_timeouts(r)[0]} (the formal verifier gives no verdict; raise "
+                "--timeout or try another --backend)")
     else:
         verdict = "LIKELY CORRECT" if falsified is False else "UNKNOWN"
         code = EXIT_INCONCLUSIVE
@@ -120,6 +125,17 @@ def run(args) -> int:
     else:
         print(text)
     return code
+
+
+def _timeouts(result) -> list[str]:
+    """'obligation: reason' for every obligation a backend left unanswered for lack of time."""
+    out = []
+    for attempt in result.attempts:
+        cert = attempt.certificate
+        for ob in (cert.results if cert is not None else ()):
+            if ob.status == "unknown" and "timeout" in ob.reason:
+                out.append(f"{ob.name}: {ob.reason}")
+    return out
 
 
 def bind_certificate(cert, policy_path, cert_path, policy):
