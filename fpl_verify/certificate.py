@@ -196,7 +196,10 @@ class Certificate:
         if self.box.dim != len(self.states):
             raise BadInput(f"box has dimension {self.box.dim}, expected {len(self.states)}",
                            path="$.box")
-        extra = sp.sympify(self.V).free_symbols - set(self.states)
+        if not isinstance(self.V, sp.Expr):  # text must go through expr.parse, never sympify
+            raise BadInput("V must be a sympy expression (parse text with fpl_verify.expr.parse)",
+                           path="$.V")
+        extra = self.V.free_symbols - set(self.states)
         if extra:
             raise BadInput(f"V uses undeclared symbol(s) {sorted(map(str, extra))}", path="$.V")
         if self.P is not None:
