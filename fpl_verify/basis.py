@@ -18,6 +18,7 @@ import numpy as np
 import sympy as sp
 
 from .errors import BadInput
+from .expr import as_expr
 from .problem import Problem
 
 
@@ -49,7 +50,7 @@ class Basis:
             raise BadInput("degree must be between 1 and 6", path="$.basis.degree")
         if not self.terms:
             raise BadInput("the basis needs at least one term", path="$.basis.terms")
-        object.__setattr__(self, "terms", tuple(sp.sympify(t) for t in self.terms))
+        object.__setattr__(self, "terms", tuple(as_expr(t) for t in self.terms))
         for t in self.terms:
             extra = t.free_symbols - set(self.states)
             if extra:

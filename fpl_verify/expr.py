@@ -282,6 +282,20 @@ def parse(text: object, symbols: Mapping[str, sp.Expr]) -> sp.Expr:
     return e
 
 
+def as_expr(value: object) -> sp.Expr:
+    """A sympy object or a Python number as a sympy expression; text is refused.
+
+    The one door from Python values into sympy: ``sympify`` would parse a string,
+    and text must only ever go through :func:`parse`.
+    """
+    if isinstance(value, sp.Basic):
+        return value
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return parse(value, {})
+    raise TypeError(f"expected a sympy expression or a number, got {type(value).__name__} "
+                    "(parse text with fpl_verify.expr.parse)")
+
+
 # --- printing back into the grammar ------------------------------------------------
 
 _PRINT_NAMES = {
@@ -329,7 +343,7 @@ def _power_text(base: str, n: int) -> str:
 
 def to_text(e: sp.Expr) -> str:
     """Print a sympy expression in the file grammar (round-trips through :func:`parse`)."""
-    e = sp.sympify(e)  # trusted: an object already built by the toolkit, never file text
+    e = as_expr(e)
     if e.is_Symbol:
         return e.name
     if e is sp.pi:
@@ -416,4 +430,4 @@ def fold(
         cache[x] = r
         return r
 
-    return go(sp.sympify(e))
+    return go(as_expr(e))

@@ -25,6 +25,7 @@ import numpy as np
 import sympy as sp
 
 from .errors import BadInput
+from .expr import as_expr
 
 MAX_SIMULATION_STEPS = 10**7  # integration steps of one simulated trace, at most
 
@@ -213,7 +214,7 @@ class Problem:
         states, inputs = tuple(self.states), tuple(self.inputs)
         object.__setattr__(self, "states", states)
         object.__setattr__(self, "inputs", inputs)
-        object.__setattr__(self, "dynamics", tuple(sp.sympify(e) for e in self.dynamics))
+        object.__setattr__(self, "dynamics", tuple(as_expr(e) for e in self.dynamics))
         n, m = len(states), len(inputs)
         if n == 0:
             raise BadInput("at least one state is needed", path="$.states")
@@ -278,7 +279,7 @@ class Problem:
             raise BadInput("the equilibrium state is not in the goal set", path="$.equilibrium")
         if self.basis is not None:
             for t in self.basis.terms:
-                if sp.sympify(t).free_symbols - set(states):
+                if as_expr(t).free_symbols - set(states):
                     raise BadInput(f"basis term {t} uses a non-state symbol", path="$.basis.terms")
 
     # --- sizes ----------------------------------------------------------------------

@@ -39,6 +39,7 @@ import sympy as sp
 
 from .basis import Basis, Policy
 from .errors import BadInput
+from .expr import as_expr
 from .problem import Problem
 
 REACHED, TIMEOUT, LEFT_DOMAIN = 0, 1, 2  # batch status codes
@@ -285,7 +286,7 @@ def generated_function(name: str, args, exprs):
         for i, sym in enumerate(syms):
             subs[sym] = sp.Symbol(f"{a}_{i}")
             lines.append(f"    {a}_{i} = {a}[{i}]")
-    trees = [sp.sympify(e).xreplace(subs).evalf(17) for e in exprs]
+    trees = [as_expr(e).xreplace(subs).evalf(17) for e in exprs]
     temps, trees = sp.cse(trees, symbols=sp.numbered_symbols("t_"))
     lines += [f"    {t} = {pycode(e)}" for t, e in temps]
     lines += [f"    out[{i}] = {pycode(e)}" for i, e in enumerate(trees)]

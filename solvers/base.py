@@ -33,6 +33,7 @@ from fractions import Fraction
 import sympy as sp
 
 from fpl_verify.errors import BadInput
+from fpl_verify.expr import as_expr
 
 from .query import CANDIDATE, UNKNOWN, Answer, Query
 
@@ -110,7 +111,7 @@ def exact(value) -> Fraction:
         if not math.isfinite(value):
             raise ValueError(f"{value} is not finite")
         return Fraction(value)
-    v = sp.sympify(value)  # trusted: numbers built by the toolkit, never file text
+    v = as_expr(value)
     if v.is_Rational:
         return Fraction(int(v.p), int(v.q))
     if v.is_Float:

@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 
 import sympy as sp
 
+from fpl_verify.expr import as_expr
+
 RELATIONS = ("<=", "<", ">=", ">", "==")
 
 UNSAT = "unsat"
@@ -90,7 +92,7 @@ class Query:
         """Each constraint's expression at a point, in floating point."""
         sub = {s: sp.Float(float(p)) for s, p in zip(self.variables, point)}
         # sympify: a bare-symbol constraint xreplaces to the number itself
-        return [float(sp.sympify(c.expr.xreplace(sub)).evalf()) for c in self.constraints]
+        return [float(as_expr(c.expr.xreplace(sub)).evalf()) for c in self.constraints]
 
     def satisfied_at(self, point, tol: float = 0.0) -> bool:
         inside = all(a - tol <= p <= b + tol for p, a, b in zip(point, self.lower, self.upper))
