@@ -62,7 +62,6 @@ from .certificate import (
     ObligationResult,
     load_certificate,
     policy_obligations,
-    resolve_policy_path,
 )
 from .errors import BadInput, SolverFailure
 from .problem import Box, Problem
@@ -1058,27 +1057,69 @@ def load_bound(path: str | os.PathLike) -> tuple[Certificate, Policy]:
 
     A policy or problem that changed since the proof is refused (BadInput): the
     proof must be regenerated."""
+    cert = load_certificate(path)
+    policy = bound_policy(path, cert.policy_path, cert.policy_sha256, cert.problem_sha256)
+    return cert, policy
+
+
+def bound_policy(path: str | os.PathLike, policy_path: str | None, policy_sha256: str | None,
+                 problem_sha256: str | None) -> Policy:
+    """The policy a proof file names (relative to the proof's directory), refused when it
+    or its problem changed since the proof (the hashes the proof records)."""
     from .files import load_policy, problem_to_dict, sha256_file, sha256_json
 
-    cert = load_certificate(path)
-    ppath = resolve_policy_path(cert, path)
+    if not policy_path:
+        raise BadInput("the certificate names no policy file", file=str(path),
+                       path="$.policy.path")
+    pp = Path(policy_path)
+    ppath = pp if pp.is_absolute() else Path(path).resolve().parent / pp
     if not ppath.is_file():
-        raise BadInput(f"the policy file {cert.policy_path!r} it proves is missing",
+        raise BadInput(f"the policy file {policy_path!r} it proves is missing",
                        file=str(path), path="$.policy.path")
     regen = f"the proof must be regenerated (fpl-verify check {ppath} --certificate {path})"
     digest = sha256_file(ppath)
-    if cert.policy_sha256 != digest:
-        raise BadInput(f"the policy file {cert.policy_path!r} has changed since the proof "
+    if policy_sha256 != digest:
+        raise BadInput(f"the policy file {policy_path!r} has changed since the proof "
                        f"(sha256 {digest[:12]}..., the certificate records "
-                       f"{(cert.policy_sha256 or 'none')[:12]}...): {regen}",
+                       f"{(policy_sha256 or 'none')[:12]}...): {regen}",
                        file=str(path), path="$.policy.sha256")
     policy = load_policy(ppath)
     pdigest = sha256_json(problem_to_dict(policy.problem))
-    if cert.problem_sha256 != pdigest:
+    if problem_sha256 != pdigest:
         raise BadInput(f"the problem has changed since the proof (sha256 {pdigest[:12]}..., "
-                       f"the certificate records {(cert.problem_sha256 or 'none')[:12]}...): "
+                       f"the certificate records {(problem_sha256 or 'none')[:12]}...): "
                        f"{regen}", file=str(path), path="$.problem.sha256")
-    return cert, policy
+    return policy
+
+
+def recheck_reach(path: str | os.PathLike, *, workers: int | None = None) -> RecheckResult:
+    """Re-check a reach certificate: rebuild its cover of I, integrate every leaf again."""
+    from . import reach
+    from .files import read_json, validate_schema
+
+    t0 = time.perf_counter()
+    name = str(path)
+    try:
+        d = read_json(path)
+        validate_schema(d, "reach-certificate", name)
+        policy = bound_policy(path, d["policy"].get("path"), d["policy"].get("sha256"),
+                              d["problem"].get("sha256"))
+        names = [s.name for s in policy.problem.states]
+        if d["states"] != names:
+            raise BadInput(f"the certificate's states {d['states']} are not the problem's "
+                           f"{names}", file=name, path="$.states")
+        st = dict(d["settings"])
+        order = int(st.pop("order"))
+        settings = reach.ReachSettings(**st)
+        try:
+            verdict, reason, _ = reach.recheck_cover(policy, d["cover"]["tree"], settings, order,
+                                                     workers=workers)
+        except ValueError as exc:
+            raise BadInput(f"the cover tree is malformed: {exc}", file=name,
+                           path="$.cover.tree") from None
+    except BadInput as exc:
+        return RecheckResult(name, "REFUSED", time.perf_counter() - t0, str(exc))
+    return RecheckResult(name, verdict, time.perf_counter() - t0, reason)
 
 
 def recheck(path: str | os.PathLike, *, backend: str | None = None, delta: float | None = None,
@@ -1088,6 +1129,8 @@ def recheck(path: str | os.PathLike, *, backend: str | None = None, delta: float
     By default with the backend, delta and timeout the certificate records."""
     t0 = time.perf_counter()
     name = str(path)
+    if _format_of(path).startswith("fpl-verify/reach-certificate/"):
+        return recheck_reach(path, workers=workers)
     try:
         cert, policy = load_bound(path)
     except BadInput as exc:
@@ -1111,6 +1154,18 @@ def recheck(path: str | os.PathLike, *, backend: str | None = None, delta: float
     return RecheckResult(name, checked.verdict, time.perf_counter() - t0, reason, checked)
 
 
+def _format_of(path: str | os.PathLike) -> str:
+    """The "format" a JSON file declares ("" when unreadable: the caller reports it)."""
+    from .files import read_json
+
+    try:
+        d = read_json(path)
+    except BadInput:
+        return ""
+    f = d.get("format") if isinstance(d, dict) else None
+    return f if isinstance(f, str) else ""
+
+
 def certificate_files(targets: Sequence[str | os.PathLike]) -> list[Path]:
     """Certificate files among FILES|DIRS (a directory: its *.json files whose format is a
     certificate, recursively)."""
@@ -1125,12 +1180,12 @@ def certificate_files(targets: Sequence[str | os.PathLike]) -> list[Path]:
                     head = f.read_text(errors="replace")[:4096]
                 except OSError:
                     continue
-                if '"fpl-verify/certificate/' in head:
+                if '"fpl-verify/certificate/' in head or '"fpl-verify/reach-certificate/' in head:
                     out.append(f)
                 else:
                     try:
                         if json.loads(f.read_text()).get("format", "").startswith(
-                                "fpl-verify/certificate/"):
+                                ("fpl-verify/certificate/", "fpl-verify/reach-certificate/")):
                             out.append(f)
                     except (ValueError, AttributeError, OSError):
                         continue

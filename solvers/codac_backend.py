@@ -73,40 +73,8 @@ class Compiled:
         X = c.VectorVar(n)
         index = {s: i for i, s in enumerate(query.variables)}
         interval = c.Interval
-
-        def number(v):
-            lo, hi = enclose(v)
-            return interval(lo, hi)
-
-        def power(base, exponent):
-            r = exact_exponent(exponent)
-            k = sqrt_depth(r)
-            if k is None:  # accepts() refuses these
-                raise ValueError(f"power {r} is not p/2^k")
-            for _ in range(k):  # x^(p/2^k) = (sqrt^k x)^p: defined for x >= 0, as in sympy
-                base = c.sqrt(base)
-            p = int(r * 2**k)
-            if p == 0:
-                return interval(1.0)
-            b = base if p in (1, -1) else c.pow(base, abs(p))
-            return b if p > 0 else interval(1.0) / b
-
-        ops = {
-            "add": lambda *a: reduce(lambda p, q: p + q, a),
-            "mul": lambda *a: reduce(lambda p, q: p * q, a),
-            "pow": power,
-            "sin": c.sin,
-            "cos": c.cos,
-            "tan": c.tan,
-            "exp": c.exp,
-            "log": c.log,
-            "sqrt": c.sqrt,
-            "abs": c.abs,
-            "tanh": c.tanh,
-            "min": c.min,
-            "max": c.max,
-            "pi": interval.pi,
-        }
+        ops = codac_ops(c)
+        number = ops["number"]
         self.functions = []  # (constraint index, AnalyticFunction, allowed Interval)
         self.contractors = []
         self.refuted: int | None = None  # index of a constant constraint that is false
@@ -154,6 +122,47 @@ class Compiled:
                 if y.is_empty() or not _strictly_holds(y, self.relations[k]):
                     return False
         return True
+
+
+def codac_ops(c) -> dict:
+    """The operations :func:`fpl_verify.expr.fold` needs to build codac expressions from a
+    sympy tree; ``ops["number"]`` encloses a constant (the two doubles around 1/10)."""
+    interval = c.Interval
+
+    def number(v):
+        lo, hi = enclose(v)
+        return interval(lo, hi)
+
+    def power(base, exponent):
+        r = exact_exponent(exponent)
+        k = sqrt_depth(r)
+        if k is None:  # accepts() refuses these
+            raise ValueError(f"power {r} is not p/2^k")
+        for _ in range(k):  # x^(p/2^k) = (sqrt^k x)^p: defined for x >= 0, as in sympy
+            base = c.sqrt(base)
+        p = int(r * 2**k)
+        if p == 0:
+            return interval(1.0)
+        b = base if p in (1, -1) else c.pow(base, abs(p))
+        return b if p > 0 else interval(1.0) / b
+
+    return {
+        "add": lambda *a: reduce(lambda p, q: p + q, a),
+        "mul": lambda *a: reduce(lambda p, q: p * q, a),
+        "pow": power,
+        "sin": c.sin,
+        "cos": c.cos,
+        "tan": c.tan,
+        "exp": c.exp,
+        "log": c.log,
+        "sqrt": c.sqrt,
+        "abs": c.abs,
+        "tanh": c.tanh,
+        "min": c.min,
+        "max": c.max,
+        "pi": interval.pi,
+        "number": number,
+    }
 
 
 def _allowed(c, relation: str):

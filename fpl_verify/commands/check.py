@@ -34,6 +34,17 @@ def configure(p) -> None:
                    help="falsifier adversarial iterations in total")
     p.add_argument("--rounds", type=int, default=4,
                    help="candidate certificates sent to the backend at most (default 4)")
+    p.add_argument("--method", default="lyapunov", choices=["lyapunov", "reach"],
+                   help="lyapunov: a certificate V proved by --backend (default); reach: "
+                        "validated flowpipes (codac intervals) from a cover of I into G")
+    p.add_argument("--reach-seconds", type=float, default=600.0,
+                   help="time budget of the reach cover search (default 600)")
+    p.add_argument("--reach-step", type=float, default=0.02,
+                   help="initial integration step of the reach method (default 0.02)")
+    p.add_argument("--reach-boxes", type=int, default=4096,
+                   help="most boxes in the reach cover of I (default 4096)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="processes for the reach method (default: the cores, at most 4)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -50,6 +61,12 @@ def _check_args(args) -> None:
         raise BadInput(f"--timeout must be a positive number, got {args.timeout}")
     if args.rounds < 1:
         raise BadInput("--rounds must be at least 1")
+    if not (args.reach_seconds > 0 and math.isfinite(args.reach_seconds)):
+        raise BadInput(f"--reach-seconds must be a positive number, got {args.reach_seconds}")
+    if not (0 < args.reach_step <= 10 and math.isfinite(args.reach_step)):
+        raise BadInput(f"--reach-step must be in (0, 10], got {args.reach_step}")
+    if args.reach_boxes < 1 or (args.workers is not None and args.workers < 1):
+        raise BadInput("--reach-boxes and --workers must be at least 1")
     if args.samples < 0 or args.searches < 0 or args.iterations < 0 or args.seed < 0:
         raise BadInput("--samples, --searches, --iterations and --seed must be non-negative")
 
@@ -95,6 +112,8 @@ def run(args) -> int:
             return EXIT_COUNTEREXAMPLE
         say(f"falsifier: {fr.summary()}")
 
+    if args.method == "reach":
+        return _reach(args, policy, out, falsified, say)
     say(f"formal verifier: backend {args.backend}, delta {args.delta:g}")
     r = verify(policy, backend=args.backend, delta=args.delta, timeout=args.timeout,
                V=args.lyapunov, rounds=args.rounds, seed=args.seed, log=say)
@@ -120,6 +139,48 @@ def run(args) -> int:
         text = f"{verdict}: " + ("the falsifier found no counterexample; " if falsified is False
                                  else "") + why
     out.update(verdict=verdict, reason=r.reason)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(text)
+    return code
+
+
+def _reach(args, policy, out: dict, falsified, say) -> int:
+    """The reach method: a cover of I by validated flowpipes (fpl_verify.reach)."""
+    from pathlib import Path
+
+    from .. import reach
+    from ..errors import EXIT_INCONCLUSIVE, EXIT_OK
+    from ..files import write_json_atomic
+
+    settings = reach.ReachSettings(step=args.reach_step)
+    say(f"reach: validated flowpipes from a cover of I (step {args.reach_step:g}, budget "
+        f"{args.reach_seconds:g} s, at most {args.reach_boxes} boxes)")
+    r = reach.prove(policy, settings=settings, max_seconds=args.reach_seconds,
+                    max_leaves=args.reach_boxes, workers=args.workers, progress=say)
+    out["reach"] = {"verdict": r.verdict, "reason": r.reason, "seconds": round(r.seconds, 3),
+                    "proved_fraction": r.proved_fraction,
+                    "boxes": len(r.cover.leaves) if r.cover else None,
+                    "reach_time": r.reach_time}
+    if r.verdict == reach.VERIFIED:
+        code, verdict = EXIT_OK, "VERIFIED"
+        text = (f"VERIFIED: every trace from I reaches G within {r.reach_time:.4g} s "
+                f"(validated flowpipes from {len(r.cover.leaves)} boxes covering I, "
+                f"{r.seconds:.1f} s)")
+        if args.certificate:
+            d = reach.certificate_dict(r, policy, Path(args.policy), Path(args.certificate))
+            write_json_atomic(args.certificate, d)
+            out["certificate"] = args.certificate
+            say(f"certificate written to {args.certificate}")
+        reason = ""
+    else:
+        verdict = "LIKELY CORRECT" if falsified is False else "UNKNOWN"
+        code = EXIT_INCONCLUSIVE
+        reason = f"reach {r.verdict}: {r.reason}"
+        text = f"{verdict}: " + ("the falsifier found no counterexample; " if falsified is False
+                                 else "") + reason
+    out.update(verdict=verdict, reason=reason)
     if args.json:
         print(json.dumps(out))
     else:

@@ -1,0 +1,721 @@
+"""Validated reachability of the closed loop: flowpipes from a cover of I into G.
+
+Where no single Lyapunov certificate exists (the car: every trace from the corners of
+I turns past |a| = pi/2, where sin(a) stops growing), reachability is proved directly:
+I is covered by boxes, and from each box a *validated* integrator encloses every
+trace of the continuous closed loop ``x' = f(x) = F(x, sat_U(pi(x)))`` until the
+enclosure lies inside G.
+
+One step of length h from the set ``{c + B r : r in [r]}`` (c a point, B a point
+matrix, [r] an interval vector; Lohner's parallelepiped representation, which keeps
+the wrapping effect of a rotating, contracting flow small):
+
+1. a priori enclosure (Picard-Lindeloef): a box E with ``X + [0,h] f(E) within E``,
+   X the box hull of the set; then every trace stays in E on [t, t+h];
+2. Taylor with the Lagrange remainder: ``x(t+h) = x0 + h f(x0) + R``,
+   ``R in (h^2/2) J_f(E) f(E)`` (J_f an interval Jacobian; sat's derivative is
+   [0, 1] where its argument straddles a bound, a superset of Clarke's, which is
+   what the mean-value inclusion of a Lipschitz map needs);
+3. mean value form of the Euler part: ``x0 + h f(x0) in c + h f(c) + A B [r]`` with
+   ``A = I + h J_f(hull(X, c))``;
+4. new frame: c' a point near the centre, B' the Q of a QR factorisation of mid(A B),
+   ``[r'] = inv(B') (c + h f(c) + R - c') + (inv(B') A B) [r]`` with inv(B') an
+   interval enclosure of the inverse (codac ``inverse_enclosure``), so that
+   ``c' + B' [r']`` contains every x(t+h) whatever rounding produced c' and B'.
+
+Every interval operation is codac's (outward rounded, in round-upward mode, see
+:mod:`fpl_verify.solvers.rounding`); c' and B' are plain doubles, which needs no
+care (step 4 is sound for any invertible B'). A step whose interval evaluation is
+empty or unbounded (a division by an interval holding 0) fails: no claim is made.
+Functions that are only partly defined on a box (sqrt, log, fractional powers,
+tan) are refused, since codac would silently evaluate them on the defined part.
+
+Claims, per box J of the cover (each one a proof obligation, "unsat" when proved):
+every trace from J stays inside the domain X until ``t_J`` and lies in G at
+``t_J <= T`` (the problem's horizon). Together over a cover of I: every trace from
+I reaches G within T without leaving X. The cover is a bisection tree of I (exact:
+children share the double at which their parent is split), so a re-check rebuilds
+it from the file and integrates each leaf again.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import sympy as sp
+
+from .problem import Box
+
+REFUSED_FUNCTIONS = ("sqrt", "log", "tan")
+
+REACHED = "reached"
+LEFT = "left the domain"
+BLEW_UP = "enclosure too wide"
+HORIZON = "horizon"
+STALLED = "step size underflow"
+
+
+@dataclass(frozen=True)
+class ReachSettings:
+    """step: initial step length h (halved when the a priori enclosure fails, grown
+    back by 1.5x after a success, never above ``step``); ``max_width``: a box whose
+    enclosure grows wider than this (in any state, relative to the domain's width) is
+    given up (its children are tried); ``min_step``: below it the step fails."""
+
+    step: float = 0.02
+    kink_step: float = 0.002
+    max_width: float = 0.5
+    min_step: float = 1e-6
+    max_steps: int = 50000
+
+    def to_json(self) -> dict:
+        return {"step": self.step, "kink_step": self.kink_step, "max_width": self.max_width,
+                "min_step": self.min_step, "max_steps": self.max_steps}
+
+
+@dataclass(frozen=True)
+class Flowpipe:
+    """The validated integration from one box: ``status`` (REACHED or why not),
+    ``time`` (when the enclosure entered G, or when it stopped), ``steps``,
+    ``width`` (n,) the widest enclosure seen per state, ``hull`` (lo, hi) of every a
+    priori enclosure (the region the traces visit)."""
+
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    status: str
+    time: float
+    steps: int
+    width: tuple[float, ...]
+    hull_lo: tuple[float, ...]
+    hull_hi: tuple[float, ...]
+    seconds: float = 0.0
+
+    @property
+    def reached(self) -> bool:
+        return self.status == REACHED
+
+
+def refused_reason(f: Sequence[sp.Expr]) -> str | None:
+    """Why the integrator cannot take this closed loop (None if it can)."""
+    for e in f:
+        for node in sp.preorder_traversal(e):
+            if isinstance(node, sp.Function):
+                name = type(node).__name__.lower()
+                if name in REFUSED_FUNCTIONS:
+                    return (f"{name} is only partly defined on a box; the validated "
+                            "integrator does not take it")
+            if isinstance(node, sp.Pow) and not node.exp.is_Integer:
+                return f"the power {node} is only partly defined on a box"
+    return None
+
+
+class ClosedLoop:
+    """The closed loop in codac's terms, built once per process (codac objects do not
+    cross process boundaries).
+
+    ``f`` the saturated closed loop (min/max: Lipschitz, not smooth) and ``raw`` the
+    unsaturated policy; per saturation region (each input at its lower bound, free, or
+    at its upper bound) the smooth closed loop's Taylor coefficients
+    ``x^(j) = (L_f)^(j-1) f`` for j = 1 .. order + 1, built on first use."""
+
+    def __init__(self, states: Sequence[sp.Symbol], inputs: Sequence[sp.Symbol],
+                 dynamics: Sequence[sp.Expr], raw: Sequence[sp.Expr], U: Box, order: int = 4):
+        from .certificate import exact_number
+        from .solvers.rounding import import_codac, upward
+
+        self.states = tuple(states)
+        self.inputs = tuple(inputs)
+        self.dynamics = tuple(dynamics)
+        self.raw_exprs = tuple(raw)
+        self.bounds = tuple((exact_number(a), exact_number(b)) for a, b in zip(U.lo, U.hi))
+        self.U = U
+        self.order = int(order)
+        self.n = len(states)
+        sat = [sp.Min(sp.Max(e, lo), hi) for e, (lo, hi) in zip(raw, self.bounds)]
+        f = [e.xreplace(dict(zip(inputs, sat))) for e in dynamics]
+        reason = refused_reason(f)
+        if reason is not None:
+            raise ValueError(reason)
+        self.m = len(inputs)
+        affine = all(not sp.diff(e, u).has(*inputs) for e in dynamics for u in inputs)
+        with upward():
+            self.c = import_codac()
+            self.f = self._function(f)
+            self.raw = self._function(list(raw))
+            self.surrogate = self.H = None
+            if affine:
+                # f~(x, l) = F(x, l o pi(x)) and H(x) = dF/du: where the inputs straddle a
+                # bound, sat(pi_j) = l_j pi_j + e_j with e_j in a computed interval
+                lam = sp.symbols(f"_lambda0:{self.m}", real=True)
+                sub = {u: lj * e for u, lj, e in zip(inputs, lam, raw)}
+                self.surrogate = self._function([e.xreplace(sub) for e in dynamics],
+                                                self.states + tuple(lam))
+                zero = dict.fromkeys(inputs, 0)
+                self.H = self._function([sp.diff(e, u).xreplace(zero) for e in dynamics
+                                         for u in inputs])
+        self._pieces: dict[tuple[str, ...], list] = {}
+
+    @classmethod
+    def of(cls, policy, order: int = 4) -> ClosedLoop:
+        pr = policy.problem
+        return cls(pr.states, pr.inputs, pr.f, policy.raw_expressions(), pr.input_box, order)
+
+    def _function(self, exprs, variables=None):
+        from .expr import fold
+        from .solvers.codac_backend import codac_ops
+
+        c = self.c
+        variables = self.states if variables is None else variables
+        X = c.VectorVar(len(variables))
+        index = {s: i for i, s in enumerate(variables)}
+        ops = codac_ops(c)
+        comps = []
+        for e in exprs:
+            v = fold(e, lambda s: X[index[s]], ops["number"], ops)
+            if isinstance(v, c.Interval):  # a constant component
+                v = v + 0.0 * X[0]
+            comps.append(v)
+        return c.AnalyticFunction([X], c.vec(*comps))
+
+    def piece(self, case: tuple[str, ...]) -> list:
+        """The Taylor coefficient functions [x^(1), ..., x^(order+1)] on one region."""
+        hit = self._pieces.get(case)
+        if hit is not None:
+            return hit
+        us = []
+        for j, k in enumerate(case):
+            lo, hi = self.bounds[j]
+            us.append(lo if k == "lo" else hi if k == "hi" else self.raw_exprs[j])
+        f = [e.xreplace(dict(zip(self.inputs, us))) for e in self.dynamics]
+        coefs = [list(f)]
+        for _ in range(self.order):
+            prev = coefs[-1]
+            coefs.append([sp.Add(*[sp.diff(p, x) * fx for x, fx in zip(self.states, f)])
+                          for p in prev])
+        from .solvers.rounding import upward
+
+        with upward():
+            out = [self._function(cf) for cf in coefs]
+        self._pieces[case] = out
+        return out
+
+    def region(self, box) -> tuple[str, ...] | None:
+        """Each input's saturation case on ``box`` (a codac IntervalVector), or None if
+        an input's raw value straddles one of its bounds there."""
+        u = self.raw.eval(box)
+        if not _bounded(u):
+            return None
+        out = []
+        for j, (a, b) in enumerate(zip(self.U.lo, self.U.hi)):
+            lo, hi = u[j].lb(), u[j].ub()
+            # U's bounds are doubles, so comparing doubles is exact
+            if hi <= a:
+                out.append("lo")
+            elif lo >= b:
+                out.append("hi")
+            elif lo >= a and hi <= b:
+                out.append("free")
+            else:
+                return None
+        return tuple(out)
+
+
+def _relax(loop: ClosedLoop, E):
+    """The chord slopes l (m,) and the intervals [e] with sat_j(z) - l_j z in [e_j] for
+    every raw value z of input j over the box E (sat - l z is piecewise linear in z, so
+    its extremes are at the ends and at the bounds inside: evaluated in intervals)."""
+    c = loop.c
+    u = loop.raw.eval(E)
+    if not _bounded(u):
+        return None
+    lams, errs = [], []
+    for j, (a, b) in enumerate(zip(loop.U.lo, loop.U.hi)):
+        lo, hi = u[j].lb(), u[j].ub()
+
+        def sat(z, a=a, b=b):
+            return min(max(z, a), b)
+
+        lam = (sat(hi) - sat(lo)) / (hi - lo) if hi > lo else (1.0 if a < lo < b else 0.0)
+        lam = min(max(lam, 0.0), 1.0)
+        pts = [lo, hi] + [z for z in (a, b) if lo < z < hi]
+        e = None
+        for z in pts:
+            v = c.Interval(sat(z)) - c.Interval(lam) * c.Interval(z)
+            e = v if e is None else e | v
+        lams.append(lam)
+        errs.append(e)
+    return lams, c.IntervalVector(errs)
+
+
+def _with_slopes(c, box, lam):
+    """The surrogate's argument: the box of states, then the slopes (points)."""
+    return c.IntervalVector([[box[i].lb(), box[i].ub()] for i in range(box.size())]
+                            + [[v, v] for v in lam])
+
+
+def _surrogate_jacobian(loop: ClosedLoop, box, lam):
+    """d f~ / dx over ``box`` (n x n) for the slopes ``lam``."""
+    J = loop.surrogate.diff(_with_slopes(loop.c, box, lam))
+    n = loop.n
+    return loop.c.IntervalMatrix([[J[i, j] for j in range(n)] for i in range(n)])
+
+
+def _bounded(iv) -> bool:
+    if iv.is_empty():
+        return False
+    for i in range(iv.size()):
+        if not (math.isfinite(iv[i].lb()) and math.isfinite(iv[i].ub())):
+            return False
+    return True
+
+
+def _iv(c, lo, hi):
+    return c.IntervalVector([[float(a), float(b)] for a, b in zip(lo, hi)])
+
+
+def _box_of(c, box: Box):
+    return _iv(c, box.lo, box.hi)
+
+
+class _Fail(Exception):
+    pass
+
+
+def integrate(loop: ClosedLoop, lo: Sequence[float], hi: Sequence[float], *, goal: Box,
+              domain: Box, horizon: float, settings: ReachSettings = ReachSettings(),
+              ) -> Flowpipe:
+    """Enclose every trace from the box [lo, hi] until the enclosure is inside ``goal``
+    (status REACHED) or it fails (left ``domain``, too wide, past ``horizon``)."""
+    from .solvers.rounding import upward
+
+    t0 = time.perf_counter()
+    with upward():
+        return _integrate(loop, lo, hi, goal, domain, horizon, settings, t0)
+
+
+def _apriori(c, f, X, h, Xd, n):
+    """A box E with X + [0,h] f(E) within E (then every trace from X stays in E for
+    [0, h]: Picard-Lindeloef), or None."""
+    H = c.Interval(0.0, h)
+    fX = f.eval(X)
+    if not _bounded(fX):
+        return None
+    E0 = X + H * fX
+    E0 = E0 + c.IntervalVector([[-(0.1 * E0[i].rad() + 1e-9), 0.1 * E0[i].rad() + 1e-9]
+                                for i in range(n)])
+    for _ in range(4):
+        if not E0.is_subset(Xd):
+            return None
+        fE = f.eval(E0)
+        if not _bounded(fE):
+            return None
+        E1 = X + H * fE
+        if E1.is_subset(E0):
+            return E1  # E1 = X + [0,h] f(E0) also encloses the traces
+        E0 = E1 | E0
+        E0 = E0 + c.IntervalVector([[-(0.2 * E0[i].rad()), 0.2 * E0[i].rad()] for i in range(n)])
+    return None
+
+
+def _integrate(loop, lo, hi, goal, domain, horizon, settings, t0) -> Flowpipe:
+    import scipy.linalg
+
+    c = loop.c
+    n = loop.n
+    G, Xd = _box_of(c, goal), _box_of(c, domain)
+    limit = settings.max_width * np.asarray(domain.width, float)
+    x0 = _iv(c, lo, hi)
+    C = c.IntervalVector([float(v) for v in x0.mid()])
+    Bi = c.IntervalMatrix(c.Matrix(np.eye(n).tolist()))
+    r = x0 - C
+    eye = c.IntervalMatrix(c.Matrix(np.eye(n).tolist()))
+    h = settings.step
+    t = 0.0
+    steps = 0
+    width = np.zeros(n)
+    hull_lo = np.array(lo, float)
+    hull_hi = np.array(hi, float)
+
+    def done(status: str) -> Flowpipe:
+        return Flowpipe(tuple(map(float, lo)), tuple(map(float, hi)), status, t, steps,
+                        tuple(map(float, width)), tuple(map(float, hull_lo)),
+                        tuple(map(float, hull_hi)), time.perf_counter() - t0)
+
+    X = C + Bi * r
+    if X.is_subset(G):
+        return done(REACHED)
+    while True:
+        if steps >= settings.max_steps or t >= horizon:
+            return done(HORIZON)
+        h = min(h, horizon - t)
+        # 1. a priori enclosure over [t, t + h] (halving h until Picard's test holds), and
+        #    the saturation region it lies in (smooth Taylor there), or None (a kink).
+        while True:
+            if h < settings.min_step:
+                return done(STALLED)
+            E = _apriori(c, loop.f, X, h, Xd, n)
+            if E is None:
+                h /= 2
+                continue
+            case = loop.region(E)
+            if case is None and h > settings.kink_step:
+                h = settings.kink_step
+                continue
+            break
+        hull_lo = np.minimum(hull_lo, [E[i].lb() for i in range(n)])
+        hull_hi = np.maximum(hull_hi, [E[i].ub() for i in range(n)])
+        hI = c.Interval(h)
+        Xc = X | C
+        relaxed = _relax(loop, E) if case is None and loop.surrogate is not None else None
+        if relaxed is not None:
+            # a kink: x' = f~(x) + H(x) e(t) with f~ smooth (inputs l o pi) and e(t) in [e]:
+            # x(t+h) in x0 + h f~(x0) + (h^2/2) J~(E) f(E) + h H(E) [e]
+            lam, err = relaxed
+            Hm = loop.H.eval(E)
+            Hm = c.IntervalMatrix([[Hm[i * loop.m + j] for j in range(loop.m)]
+                                   for i in range(n)])
+            R = (hI * hI * 0.5) * (_surrogate_jacobian(loop, E, lam) * loop.f.eval(E)) \
+                + hI * (Hm * err)
+            A = eye + hI * _surrogate_jacobian(loop, Xc, lam)
+            q = C + hI * loop.surrogate.eval(_with_slopes(c, C, lam)) + R
+        elif case is None:
+            # order 1 on the Lipschitz closed loop: R in (h^2/2) J(E) f(E)
+            R = (hI * hI * 0.5) * (loop.f.diff(E) * loop.f.eval(E))
+            A = eye + hI * loop.f.diff(Xc)
+            q = C + hI * loop.f.eval(C) + R
+        else:
+            # order k on the smooth closed loop of the region:
+            # x(t+h) = sum_j h^j/j! x^(j)(x0) + h^(k+1)/(k+1)! x^(k+1)(xi), xi in E
+            coefs = loop.piece(case)
+            k = len(coefs) - 1
+            hj = c.Interval(1.0)
+            A = eye
+            q = C
+            for j in range(1, k + 1):
+                hj = hj * hI / c.Interval(float(j))
+                q = q + hj * coefs[j - 1].eval(C)
+                A = A + hj * coefs[j - 1].diff(Xc)
+            hj = hj * hI / c.Interval(float(k + 1))
+            R = hj * coefs[k].eval(E)
+            q = q + R
+        if not (_bounded(q) and _bounded(R)):
+            return done(LEFT)
+        AB = A * Bi
+        # 4. new frame (doubles; any invertible B' is sound)
+        cen = [float(v) for v in q.mid()]
+        M = np.array([[AB[i, j].mid() for j in range(n)] for i in range(n)])
+        rad = np.array([max(r[i].rad(), 1e-300) for i in range(n)])
+        Q, _, _ = scipy.linalg.qr(M * rad, pivoting=True)
+        C = c.IntervalVector(cen)
+        Bn = c.Matrix(Q.tolist())
+        Binv = c.inverse_enclosure(Bn)
+        r = (Binv * AB) * r + Binv * (q - C)
+        Bi = c.IntervalMatrix(Bn)
+        X = (C + Bi * r) & E  # x(t+h) lies in both
+        t += h
+        steps += 1
+        if not _bounded(X):
+            return done(BLEW_UP)
+        w = np.array([X[i].diam() for i in range(n)])
+        width = np.maximum(width, w)
+        if np.any(w > limit):
+            return done(BLEW_UP)
+        if X.is_subset(G):
+            return done(REACHED if t <= horizon else HORIZON)
+        h = min(settings.step, 1.5 * h)
+
+
+@dataclass(frozen=True)
+class Cover:
+    """A bisection tree of I: ``tree`` in preorder, one entry per node, "L" for a leaf
+    or the index of the state its box is split along (at the midpoint double);
+    ``leaves`` the flowpipes in the same (preorder) order."""
+
+    tree: tuple
+    leaves: tuple[Flowpipe, ...] = field(default_factory=tuple)
+
+    @property
+    def reached(self) -> bool:
+        return bool(self.leaves) and all(p.reached for p in self.leaves)
+
+
+def split(lo: Sequence[float], hi: Sequence[float], k: int):
+    """The two halves of a box along state k: they share the midpoint double exactly."""
+    lo, hi = list(map(float, lo)), list(map(float, hi))
+    m = lo[k] + (hi[k] - lo[k]) / 2  # round-to-nearest or not, both halves use m
+    if not lo[k] < m < hi[k]:
+        raise ValueError("box too thin to split")
+    a_hi, b_lo = list(hi), list(lo)
+    a_hi[k] = m
+    b_lo[k] = m
+    return (lo, a_hi), (b_lo, hi)
+
+
+def leaves_of(tree: Sequence, lo: Sequence[float], hi: Sequence[float]) -> list:
+    """The leaf boxes of a preorder bisection tree (raises ValueError if malformed)."""
+    out = []
+    pos = 0
+
+    def walk(lo, hi, depth):
+        nonlocal pos
+        if pos >= len(tree):
+            raise ValueError("the cover tree ends early")
+        node = tree[pos]
+        pos += 1
+        if node == "L":
+            out.append((tuple(lo), tuple(hi)))
+            return
+        if not isinstance(node, int) or isinstance(node, bool) or not 0 <= node < len(lo):
+            raise ValueError(f"cover tree entry {pos - 1} is not a state index or 'L'")
+        if depth > 60:
+            raise ValueError("the cover tree is deeper than 60")
+        a, b = split(lo, hi, node)
+        walk(*a, depth + 1)
+        walk(*b, depth + 1)
+
+    walk(list(lo), list(hi), 0)
+    if pos != len(tree):
+        raise ValueError("the cover tree has trailing entries")
+    return out
+
+
+def choose_split(lo, hi, scale: np.ndarray, pipe: Flowpipe) -> int:
+    """The state to split: the widest relative to the scale of I."""
+    w = (np.asarray(hi) - np.asarray(lo)) / scale
+    return int(np.argmax(w))
+
+
+def build_cover(loop: ClosedLoop, I: Box, goal: Box, domain: Box, horizon: float, *,
+                settings: ReachSettings = ReachSettings(), max_leaves: int = 4096,
+                max_seconds: float = 600.0, progress: Callable[[str], None] | None = None
+                ) -> tuple[Cover, str]:
+    """Bisect I until the flowpipe of every leaf reaches G (or a budget runs out).
+    Returns the cover (failed leaves included, when it did not succeed) and a reason
+    ("" on success)."""
+    scale = np.maximum(np.asarray(I.width, float), 1e-12)
+    t0 = time.monotonic()
+    tree: list = []
+    leaves: list[Flowpipe] = []
+    failed: list[Flowpipe] = []
+    count = [0]
+
+    def go(lo, hi, depth):
+        if time.monotonic() - t0 > max_seconds:
+            raise _Fail(f"time budget {max_seconds:g} s spent")
+        pipe = integrate(loop, lo, hi, goal=goal, domain=domain, horizon=horizon,
+                         settings=settings)
+        count[0] += 1
+        if pipe.reached:
+            tree.append("L")
+            leaves.append(pipe)
+            if progress and len(leaves) % 16 == 0:
+                progress(f"reach: {len(leaves)} boxes proved, {count[0]} integrations, "
+                         f"{time.monotonic() - t0:.1f} s")
+            return
+        if len(leaves) + 1 >= max_leaves:
+            failed.append(pipe)
+            raise _Fail(f"more than {max_leaves} boxes needed")
+        k = choose_split(lo, hi, scale, pipe)
+        try:
+            a, b = split(lo, hi, k)
+        except ValueError:
+            failed.append(pipe)
+            raise _Fail("a box became too thin to split") from None
+        tree.append(k)
+        go(*a, depth + 1)
+        go(*b, depth + 1)
+
+    try:
+        go(list(I.lo), list(I.hi), 0)
+    except _Fail as exc:
+        bad = failed[-1] if failed else None
+        where = (f"; last failure from [{', '.join(f'{v:.4g}' for v in bad.lo)}] .. "
+                 f"[{', '.join(f'{v:.4g}' for v in bad.hi)}]: {bad.status} at t = "
+                 f"{bad.time:.3g}") if bad else ""
+        return Cover(tuple(tree), tuple(leaves)), str(exc) + where
+    return Cover(tuple(tree), tuple(leaves)), ""
+
+
+# --- the proof over a cover of I, in parallel ---------------------------------------------
+
+REACH_FORMAT = "fpl-verify/reach-certificate/1"
+VERIFIED = "VERIFIED"
+NOT_VERIFIED = "NOT VERIFIED"
+UNKNOWN = "UNKNOWN"
+
+
+def presplit(I: Box, parts: int) -> tuple[list, list]:
+    """Bisect I breadth-first (widest side relative to I first) into at least ``parts``
+    boxes: (the tree prefix in preorder with None marking where each part's subtree
+    goes, the part boxes in the same order)."""
+    scale = np.maximum(np.asarray(I.width, float), 1e-12)
+
+    def build(lo, hi, depth, want):
+        if want <= 1:
+            return [None], [(lo, hi)]
+        k = int(np.argmax((np.asarray(hi) - np.asarray(lo)) / scale))
+        a, b = split(lo, hi, k)
+        ta, pa = build(*a, depth + 1, (want + 1) // 2)
+        tb, pb = build(*b, depth + 1, want // 2)
+        return [k] + ta + tb, pa + pb
+
+    return build(list(map(float, I.lo)), list(map(float, I.hi)), 0, max(1, parts))
+
+
+_LOOP: ClosedLoop | None = None
+
+
+def _worker_init(policy, order) -> None:
+    global _LOOP
+    _LOOP = ClosedLoop.of(policy, order)
+
+
+def _worker_cover(lo, hi, goal, domain, horizon, settings, max_leaves, deadline):
+    I = Box(tuple(lo), tuple(hi))
+    cover, why = build_cover(_LOOP, I, goal, domain, horizon, settings=settings,
+                             max_leaves=max_leaves, max_seconds=max(1.0, deadline - time.time()))
+    return cover, why
+
+
+@dataclass(frozen=True)
+class ReachResult:
+    """VERIFIED when every leaf's flowpipe reached G; else why not (with the box)."""
+
+    verdict: str
+    reason: str
+    cover: Cover | None
+    settings: ReachSettings
+    order: int
+    seconds: float
+    proved_fraction: float = 0.0  # of I's volume, by the leaves proved
+
+    @property
+    def reach_time(self) -> float:
+        return max((p.time for p in self.cover.leaves), default=0.0) if self.cover else 0.0
+
+
+def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
+          max_leaves: int = 4096, max_seconds: float = 600.0, workers: int | None = None,
+          progress: Callable[[str], None] | None = None) -> ReachResult:
+    """Search a cover of I whose every leaf's flowpipe reaches G (see the module doc)."""
+    import multiprocessing
+    import os
+
+    t0 = time.monotonic()
+    pr = policy.problem
+    reason = refused_reason(policy.closed_loop())
+    if reason is not None:
+        return ReachResult(UNKNOWN, reason, None, settings, order, 0.0)
+    workers = workers or min(4, os.cpu_count() or 1)
+    prefix, parts = presplit(pr.initial_set, 1 if workers == 1 else 4 * workers)
+    deadline = time.time() + max_seconds
+    per_part = max(1, max_leaves // len(parts))
+    args = [(lo, hi, pr.goal_set, pr.domain, float(pr.horizon), settings, per_part, deadline)
+            for lo, hi in parts]
+    results = []
+    if workers == 1:
+        _worker_init(policy, order)
+        for k, a in enumerate(args):
+            results.append(_worker_cover(*a))
+            if progress:
+                progress(f"reach: part {k + 1}/{len(args)} done, {time.monotonic() - t0:.1f} s")
+    else:
+        ctx = multiprocessing.get_context("fork" if "fork" in
+                                          multiprocessing.get_all_start_methods() else "spawn")
+        with ctx.Pool(workers, initializer=_worker_init, initargs=(policy, order)) as pool:
+            pending = [pool.apply_async(_worker_cover, a) for a in args]
+            for k, job in enumerate(pending):
+                results.append(job.get())
+                if progress:
+                    progress(f"reach: part {k + 1}/{len(args)} done, "
+                             f"{time.monotonic() - t0:.1f} s")
+    tree: list = []
+    leaves: list[Flowpipe] = []
+    it = iter(results)
+    why = ""
+    for node in prefix:
+        if node is None:
+            cover, w = next(it)
+            tree.extend(cover.tree)
+            leaves.extend(cover.leaves)
+            why = why or w
+        else:
+            tree.append(node)
+    vol = float(np.prod(pr.initial_set.width))
+    frac = sum(float(np.prod(np.subtract(p.hi, p.lo))) for p in leaves if p.reached) / vol \
+        if vol > 0 else 0.0
+    seconds = time.monotonic() - t0
+    if why:
+        return ReachResult(UNKNOWN, f"{why} ({frac:.1%} of I's volume proved)", None,
+                           settings, order, seconds, frac)
+    return ReachResult(VERIFIED, "", Cover(tuple(tree), tuple(leaves)), settings, order,
+                       seconds, 1.0)
+
+
+def certificate_dict(result: ReachResult, policy, policy_path, cert_path) -> dict:
+    """The file form of a VERIFIED reach proof, bound to its policy and problem files."""
+    import os
+    from pathlib import Path
+
+    from . import __version__
+    from .files import problem_to_dict, provenance, sha256_file, sha256_json
+    from .solvers.rounding import import_codac
+
+    assert result.verdict == VERIFIED and result.cover is not None
+    rel = os.path.relpath(Path(policy_path).resolve(), Path(cert_path).resolve().parent)
+    codac = import_codac()
+    version = getattr(getattr(codac, "version", None), "__version__", "") or "unknown"
+    return {
+        "format": REACH_FORMAT,
+        "policy": {"path": rel, "sha256": sha256_file(policy_path)},
+        "problem": {"sha256": sha256_json(problem_to_dict(policy.problem))},
+        "states": [s.name for s in policy.problem.states],
+        "settings": result.settings.to_json() | {"order": result.order},
+        "cover": {"tree": list(result.cover.tree), "leaves": len(result.cover.leaves)},
+        "leaves": [{"time": p.time, "steps": p.steps, "seconds": round(p.seconds, 4)}
+                   for p in result.cover.leaves],
+        "verdict": VERIFIED,
+        "reach_time": result.reach_time,
+        "seconds": round(result.seconds, 3),
+        "solver": {"backend": "codac", "version": str(version)},
+        "provenance": provenance(tool=f"fpl-verify {__version__}"),
+    }
+
+
+def _recheck_leaf(lo, hi, goal, domain, horizon, settings):
+    return integrate(_LOOP, lo, hi, goal=goal, domain=domain, horizon=horizon,
+                     settings=settings)
+
+
+def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *,
+                  workers: int | None = None) -> tuple[str, str, float]:
+    """Integrate every leaf of a recorded cover again: (verdict, reason, reach time)."""
+    import multiprocessing
+    import os
+
+    pr = policy.problem
+    reason = refused_reason(policy.closed_loop())
+    if reason is not None:
+        return UNKNOWN, reason, 0.0
+    boxes = leaves_of(tree, pr.initial_set.lo, pr.initial_set.hi)
+    args = [(lo, hi, pr.goal_set, pr.domain, float(pr.horizon), settings) for lo, hi in boxes]
+    workers = min(workers or min(4, os.cpu_count() or 1), len(args))
+    if workers <= 1:
+        _worker_init(policy, order)
+        pipes = [_recheck_leaf(*a) for a in args]
+    else:
+        ctx = multiprocessing.get_context("fork" if "fork" in
+                                          multiprocessing.get_all_start_methods() else "spawn")
+        with ctx.Pool(workers, initializer=_worker_init, initargs=(policy, order)) as pool:
+            pipes = pool.starmap(_recheck_leaf, args, chunksize=max(1, len(args) // (8 * workers)))
+    bad = [p for p in pipes if not p.reached]
+    if bad:
+        p = bad[0]
+        return (NOT_VERIFIED, f"{len(bad)} of {len(pipes)} leaves not proved; the first, "
+                f"[{', '.join(f'{v:.6g}' for v in p.lo)}] .. [{', '.join(f'{v:.6g}' for v in p.hi)}]"
+                f": {p.status} at t = {p.time:.4g}", 0.0)
+    return VERIFIED, "", max(p.time for p in pipes)
