@@ -48,6 +48,7 @@ from .simulate import (
     Trace,
     backend_for,
     batch_simulate,
+    calibrated_step,
     resolve_grid,
     simulate,
 )
@@ -94,6 +95,7 @@ class FalsificationResult:
     state_steps: int = 0  # integration steps taken, summed over all simulations
     note: str = ""
     phase_seconds: tuple[tuple[str, float], ...] = field(default=())
+    step: float | None = None  # the integration step used (calibrated unless given)
 
     @property
     def found(self) -> bool:
@@ -123,6 +125,7 @@ class FalsificationResult:
             "compile_seconds": self.compile_seconds,
             "state_steps": self.state_steps,
             "note": self.note,
+            "step": self.step,
             "phase_seconds": dict(self.phase_seconds),
         }
 
@@ -315,6 +318,11 @@ def falsify(policy: Policy, *, samples: int = 10**6, searches: int = 8, iteratio
     info = backend_for(policy, backend)
     compile_seconds = info.compile_seconds
     notes = [info.note] if info.note else []
+    if step is None:
+        choice = calibrated_step(policy, horizon=horizon, seed=seed, backend=info.name)
+        step = choice.step
+        if choice.note:
+            notes.append(choice.note)
     # Independent streams per phase: the random samples do not depend on face_points.
     rng_corner, rng_face, rng_random = (np.random.default_rng([seed, k]) for k in (1, 2, 3))
     corners = corner_states(I, rng_corner) if boundary else np.empty((0, problem.n))
@@ -348,7 +356,7 @@ def falsify(policy: Policy, *, samples: int = 10**6, searches: int = 8, iteratio
                          "but not in the reference and were not reported")
         return FalsificationResult(cx, sims, searches_done, time.perf_counter() - t0, int(seed),
                                    iterations_used, info.name, compile_seconds, steps_taken,
-                                   "; ".join(notes), tuple(phases))
+                                   "; ".join(notes), tuple(phases), step)
 
     bar = Progress(total, "falsify", enabled=progress)
     with bar:

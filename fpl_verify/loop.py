@@ -120,7 +120,7 @@ class FalsifierVerifier:
         cx = r.counterexample
         return VerifierVerdict(False, r.summary(), (np.asarray(cx.trace.states),), "trace", seconds,
                                {"x0": [float(v) for v in cx.x0], "reason": cx.reason,
-                                "source": cx.source})
+                                "source": cx.source, "step": r.step})
 
 
 @dataclass(frozen=True)
@@ -382,7 +382,8 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
             # recorded state (the paper: "a small enough time-step").
             walks = [states]
             if verdict.kind != "abstract":
-                walks = [trace_at_step(states, _trace_step(problem), problem.mpc.step), states]
+                h = (verdict.detail or {}).get("step") or _trace_step(problem)
+                walks = [trace_at_step(states, h, problem.mpc.step), states]
             for walk in walks:
                 witness, note = find_witness(policy, demonstrator, walk)
                 if witness is not None:

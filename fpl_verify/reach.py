@@ -224,28 +224,33 @@ class ClosedLoop:
         return tuple(out)
 
 
+def chord(c, lo: float, hi: float, a: float, b: float):
+    """(l, [e]) with ``sat(z) - l z in [e]`` for every z in [lo, hi], sat = clip to [a, b]:
+    l the chord slope; sat - l z is piecewise linear in z, so its extremes are at the
+    ends and at the bounds inside, evaluated in (outward-rounded) intervals."""
+
+    def sat(z):
+        return min(max(z, a), b)
+
+    lam = (sat(hi) - sat(lo)) / (hi - lo) if hi > lo else (1.0 if a < lo < b else 0.0)
+    lam = min(max(lam, 0.0), 1.0)
+    e = None
+    for z in [lo, hi] + [z for z in (a, b) if lo < z < hi]:
+        v = c.Interval(sat(z)) - c.Interval(lam) * c.Interval(z)
+        e = v if e is None else e | v
+    return lam, e
+
+
 def _relax(loop: ClosedLoop, E):
-    """The chord slopes l (m,) and the intervals [e] with sat_j(z) - l_j z in [e_j] for
-    every raw value z of input j over the box E (sat - l z is piecewise linear in z, so
-    its extremes are at the ends and at the bounds inside: evaluated in intervals)."""
+    """The chord slopes (m,) and intervals [e] (see :func:`chord`) of every input over
+    the raw values it takes on the box E."""
     c = loop.c
     u = loop.raw.eval(E)
     if not _bounded(u):
         return None
     lams, errs = [], []
     for j, (a, b) in enumerate(zip(loop.U.lo, loop.U.hi)):
-        lo, hi = u[j].lb(), u[j].ub()
-
-        def sat(z, a=a, b=b):
-            return min(max(z, a), b)
-
-        lam = (sat(hi) - sat(lo)) / (hi - lo) if hi > lo else (1.0 if a < lo < b else 0.0)
-        lam = min(max(lam, 0.0), 1.0)
-        pts = [lo, hi] + [z for z in (a, b) if lo < z < hi]
-        e = None
-        for z in pts:
-            v = c.Interval(sat(z)) - c.Interval(lam) * c.Interval(z)
-            e = v if e is None else e | v
+        lam, e = chord(c, u[j].lb(), u[j].ub(), a, b)
         lams.append(lam)
         errs.append(e)
     return lams, c.IntervalVector(errs)
@@ -287,14 +292,18 @@ class _Fail(Exception):
 
 def integrate(loop: ClosedLoop, lo: Sequence[float], hi: Sequence[float], *, goal: Box,
               domain: Box, horizon: float, settings: ReachSettings = ReachSettings(),
-              ) -> Flowpipe:
+              record: list | None = None) -> Flowpipe:
     """Enclose every trace from the box [lo, hi] until the enclosure is inside ``goal``
-    (status REACHED) or it fails (left ``domain``, too wide, past ``horizon``)."""
+    (status REACHED) or it fails (left ``domain``, too wide, past ``horizon``).
+
+    ``record``, if given, receives one tuple per step: (t, t + h, enclosure of x(t+h)
+    as (lo, hi), a priori enclosure over [t, t+h] as (lo, hi), kind) with kind
+    "smooth" (a saturation region), "kink" (chord relaxation) or "lipschitz"."""
     from .solvers.rounding import upward
 
     t0 = time.perf_counter()
     with upward():
-        return _integrate(loop, lo, hi, goal, domain, horizon, settings, t0)
+        return _integrate(loop, lo, hi, goal, domain, horizon, settings, t0, record)
 
 
 def _apriori(c, f, X, h, Xd, n):
@@ -321,7 +330,7 @@ def _apriori(c, f, X, h, Xd, n):
     return None
 
 
-def _integrate(loop, lo, hi, goal, domain, horizon, settings, t0) -> Flowpipe:
+def _integrate(loop, lo, hi, goal, domain, horizon, settings, t0, record) -> Flowpipe:
     import scipy.linalg
 
     c = loop.c
@@ -416,6 +425,11 @@ def _integrate(loop, lo, hi, goal, domain, horizon, settings, t0) -> Flowpipe:
         r = (Binv * AB) * r + Binv * (q - C)
         Bi = c.IntervalMatrix(Bn)
         X = (C + Bi * r) & E  # x(t+h) lies in both
+        if record is not None and _bounded(X):
+            record.append((t, t + h, ([X[i].lb() for i in range(n)], [X[i].ub() for i in range(n)]),
+                           ([E[i].lb() for i in range(n)], [E[i].ub() for i in range(n)]),
+                           "smooth" if case is not None else
+                           "kink" if relaxed is not None else "lipschitz"))
         t += h
         steps += 1
         if not _bounded(X):

@@ -106,6 +106,57 @@ def default_step(problem: Problem) -> float:
     return problem.mpc.step / 4
 
 
+@dataclass(frozen=True)
+class StepChoice:
+    """The integration step the falsifier uses, and how it was chosen."""
+
+    step: float
+    halvings: int
+    samples: int
+    changed: int  # sampled states whose outcome changed at the first step tried
+    note: str
+
+
+def calibrated_step(policy: Policy, *, horizon: float | None = None, samples: int = 2048,
+                    seed: int = 0, max_halvings: int = 5, backend: str = "auto") -> StepChoice:
+    """The largest step ``h = default_step / 2^k`` at which the outcome (reached G or not)
+    of every sampled trace from I is the same at h, h/2 and h/4.
+
+    A falsifier that integrates too coarsely can report traces reaching G that the
+    continuous closed loop never does (measured: a learned ducted-fan policy converges
+    to an equilibrium just outside G, which RK4 at delta/4 = 0.075 s steps over into
+    G). Corners of I and ``samples`` random states are simulated at three steps; where
+    an outcome differs the step is halved, at most ``max_halvings`` times."""
+    problem = policy.problem
+    I = problem.initial_set
+    rng = np.random.default_rng([seed, 97])
+    corners = I.corners() if problem.n <= 10 else I.sample(rng, 1024)
+    X = np.vstack([corners, I.sample(rng, samples)])
+    h0 = default_step(problem)
+    h = h0
+    outs = [batch_simulate(policy, X, step=h / 2**k, horizon=horizon, backend=backend).status
+            for k in range(3)]
+    first = None
+    for k in range(max_halvings + 1):
+        changed = int(np.sum((outs[0] != outs[1]) | (outs[1] != outs[2])))
+        if first is None:
+            first = changed
+        if changed == 0:
+            note = "" if k == 0 else (
+                f"integration step {h:.4g} s: at {h0:.4g} s (delta/4) the outcome of {first} of "
+                f"{len(X)} sampled traces changed when the step was refined")
+            return StepChoice(h, k, len(X), first, note)
+        if k == max_halvings:
+            break
+        h /= 2
+        outs = outs[1:] + [batch_simulate(policy, X, step=h / 4, horizon=horizon,
+                                          backend=backend).status]
+    return StepChoice(h, max_halvings, len(X), first or 0,
+                      f"integration step {h:.4g} s: the outcome of {changed} of {len(X)} sampled "
+                      f"traces still changes at finer steps (the closed loop is sensitive; "
+                      f"give --step)")
+
+
 def resolve_grid(problem: Problem, step: float | None, horizon: float | None) -> tuple[float, int]:
     """(h, steps): the largest h <= step with ``steps * h = horizon`` exactly."""
     step = default_step(problem) if step is None else float(step)

@@ -157,3 +157,25 @@ def test_cli_falsify_json_exit_0(good, tmp_path, capsys):
     d = json.loads(capsys.readouterr().out)
     assert code == 0 and d["found"] is False and d["searches"] == 1
     assert d["summary"].startswith("no counterexample in ")
+
+
+def test_the_step_is_calibrated_so_coarse_rk4_cannot_hide_a_failure():
+    """A ducted-fan policy learned before calibration: RK4 at delta/4 = 0.075 s reports its
+    traces reaching G, but the continuous closed loop settles just outside G from some
+    states of I. The calibrated falsifier refines the step and finds one."""
+    from pathlib import Path
+
+    from fpl_verify.files import load_policy
+    from fpl_verify.simulate import batch_simulate, calibrated_step, default_step, simulate
+
+    policy = load_policy(Path(__file__).parent / "data" / "fan_coarse_step.policy.json")
+    choice = calibrated_step(policy)
+    assert choice.step < default_step(policy.problem) and choice.changed > 0
+    assert "changed" in choice.note
+    r = falsify(policy, samples=4000, searches=0)
+    assert r.found and r.step == choice.step
+    x0 = r.counterexample.x0
+    assert not simulate(policy, x0, step=r.step).ok
+    assert not simulate(policy, x0, step=r.step / 4).ok  # a finer step agrees
+    coarse = batch_simulate(policy, x0[None, :], step=default_step(policy.problem))
+    assert coarse.reached[0]  # what the old default step said

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -205,3 +206,13 @@ def test_result_does_not_depend_on_threads(flipped, car_problem, monkeypatch):
         np.testing.assert_array_equal(status, outs[0][0])
         np.testing.assert_array_equal(steps, outs[0][1])
         np.testing.assert_array_equal(cost, outs[0][2])
+
+
+def test_calibrated_step_keeps_delta_over_4_where_the_outcomes_agree(car_problem):
+    from fpl_verify.files import load_policy
+    from fpl_verify.simulate import calibrated_step
+
+    policy = load_policy(Path(__file__).resolve().parents[1] / "examples" / "car.policy.json")
+    choice = calibrated_step(policy, samples=512)
+    assert choice.step == default_step(car_problem) and choice.halvings == 0
+    assert choice.changed == 0 and choice.note == ""

@@ -81,7 +81,7 @@ def run(args) -> int:
         out = {"policy": args.policy} | r.to_json()
         if r.found:
             out["replay"] = replay_command(args.policy, r.counterexample.x0, args.horizon,
-                                           args.step)
+                                           args.step or r.step)
         print(json.dumps(out))
     else:
         stats = (f"{r.simulations} simulations, {r.searches} searches "
@@ -94,7 +94,7 @@ def run(args) -> int:
             x0 = ",".join(repr(float(v)) for v in cx.x0)
             print(f"FALSIFIED: counterexample found in the {cx.source} phase: {cx.reason}")
             print(f"x0 = {x0}")
-            print(f"replay: {replay_command(args.policy, cx.x0, args.horizon, args.step)}")
+            print(f"replay: {replay_command(args.policy, cx.x0, args.horizon, args.step or r.step)}")
         else:
             print(f"{r.summary()}: likely correct (not a proof)")
         print(stats)
