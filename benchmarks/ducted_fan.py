@@ -68,7 +68,8 @@ def main() -> None:
         print(f"  -> {r.outcome}: {len(r.iterations)} iterations, {len(r.samples)} demonstrations, "
               f"{total:.1f} s", flush=True)
     lines = ["# Case study II: the ducted fan", "",
-             f"Horizon T = {problem.horizon:g} s at step {problem.mpc.step / 4:g} s; lambda = "
+             f"Horizon T = {problem.horizon:g} s; integration step calibrated per candidate (from "
+             f"delta/4 = {problem.mpc.step / 4:g} s, halved while sampled outcomes change); lambda = "
              f"{problem.learning.lam}; falsifier per candidate: {args.samples} simulations, "
              f"{args.searches} searches, {args.iterations} adversarial iterations; seed {args.seed}. "
              "The aerodynamic constants are calibrated, not the published ones.",

@@ -1,0 +1,77 @@
+"""The reach method (validated flowpipes over a cover of I) against the Lyapunov method.
+
+    .venv/bin/python benchmarks/reach.py [--car-seconds 120] [--workers 2]
+
+Rows:
+- duffing (proofs/duffing.policy.json): the Lyapunov certificate proved by codac, then
+  the reach cover; both VERIFIED, the ratio of their seconds in the same run;
+- car (examples/car.learned.policy.json, the learned one-car affine policy): the
+  reach cover with a time budget; the fraction of I's volume proved when the budget
+  ran out, and the leaf size that needed, which says how far the method is from a
+  proof of the whole of I.
+Writes benchmarks/results/reach.md and reach.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--car-seconds", type=float, default=120.0)
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+
+    from fpl_verify import reach
+    from fpl_verify.files import load_policy
+    from fpl_verify.verifier import verify
+
+    rows = []
+    duff = load_policy(ROOT / "proofs" / "duffing.policy.json")
+    t = time.perf_counter()
+    lyap = verify(duff, backend="codac", timeout=120)
+    t_lyap = time.perf_counter() - t
+    r = reach.prove(duff, workers=args.workers, max_seconds=600)
+    rows.append({"case": "duffing", "method": "lyapunov (codac)", "verdict": lyap.verdict,
+                 "seconds": t_lyap, "boxes": None, "fraction": 1.0 if lyap.verified else 0.0})
+    rows.append({"case": "duffing", "method": "reach", "verdict": r.verdict, "seconds": r.seconds,
+                 "boxes": len(r.cover.leaves) if r.cover else None, "fraction": r.proved_fraction,
+                 "reach_time": r.reach_time})
+    print(rows[-2], rows[-1], flush=True)
+
+    car = load_policy(ROOT / "examples" / "car.learned.policy.json")
+    r = reach.prove(car, workers=args.workers, max_seconds=args.car_seconds, max_leaves=10**6)
+    rows.append({"case": "car (learned)", "method": "reach", "verdict": r.verdict,
+                 "seconds": r.seconds, "boxes": None, "fraction": r.proved_fraction,
+                 "reason": r.reason})
+    print(rows[-1], flush=True)
+
+    ratio = rows[1]["seconds"] / rows[0]["seconds"] if rows[0]["seconds"] > 0 else float("nan")
+    lines = ["# The reach method against the Lyapunov method", "",
+             f"Command: `.venv/bin/python benchmarks/reach.py --car-seconds {args.car_seconds:g} "
+             f"--workers {args.workers}`; {platform.machine()}, {args.workers} worker processes, "
+             f"{time.strftime('%Y-%m-%d')}.", "",
+             "| case | method | verdict | seconds | boxes | I's volume proved |",
+             "|---|---|---|---|---|---|"]
+    for row in rows:
+        boxes = "-" if row["boxes"] is None else str(row["boxes"])
+        lines.append(f"| {row['case']} | {row['method']} | {row['verdict']} | "
+                     f"{row['seconds']:.1f} | {boxes} | {row['fraction']:.3g} |")
+    lines += ["", f"Duffing: reach / Lyapunov seconds = {ratio:.1f}x (same run).",
+              "", f"Car: {rows[2].get('reason', '')}", ""]
+    (HERE / "results" / "reach.md").write_text("\n".join(lines))
+    (HERE / "results" / "reach.json").write_text(json.dumps(
+        {"rows": rows, "ratio_duffing_reach_over_lyapunov": ratio}, indent=1, default=float))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
