@@ -216,3 +216,12 @@ def test_calibrated_step_keeps_delta_over_4_where_the_outcomes_agree(car_problem
     choice = calibrated_step(policy, samples=512)
     assert choice.step == default_step(car_problem) and choice.halvings == 0
     assert choice.changed == 0 and choice.note == ""
+
+
+def test_simulate_command_refines_a_step_that_changes_the_outcome(capsys):
+    path = Path(__file__).parent / "data" / "fan_coarse_step.policy.json"
+    x0 = "0.39042888,-0.06519261,-0.42605264,-0.26717664,0.45702104"
+    assert cli.main(["simulate", str(path), "--x0", x0]) == 1  # the continuous loop fails
+    out = capsys.readouterr().out
+    assert "did not reach G" in out and "note: integration step" in out
+    assert cli.main(["simulate", str(path), "--x0", x0, "--step", "0.075"]) == 0  # too coarse

@@ -18,7 +18,8 @@ def configure(p) -> None:
     p.add_argument("--horizon", type=float, default=None, metavar="T",
                    help="seconds to simulate (default: the problem's horizon)")
     p.add_argument("--step", type=float, default=None, metavar="H",
-                   help="integration step (default: the MPC step / 4)")
+                   help="integration step (default: the MPC step / 4, halved while the "
+                        "outcome changes at finer steps)")
     p.add_argument("--plot", default=None, metavar="OUT.png",
                    help="also draw the states and inputs over time to this image file")
     p.add_argument("--json", action="store_true", help="print a machine-readable result")
@@ -56,11 +57,25 @@ def run(args) -> int:
     problem = policy.problem
     x0 = parse_x0(args.x0, problem)
     h, _ = resolve_grid(problem, args.step, args.horizon)
-    trace = simulate(policy, x0, step=args.step, horizon=args.horizon)
+    note = ""
+    if args.step is None:
+        # as the falsifier does: halve the step while this trace's outcome changes at
+        # h/2 or h/4 (a coarse RK4 step can step over into G, or out of it)
+        first = h
+        for _ in range(6):
+            outs = [simulate(policy, x0, step=h / 2**k, horizon=args.horizon).ok
+                    for k in range(3)]
+            if outs[0] == outs[1] == outs[2]:
+                break
+            h /= 2
+        if h != first:
+            note = (f"integration step {h:.4g} s: the outcome changed when {first:.4g} s "
+                    "(delta/4) was refined")
+    trace = simulate(policy, x0, step=h, horizon=args.horizon)
     if args.plot:
         _plot(trace, problem, args.plot)
     if args.json:
-        out = {"policy": args.policy, "x0": x0, "step": h} | trace.to_json()
+        out = {"policy": args.policy, "x0": x0, "step": h, "note": note} | trace.to_json()
         if args.plot:
             out["plot"] = args.plot
         print(json.dumps(out))
@@ -71,6 +86,8 @@ def run(args) -> int:
         else:
             print(f"FAILS: {trace.reason}")
         print(f"final state at t = {t_end:.4g} s: {format_state(trace.states[-1])}")
+        if note:
+            print(f"note: {note}")
         if args.plot:
             print(f"plot written to {args.plot}")
     return EXIT_OK if trace.ok else EXIT_COUNTEREXAMPLE
