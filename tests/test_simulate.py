@@ -225,3 +225,33 @@ def test_simulate_command_refines_a_step_that_changes_the_outcome(capsys):
     out = capsys.readouterr().out
     assert "did not reach G" in out and "note: integration step" in out
     assert cli.main(["simulate", str(path), "--x0", x0, "--step", "0.075"]) == 0  # too coarse
+
+
+def test_kernels_are_cached_on_disk_and_a_tampered_module_is_rewritten(tmp_path, monkeypatch,
+                                                                       car_problem):
+    policy = load_policy(Path(__file__).resolve().parents[1] / "examples" / "car.policy.json")
+    monkeypatch.setenv("FPL_VERIFY_CACHE", str(tmp_path))
+    X = car_problem.initial_set.sample(np.random.default_rng(0), 64)
+    ref = sim._numpy_batch(policy, X, *sim.resolve_grid(car_problem, None, None))
+    k = sim._Kernel(car_problem, policy.basis)
+    assert k.ensure() and k.on_disk
+    files = list(tmp_path.glob("fpl_verify_kernel_*.py"))
+    assert len(files) == 1
+    src = sim.kernel_module_source(car_problem, policy.basis, cache=True)
+    assert files[0].read_text() == src
+    status, _, _ = k.run(policy, X, *sim.resolve_grid(car_problem, None, None))
+    assert np.array_equal(status, ref[0])
+    # a file that says anything else is rewritten before it is imported
+    import sys
+
+    sys.modules.pop(files[0].stem, None)
+    files[0].write_text("raise SystemExit('tampered')\n")
+    k2 = sim._Kernel(car_problem, policy.basis)
+    assert k2.ensure() and k2.error is None
+    assert files[0].read_text() == src
+    # no cache directory: compiled in memory, same answers
+    monkeypatch.setenv("FPL_VERIFY_CACHE", "")
+    k3 = sim._Kernel(car_problem, policy.basis)
+    assert k3.ensure() and not k3.on_disk
+    status3, _, _ = k3.run(policy, X, *sim.resolve_grid(car_problem, None, None))
+    assert np.array_equal(status3, ref[0])
