@@ -4,12 +4,13 @@ contradict each other on a definite answer (unsat against a candidate violated i
 
 Cases per backend (checked by test_case_counts):
 codac: 56 + 6 must-fail (56 certificate checks, 6 verify() runs), 23 + 4 must-pass (23
-certificate checks, 4 verify() runs), and the 15 short-number cases below as the reference;
+certificate checks, 4 verify() runs), and the 25 short-number cases below as the reference;
 z3: the obligations of the defect's kind in the 33 must-fail certificate cases whose defect
 lies in start/wall/goal, and all start/wall/goal obligations of the 23 must-pass ones (the
 shipped V's long rationals make its decrease queries time out at 5 s, so those are left to
-codac), plus 15 short-number certificates checked in full, decrease included (11 must-fail,
-4 must-pass; 8 on duffing, 7 on a double integrator built here);
+codac), plus 25 short-number certificates checked in full, decrease included (19 must-fail,
+6 must-pass; 8 on duffing, 7 on a double integrator and 10 on a 3-state triple integrator
+built here);
 cvc5: the same 33 + 23 runs, plus 4 full short-number checks (2 must-fail, 2 must-pass;
 marked slow: up to about 6 s each).
 """
@@ -250,6 +251,54 @@ HAND += [
     ("dint c_out too small", *_dint(c_out=2.0), "start"),
     ("dint c_in too large", *_dint(c_in=0.1), "goal"),
 ]
+
+
+def _triple_integrator():
+    """Three states: x1' = x2, x2' = x3, x3' = u, X = [-8, 8]^3, U = [-100, 100] (the
+    policy below never saturates on B), I = [-1, 1]^3, G = [-0.2, 0.2]^3."""
+    import json
+
+    from fpl_verify.files import problem_from_dict
+
+    d = json.loads((ROOT / "examples" / "duffing.json").read_text())
+    d.update(name="triple-integrator", states=["x1", "x2", "x3"],
+             dynamics={"x1": "x2", "x2": "x3", "x3": "u"},
+             domain={"lo": [-8] * 3, "hi": [8] * 3}, input_box={"lo": [-100], "hi": [100]},
+             initial_set={"lo": [-1] * 3, "hi": [1] * 3},
+             goal_set={"lo": [-0.2] * 3, "hi": [0.2] * 3},
+             mpc={"stage_weights": [1, 1, 1, 1], "terminal_weights": [10, 10, 10],
+                  "step": 0.2, "horizon": 10})
+    return problem_from_dict(d)
+
+
+TINT = _triple_integrator()
+# A_cl' P + P A_cl = -1 exactly for u = -x1 - 3 x2 - 3 x3 (a triple pole at -1)
+TINT_P = np.array([[37 / 16, 31 / 16, 1 / 2], [31 / 16, 13 / 4, 13 / 16], [1 / 2, 13 / 16, 7 / 16]])
+
+
+def _tint(theta=(0.0, -1.0, -3.0, -3.0), c_in=0.009, c_out=12.6, eps=0.0009, x3=7.4):
+    from fpl_verify.basis import Basis, Policy
+
+    # V's maximum over I is 12.5 (corners); {V <= 12.6} spans +-3.31, +-3.31, +-7.35; the
+    # largest level set in G is 0.04 / max (P^-1)_ii = 0.00937; V' = -|x|^2 <= -V / 4.973
+    cert = Certificate.quadratic(TINT.states, TINT_P, (0.0, 0.0, 0.0),
+                                 Box((-3.4, -3.4, -x3), (3.4, 3.4, x3)), c_in, c_out, eps,
+                                 "lyapunov")
+    return cert, Policy(TINT, Basis.affine(TINT), np.array([theta]))
+
+
+HAND += [
+    ("tint valid", *_tint(), VERIFIED),
+    ("tint valid eps/3", *_tint(eps=0.0003), VERIFIED),
+    ("tint eps too large", *_tint(eps=0.05), "decrease"),
+    ("tint flip k1", *_tint(theta=(0.0, 1.0, -3.0, -3.0)), "decrease"),
+    ("tint flip k2", *_tint(theta=(0.0, -1.0, 3.0, -3.0)), "decrease"),
+    ("tint flip k3", *_tint(theta=(0.0, -1.0, -3.0, 3.0)), "decrease"),
+    ("tint gains x0.01", *_tint(theta=(0.0, -0.01, -0.03, -0.03)), "decrease"),
+    ("tint c_out too small", *_tint(c_out=10.0), "start"),
+    ("tint c_in too large", *_tint(c_in=0.05), "goal"),
+    ("tint B shrunk", *_tint(x3=7.0), "wall"),
+]
 HAND_CVC5 = [c for c in HAND if c[0] in ("valid", "eps too large", "dint valid",
                                          "dint eps too large")]
 
@@ -262,8 +311,8 @@ def test_case_counts():
     """The module docstring's counts are the corpus's."""
     assert (len(WRONG), len(WRONG_POLICIES), len(RIGHT), len(RIGHT_POLICIES)) == (56, 6, 23, 4)
     assert len(WRONG_SMT) == 33
-    assert [sum(c[3] == VERIFIED for c in h) for h in (HAND, HAND_CVC5)] == [4, 2]
-    assert (len(HAND), len(HAND_CVC5)) == (15, 4)
+    assert [sum(c[3] == VERIFIED for c in h) for h in (HAND, HAND_CVC5)] == [6, 2]
+    assert (len(HAND), len(HAND_CVC5)) == (25, 4)
     assert len(set(_ids(WRONG))) == len(WRONG) and len(set(_ids(RIGHT))) == len(RIGHT)
 
 
