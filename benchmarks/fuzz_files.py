@@ -463,6 +463,8 @@ def prepare(work: Path) -> dict[str, tuple[str, Path]]:
                 continue
             if fmt.startswith("fpl-verify/certificate/"):
                 seeds[f"proofs/{f.name}"] = ("certificate", f)
+            elif fmt.startswith("fpl-verify/reach-certificate/"):
+                seeds[f"proofs/{f.name}"] = ("reach certificate", f)
     return seeds
 
 
@@ -524,13 +526,18 @@ def problems_of(command: str, r: dict) -> list[str]:
     return bad
 
 
-def run_case(kind: str, path: Path, timeout: float, falsify_args: list[str] | None
-             ) -> list[dict]:
+def run_case(kind: str, path: Path, timeout: float, falsify_args: list[str] | None,
+             integrate: bool = True) -> list[dict]:
     """Every command a mutated file of ``kind`` goes through; one record per command
-    (``falsify_args`` None: no falsify)."""
+    (``falsify_args`` None: no falsify; ``integrate`` False: a valid reach certificate
+    is not re-integrated)."""
     records = []
     r = run_cli(["validate", str(path)], timeout)
     records.append({"command": "validate", **r, "problems": problems_of("validate", r)})
+    if kind == "reach certificate" and r["code"] == 0 and integrate:
+        # re-integrating a cover takes seconds: a short budget (exit 4 past it is fine)
+        r2 = run_cli(["recheck", "--timeout", "3", str(path)], timeout)
+        records.append({"command": "recheck", **r2, "problems": problems_of("recheck", r2)})
     if kind == "policy" and r["code"] == 0 and falsify_args is not None:
         r2 = run_cli(["falsify", str(path), *falsify_args], timeout)
         p = problems_of("falsify", r2)
@@ -654,7 +661,8 @@ def main(argv: list[str] | None = None) -> int:
         case.write_bytes(data)
         files += 1
         fa = falsify_args if falsified < args.falsify_limit else None
-        records = run_case(kind_of_file, case, args.timeout, fa)
+        records = run_case(kind_of_file, case, args.timeout, fa,
+                           integrate=kind_of_file != "reach certificate" or ch.chance(0.05))
         falsified += sum(r["command"] == "falsify" for r in records)
         if sub_every and i % sub_every == 0:
             records.append(run_subprocess(case, args.timeout))

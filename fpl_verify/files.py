@@ -521,4 +521,6 @@ def load_any(path: str | os.PathLike) -> tuple[str, object]:
         return "policy", policy_from_dict(obj, str(path), Path(path).resolve().parent)
     if isinstance(fmt, str) and fmt.startswith("fpl-verify/certificate/"):
         return "certificate", obj
+    if isinstance(fmt, str) and fmt.startswith("fpl-verify/reach-certificate/"):
+        return "reach certificate", obj
     raise BadInput(f"unknown format {str(fmt)[:60]!r}", file=str(path), path="$.format")

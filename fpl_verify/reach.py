@@ -51,6 +51,7 @@ import sympy as sp
 from .problem import Box
 
 REFUSED_FUNCTIONS = ("sqrt", "log", "tan")
+MAX_LEAVES = 200_000  # a cover file with more leaves is refused (a recheck must end)
 
 REACHED = "reached"
 LEFT = "left the domain"
@@ -706,10 +707,13 @@ def _recheck_leaf(lo, hi, goal, domain, horizon, settings):
 
 
 def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *,
-                  workers: int | None = None) -> tuple[str, str, float]:
-    """Integrate every leaf of a recorded cover again: (verdict, reason, reach time)."""
+                  workers: int | None = None, timeout: float = 600.0) -> tuple[str, str, float]:
+    """Integrate every leaf of a recorded cover again: (verdict, reason, reach time).
+    Raises SolverFailure when ``timeout`` seconds pass first (no verdict)."""
     import multiprocessing
     import os
+
+    from .errors import SolverFailure
 
     pr = policy.problem
     reason = refused_reason(policy.closed_loop())
@@ -718,14 +722,27 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
     boxes = leaves_of(tree, pr.initial_set.lo, pr.initial_set.hi)
     args = [(lo, hi, pr.goal_set, pr.domain, float(pr.horizon), settings) for lo, hi in boxes]
     workers = min(workers or min(4, os.cpu_count() or 1), len(args))
+    deadline = time.monotonic() + timeout
+    late = SolverFailure(f"the reach re-check ran out of time ({timeout:g} s, "
+                         f"{len(args)} leaves); give more with --timeout")
+    pipes = []
     if workers <= 1:
         _worker_init(policy, order)
-        pipes = [_recheck_leaf(*a) for a in args]
+        for a in args:
+            if time.monotonic() > deadline:
+                raise late
+            pipes.append(_recheck_leaf(*a))
     else:
         ctx = multiprocessing.get_context("fork" if "fork" in
                                           multiprocessing.get_all_start_methods() else "spawn")
         with ctx.Pool(workers, initializer=_worker_init, initargs=(policy, order)) as pool:
-            pipes = pool.starmap(_recheck_leaf, args, chunksize=max(1, len(args) // (8 * workers)))
+            job = pool.map_async(_recheck_leaf_packed, args,
+                                 chunksize=max(1, len(args) // (8 * workers)))
+            try:
+                pipes = job.get(timeout=max(0.01, deadline - time.monotonic()))
+            except multiprocessing.TimeoutError:
+                pool.terminate()
+                raise late from None
     bad = [p for p in pipes if not p.reached]
     if bad:
         p = bad[0]
@@ -733,3 +750,7 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
                 f"[{', '.join(f'{v:.6g}' for v in p.lo)}] .. [{', '.join(f'{v:.6g}' for v in p.hi)}]"
                 f": {p.status} at t = {p.time:.4g}", 0.0)
     return VERIFIED, "", max(p.time for p in pipes)
+
+
+def _recheck_leaf_packed(a):
+    return _recheck_leaf(*a)

@@ -1092,33 +1092,67 @@ def bound_policy(path: str | os.PathLike, policy_path: str | None, policy_sha256
     return policy
 
 
-def recheck_reach(path: str | os.PathLike, *, workers: int | None = None) -> RecheckResult:
-    """Re-check a reach certificate: rebuild its cover of I, integrate every leaf again."""
+@dataclass(frozen=True)
+class ReachCertificateFile:
+    """A reach certificate file, checked against the files it names (no integration)."""
+
+    data: dict
+    policy: Policy
+    settings: object  # reach.ReachSettings
+    order: int
+    leaves: int
+
+
+def load_reach_certificate(path: str | os.PathLike) -> ReachCertificateFile:
+    """Schema, bound policy and problem (hashes), states, settings and a well-formed
+    cover tree of I; BadInput naming what is wrong."""
     from . import reach
     from .files import read_json, validate_schema
+
+    name = str(path)
+    d = read_json(path)
+    validate_schema(d, "reach-certificate", name)
+    policy = bound_policy(path, d["policy"].get("path"), d["policy"].get("sha256"),
+                          d["problem"].get("sha256"))
+    names = [s.name for s in policy.problem.states]
+    if d["states"] != names:
+        raise BadInput(f"the certificate's states {d['states']} are not the problem's "
+                       f"{names}", file=name, path="$.states")
+    st = dict(d["settings"])
+    order = int(st.pop("order"))
+    if st["kink_step"] > st["step"] or st["min_step"] > st["kink_step"]:
+        raise BadInput("the steps must satisfy min_step <= kink_step <= step", file=name,
+                       path="$.settings")
+    settings = reach.ReachSettings(**st)
+    I = policy.problem.initial_set
+    try:
+        boxes = reach.leaves_of(d["cover"]["tree"], I.lo, I.hi)
+    except ValueError as exc:
+        raise BadInput(f"the cover tree is malformed: {exc}", file=name,
+                       path="$.cover.tree") from None
+    if len(boxes) > reach.MAX_LEAVES:
+        raise BadInput(f"the cover has {len(boxes)} leaves, more than {reach.MAX_LEAVES}",
+                       file=name, path="$.cover.tree")
+    return ReachCertificateFile(d, policy, settings, order, len(boxes))
+
+
+def recheck_reach(path: str | os.PathLike, *, workers: int | None = None,
+                  timeout: float | None = None) -> RecheckResult:
+    """Re-check a reach certificate: rebuild its cover of I, integrate every leaf again
+    (within ``timeout`` seconds, default 600: past it SOLVER FAILURE, never a verdict)."""
+    from . import reach
 
     t0 = time.perf_counter()
     name = str(path)
     try:
-        d = read_json(path)
-        validate_schema(d, "reach-certificate", name)
-        policy = bound_policy(path, d["policy"].get("path"), d["policy"].get("sha256"),
-                              d["problem"].get("sha256"))
-        names = [s.name for s in policy.problem.states]
-        if d["states"] != names:
-            raise BadInput(f"the certificate's states {d['states']} are not the problem's "
-                           f"{names}", file=name, path="$.states")
-        st = dict(d["settings"])
-        order = int(st.pop("order"))
-        settings = reach.ReachSettings(**st)
-        try:
-            verdict, reason, _ = reach.recheck_cover(policy, d["cover"]["tree"], settings, order,
-                                                     workers=workers)
-        except ValueError as exc:
-            raise BadInput(f"the cover tree is malformed: {exc}", file=name,
-                           path="$.cover.tree") from None
+        f = load_reach_certificate(path)
+        verdict, reason, _ = reach.recheck_cover(f.policy, f.data["cover"]["tree"], f.settings,
+                                                 f.order, workers=workers,
+                                                 timeout=timeout or 600.0)
     except BadInput as exc:
         return RecheckResult(name, "REFUSED", time.perf_counter() - t0, str(exc))
+    except SolverFailure as exc:
+        return RecheckResult(name, "SOLVER FAILURE", time.perf_counter() - t0, str(exc))
     return RecheckResult(name, verdict, time.perf_counter() - t0, reason)
 
 
@@ -1130,7 +1164,7 @@ def recheck(path: str | os.PathLike, *, backend: str | None = None, delta: float
     t0 = time.perf_counter()
     name = str(path)
     if _format_of(path).startswith("fpl-verify/reach-certificate/"):
-        return recheck_reach(path, workers=workers)
+        return recheck_reach(path, workers=workers, timeout=timeout)
     try:
         cert, policy = load_bound(path)
     except BadInput as exc:

@@ -196,3 +196,37 @@ def test_tampered_reach_certificates_are_not_verified(reach_files, edit, verdict
     assert code in (1, 3)
     out = capsys.readouterr().out.strip().splitlines()
     assert len(out) == 1 and "Traceback" not in out[0]
+
+
+def test_validate_reads_a_reach_certificate_without_integrating(reach_files, capsys):
+    _, cert = reach_files
+    capsys.readouterr()
+    assert main(["validate", str(cert)]) == 0
+    out = capsys.readouterr().out
+    assert "valid reach certificate" in out and "boxes" in out
+
+
+def test_a_cover_beyond_the_leaf_cap_is_refused(reach_files):
+    _, cert = reach_files
+    d = json.loads(cert.read_text())
+    k = reach.MAX_LEAVES.bit_length()  # a full bisection tree with 2^k > MAX_LEAVES leaves
+
+    def full(depth):
+        return ["L"] if depth == 0 else [depth % 2] + full(depth - 1) + full(depth - 1)
+
+    d["cover"]["tree"] = full(k)
+    cert.write_text(json.dumps(d))
+    r = recheck(cert, workers=1)
+    assert r.verdict == "REFUSED" and "leaves" in r.reason
+
+
+def test_a_reach_recheck_out_of_time_is_a_solver_failure_not_a_verdict(reach_files, capsys):
+    _, cert = reach_files
+    d = json.loads(cert.read_text())
+    d["settings"]["step"] = d["settings"]["kink_step"] = 1e-5  # tiny steps: very slow
+    d["settings"]["min_step"] = 1e-6
+    cert.write_text(json.dumps(d))
+    capsys.readouterr()
+    assert main(["recheck", str(cert), "--timeout", "1"]) == 4
+    out = capsys.readouterr().out
+    assert "SOLVER FAILURE" in out and "ran out of time" in out

@@ -28,6 +28,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from fpl_verify import cli
+from fpl_verify import reach as _reach  # noqa: F401 (imported before any tripwire: dataclasses exec)
 from fpl_verify.errors import BadInput
 from fpl_verify.expr import RESERVED, parse, to_text
 
@@ -208,6 +209,10 @@ def _load(kind: str, path: Path):
             from fpl_verify.certificate import load_certificate
 
             obj = load_certificate(path)
+        if k == "reach certificate":
+            from fpl_verify.verifier import load_reach_certificate
+
+            obj = load_reach_certificate(path)
         return obj
     except BadInput as exc:
         return exc
@@ -286,6 +291,17 @@ def test_mutated_shipped_proof(seeds, data, capsys):
     names = sorted(n for n in seeds if n.startswith("proofs/") and seeds[n][0] == "certificate")
     if not names:
         pytest.skip("proofs/ holds no certificate")
+    _check_mutated(seeds, data.draw(st.sampled_from(names)), data, capsys)
+
+
+@settings(max_examples=40, **SETTINGS)
+@given(data=st.data())
+def test_mutated_reach_certificate(seeds, data, capsys):
+    """The reach certificate shipped in proofs/ (validate checks schema, hashes, states,
+    settings and the cover tree; it never integrates)."""
+    names = sorted(n for n in seeds if seeds[n][0] == "reach certificate")
+    if not names:
+        pytest.skip("proofs/ holds no reach certificate")
     _check_mutated(seeds, data.draw(st.sampled_from(names)), data, capsys)
 
 

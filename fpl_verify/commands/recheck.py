@@ -13,7 +13,8 @@ def configure(p) -> None:
     p.add_argument("--backend", default=None, choices=["codac", "z3", "cvc5", "dreal"],
                    help="override the backend each certificate records")
     p.add_argument("--timeout", type=float, default=None,
-                   help="seconds per query (default: the certificate's)")
+                   help="seconds per query of a Lyapunov certificate (default: the "
+                        "certificate's), or in total for a reach certificate (default 600)")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
 
 

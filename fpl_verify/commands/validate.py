@@ -18,6 +18,18 @@ def run(args) -> int:
     from ..files import load_any
 
     kind, obj = load_any(args.file)
+    if kind == "reach certificate":
+        from ..verifier import load_reach_certificate
+
+        f = load_reach_certificate(args.file)
+        summary = {"file": args.file, "kind": kind, "leaves": f.leaves,
+                   "verdict": f.data.get("verdict")}
+        if args.json:
+            print(json.dumps(summary))
+        else:
+            print(f"{args.file}: valid reach certificate: a cover of I by {f.leaves} boxes "
+                  f"(re-check it with fpl-verify recheck)")
+        return 0
     if kind == "certificate":
         from ..certificate import load_certificate
 
