@@ -318,9 +318,12 @@ def falsify(policy: Policy, *, samples: int = 10**6, searches: int = 8, iteratio
     info = backend_for(policy, backend)
     compile_seconds = info.compile_seconds
     notes = [info.note] if info.note else []
+    calibration_failures: tuple = ()
     if step is None:
         choice = calibrated_step(policy, horizon=horizon, seed=seed, backend=info.name)
         step = choice.step
+        if boundary:  # (boundary=False is the paper's falsifier: random and adversarial only)
+            calibration_failures = choice.failing
         if choice.note:
             notes.append(choice.note)
     # Independent streams per phase: the random samples do not depend on face_points.
@@ -360,6 +363,12 @@ def falsify(policy: Policy, *, samples: int = 10**6, searches: int = 8, iteratio
 
     bar = Progress(total, "falsify", enabled=progress)
     with bar:
+        # 0. states the step calibration saw failing at every step
+        for x0, source in calibration_failures:
+            tr = simulate(policy, x0, step=step, horizon=horizon)
+            sims += 1
+            if not tr.ok:
+                return result(Counterexample(np.array(x0, float), tr, tr.reason, source))
         # 1. corners and faces of I
         pool_cost, pool_x = [], []
         for source, X in (("corner", corners), ("face", faces)):

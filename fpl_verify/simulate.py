@@ -118,44 +118,67 @@ class StepChoice:
     samples: int
     changed: int  # sampled states whose outcome changed at the first step tried
     note: str
+    failing: tuple = ()  # ((x0, "corner"|"random"), ...) failing at every step tried
 
 
 def calibrated_step(policy: Policy, *, horizon: float | None = None, samples: int = 2048,
-                    seed: int = 0, max_halvings: int = 5, backend: str = "auto") -> StepChoice:
-    """The largest step ``h = default_step / 2^k`` at which the outcome (reached G or not)
-    of every sampled trace from I is the same at h, h/2 and h/4.
+                    seed: int = 0, max_halvings: int = 3, margin: float = 0.02,
+                    backend: str = "auto") -> StepChoice:
+    """The largest step ``h = default_step / 2^k`` at which no sampled trace from I changes
+    its outcome (reached G or not) robustly when the step is refined to h/2 and h/4.
 
     A falsifier that integrates too coarsely can report traces reaching G that the
     continuous closed loop never does (measured: a learned ducted-fan policy converges
     to an equilibrium just outside G, which RK4 at delta/4 = 0.075 s steps over into
-    G). Corners of I and ``samples`` random states are simulated at three steps; where
-    an outcome differs the step is halved, at most ``max_halvings`` times."""
+    G). Corners of I and ``samples`` random states are simulated at three steps, each
+    over the horizon shortened and lengthened by ``margin``; a change counts when one
+    step reaches G within the shortened horizon and another not even within the
+    lengthened one (traces that reach G just at T change with any step, and halving
+    does not help them). Where a change counts the step is halved, at most
+    ``max_halvings`` times."""
     problem = policy.problem
     I = problem.initial_set
     rng = np.random.default_rng([seed, 97])
     corners = I.corners() if problem.n <= 10 else I.sample(rng, 1024)
     X = np.vstack([corners, I.sample(rng, samples)])
+    T = float(problem.horizon if horizon is None else horizon)
     h0 = default_step(problem)
+
+    def outcomes(h):
+        early = batch_simulate(policy, X, step=h, horizon=(1 - margin) * T, backend=backend)
+        late = batch_simulate(policy, X, step=h, horizon=(1 + margin) * T, backend=backend)
+        return early.reached, late.reached
+
+    def changed(a, b) -> int:
+        return int(np.sum((a[0] & ~b[1]) | (b[0] & ~a[1])))
+
     h = h0
-    outs = [batch_simulate(policy, X, step=h / 2**k, horizon=horizon, backend=backend).status
-            for k in range(3)]
+    runs = [outcomes(h / 2**k) for k in range(3)]
     first = None
+    count = 0
     for k in range(max_halvings + 1):
-        changed = int(np.sum((outs[0] != outs[1]) | (outs[1] != outs[2])))
+        count = max(changed(runs[0], runs[1]), changed(runs[0], runs[2]),
+                    changed(runs[1], runs[2]))
         if first is None:
-            first = changed
-        if changed == 0:
-            note = "" if k == 0 else (
-                f"integration step {h:.4g} s: at {h0:.4g} s (delta/4) the outcome of {first} of "
-                f"{len(X)} sampled traces changed when the step was refined")
+            first = count
+        note = "" if k == 0 else (
+            f"integration step {h:.4g} s: at {h0:.4g} s (delta/4) the outcome of {first} of "
+            f"{len(X)} sampled traces changed when the step was refined")
+        # a state failing at all three steps, even over the lengthened horizon, is a
+        # counterexample whatever the step: no need to refine for it
+        bad = np.flatnonzero(~runs[0][1] & ~runs[1][1] & ~runs[2][1])
+        if bad.size:
+            where = tuple((X[i].copy(), "corner" if i < len(corners) else "random")
+                          for i in bad[:8])
+            return StepChoice(h, k, len(X), first, note, where)
+        if count == 0:
             return StepChoice(h, k, len(X), first, note)
         if k == max_halvings:
             break
         h /= 2
-        outs = outs[1:] + [batch_simulate(policy, X, step=h / 4, horizon=horizon,
-                                          backend=backend).status]
+        runs = runs[1:] + [outcomes(h / 4)]
     return StepChoice(h, max_halvings, len(X), first or 0,
-                      f"integration step {h:.4g} s: the outcome of {changed} of {len(X)} sampled "
+                      f"integration step {h:.4g} s: the outcome of {count} of {len(X)} sampled "
                       f"traces still changes at finer steps (the closed loop is sensitive; "
                       f"give --step)")
 

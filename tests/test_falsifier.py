@@ -78,7 +78,7 @@ def test_corner_phase_finds_what_no_policy_can_avoid(example, narrow):
     """With |y| <= 10 every policy fails from two corners of I; the corners are tried first."""
     assert example.problem.domain.hi[0] >= 10.75  # car.json itself leaves room
     r = falsify(Policy(narrow, example.basis, example.theta), samples=10**6, searches=0)
-    assert r.found and r.simulations == 16  # found before any face or random state
+    assert r.found and r.simulations <= 16  # found before any face or random state
     cx = r.counterexample
     assert cx.source == "corner" and "(y = " in cx.reason and "outside [-10, 10]" in cx.reason
     assert list(cx.x0) in ([-2, 2, -1, -1], [2, 2, 1, 1])
