@@ -82,6 +82,10 @@ class Obligation:
     decided: str | None = None
     witness: tuple[float, ...] | None = None
     note: str = ""
+    # the same question over the level shell (see shell_decrease_query), for interval
+    # backends; a point (z, s) of it is the state center + s z
+    shell_query: Query | None = None
+    shell_center: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -480,13 +484,87 @@ def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr] | Sequ
     # decrease: no x in B with c_in <= V <= c_out and grad V . f > -eps - rate (V - c_in).
     margin = eps + rate * (V - c_in) if rate != 0 else eps
     pieces = list(f) if f and isinstance(f[0], Piece) else [Piece("", tuple(f))]
+    shell = _shell(cert, xs, V)
     for piece in pieces:
         name = f"decrease[{piece.label}]" if piece.label else "decrease"
         Vdot = derivative(V, xs, piece.f)
-        out.append(Obligation("decrease", name, Query(xs, B.lo, B.hi, piece.region + (
+        q = Query(xs, B.lo, B.hi, piece.region + (
             Constraint(c_in - V, "<="), Constraint(V - c_out, "<="),
-            Constraint(Vdot + margin, ">")), name)))
+            Constraint(Vdot + margin, ">")), name)
+        sq = shell_decrease_query(shell, xs, B, piece, c_in, c_out, eps, rate, name) \
+            if shell is not None else None
+        out.append(Obligation("decrease", name, q, shell_query=sq,
+                              shell_center=shell[1] if sq is not None else None))
     return out
+
+
+def _shell(cert: Certificate, xs, V):
+    """For a quadratic V = (x - c)' P (x - c): (Vz(z) = V(c + z) as an exact homogeneous
+    quadratic, c as floats, R >= max |z_i| on {Vz = 1} proved in rationals), else None."""
+    if cert.center is None:
+        return None
+    zs = sp.symbols(f"_z0:{len(xs)}", real=True)
+    cs = [sp.Rational(repr(float(c))) for c in cert.center]
+    Vz = sp.expand(V.xreplace({x: c + z for x, c, z in zip(xs, cs, zs)}))
+    try:
+        poly = sp.Poly(Vz, *zs)
+    except sp.PolynomialError:
+        return None
+    if poly.is_zero or any(sum(m) != 2 for m in poly.monoms()):
+        return None  # not a homogeneous quadratic about the center
+    n = len(xs)
+    P = sp.Matrix(n, n, lambda i, j: sp.Rational(1, 2) * sp.diff(Vz, zs[i], zs[j]))
+    lam = float(np.linalg.eigvalsh(np.array(P.tolist(), dtype=float)).min())
+    if not lam > 0:
+        return None
+    mu = sp.Rational(repr(0.999 * lam))
+    if not (P - mu * sp.eye(n)).is_positive_definite:  # exact: z'Pz >= mu |z|^2
+        return None
+    R = math.sqrt(1 / float(mu)) * (1 + 1e-9)
+    while sp.Rational(repr(R)) ** 2 * mu < 1:  # |z_i| <= |z| <= 1/sqrt(mu) <= R
+        R *= 1 + 1e-6
+    return Vz, tuple(float(c) for c in cs), zs, R, cs
+
+
+def _sqrt_bound(q: sp.Rational, up: bool) -> float:
+    """A double below (above if ``up``) sqrt(q), checked in rationals."""
+    r = math.sqrt(float(q))
+    step = math.inf if up else -math.inf
+    r = math.nextafter(math.nextafter(r, step), step)
+    while (sp.Rational(repr(r)) ** 2 < q) if up else (sp.Rational(repr(r)) ** 2 > q):
+        r = math.nextafter(r, step)
+    return max(r, 0.0)
+
+
+def shell_decrease_query(shell, xs, B: Box, piece: Piece, c_in, c_out, eps, rate, name
+                         ) -> Query:
+    """The decrease query over the level shell, for interval backends.
+
+    With x = c + s z, V(x) = s^2 Vz(z) for a quadratic V, so the annulus is
+    ``Vz(z) = 1, c_in <= s^2 <= c_out`` and, since grad V(c + s z) = s grad Vz(z),
+    ``(V' + margin) / s^2 = grad Vz(z) . f(c + s z) / s + margin / s^2``. The same set
+    of states, an exact reparametrisation; but near the inner level this function is
+    about -z' Q z, bounded away from 0, where V' itself shrinks like s^2: interval
+    branch-and-contract then needs boxes of a fixed size instead of ever smaller ones
+    (the triple integrator: 283 boxes instead of 26,599)."""
+    Vz, _, zs, R, cs = shell
+    s = sp.Symbol("_s", positive=True)
+    at = {x: c + s * z for x, c, z in zip(xs, cs, zs)}
+    lie = sp.Add(*[sp.diff(Vz, z) * fx.xreplace(at) for z, fx in zip(zs, piece.f)])
+    margin = eps + rate * (s**2 - c_in) if rate != 0 else eps
+    cons = [Constraint(Vz - 1, "=="), Constraint(c_in - s**2, "<="),
+            Constraint(s**2 - c_out, "<=")]
+    for i, (c, z) in enumerate(zip(cs, zs)):
+        cons.append(Constraint(exact_number(B.lo[i]) - c - s * z, "<="))
+        cons.append(Constraint(c + s * z - exact_number(B.hi[i]), "<="))
+    cons += [Constraint(r.expr.xreplace(at), r.relation) for r in piece.region]
+    # expanded, so that s cancels in every polynomial term (one occurrence of s per term
+    # is what keeps interval evaluation tight)
+    cons.append(Constraint(sp.expand(lie / s + margin / s**2), ">"))
+    n = len(zs)
+    lo = (-R,) * n + (_sqrt_bound(c_in, up=False),)
+    hi = (R,) * n + (_sqrt_bound(c_out, up=True),)
+    return Query(tuple(zs) + (s,), lo, hi, tuple(cons), name + "[shell]")
 
 
 def policy_obligations(cert: Certificate, policy) -> list[Obligation]:

@@ -570,19 +570,47 @@ def _work_split(backend: str, obls: Sequence[Obligation], workers: int | None,
     return max(1, int(workers)), max(1, int(split))
 
 
+INTERVAL_BACKENDS = ("codac", "dreal")  # they take a decrease query over the level shell
+
+
+def _from_shell(answer: Answer, center: Sequence[float]) -> Answer:
+    """A shell query's answer in state coordinates: (z, s) -> x = center + s z (a box
+    by its interval hull, used to look for a point violating the original query)."""
+    n = len(center)
+
+    def state(p):
+        return tuple(float(c + p[n] * z) for c, z in zip(center, p[:n]))
+
+    point = state(answer.point) if answer.point is not None else None
+    box = None
+    if answer.box is not None:
+        sl, sh = answer.box[n]
+        box = []
+        for c, (zl, zh) in zip(center, answer.box[:n]):
+            ends = [sl * zl, sl * zh, sh * zl, sh * zh]
+            box.append((float(c + min(ends)), float(c + max(ends))))
+        box = tuple(box)
+    return replace(answer, point=point, box=box, candidates=())
+
+
 def solve_obligations(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND, *,
                       delta: float = DEFAULT_DELTA, timeout: float = DEFAULT_TIMEOUT,
                       workers: int | None = None, split: int | None = None,
-                      progress: Callable[[str], None] | None = None) -> list[ObligationResult]:
+                      progress: Callable[[str], None] | None = None,
+                      shell: bool = True) -> list[ObligationResult]:
     """Answer every obligation: exact ones directly, queries through ``backend``.
 
     ``workers`` > 1 runs queries in that many processes; ``split`` > 1 cuts each
-    decrease query's box into that many pieces (all must be unsat). A backend
-    crash raises :class:`SolverFailure`; a refusal or timeout is an unknown answer."""
+    decrease query's box into that many pieces (all must be unsat). Interval backends
+    take a quadratic certificate's decrease queries over the level shell
+    (:func:`fpl_verify.certificate.shell_decrease_query`; ``shell=False``: the plain
+    form). A backend crash raises :class:`SolverFailure`; a refusal or timeout is an
+    unknown answer."""
     be = get_backend_guarded(backend)
     workers, split = _work_split(backend, obls, workers, split)
     results: dict[int, ObligationResult] = {}
     jobs: list[tuple[int, Query]] = []
+    used: dict[int, Query] = {}  # the query each obligation was asked as
     for k, ob in enumerate(obls):
         if ob.query is None:
             values = None
@@ -590,13 +618,15 @@ def solve_obligations(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND
                                           ob.note, ob.witness, values,
                                           True if ob.witness is not None else None)
             continue
-        refused = be.accepts(ob.query)
+        q0 = ob.shell_query if (shell and ob.shell_query is not None
+                                and backend in INTERVAL_BACKENDS) else ob.query
+        used[k] = q0
+        refused = be.accepts(q0)
         if refused:
             results[k] = ObligationResult(ob.kind, ob.name, UNKNOWN, backend, 0.0,
                                           f"refused by {backend}: {refused}")
             continue
-        parts = split_query(ob.query, split) if ob.kind == "decrease" and split > 1 \
-            else [ob.query]
+        parts = split_query(q0, split) if ob.kind == "decrease" and split > 1 else [q0]
         jobs += [(k, q) for q in parts]
 
     answers: dict[int, list[tuple[Query, Answer]]] = {}
@@ -631,7 +661,9 @@ def solve_obligations(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND
 
     for k, pairs in answers.items():
         ob = obls[k]
-        if len(pairs) == 1 and pairs[0][0] is ob.query:
+        if used[k] is not ob.query:  # asked over the level shell: answers in states
+            pairs = [(q, _from_shell(a, ob.shell_center)) for q, a in pairs]
+        if len(pairs) == 1 and pairs[0][0] is used[k]:
             results[k] = _result(ob, ob.query, pairs[0][1])
             continue
         # a split decrease query: unsat iff every piece is; else the first candidate
@@ -658,13 +690,14 @@ def solve_obligations(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND
 def check_certificate(cert: Certificate, policy: Policy, *, backend: str = DEFAULT_BACKEND,
                       delta: float = DEFAULT_DELTA, timeout: float = DEFAULT_TIMEOUT,
                       workers: int | None = None, split: int | None = None,
-                      progress: Callable[[str], None] | None = None) -> Certificate:
+                      progress: Callable[[str], None] | None = None,
+                      shell: bool = True) -> Certificate:
     """Prove (or refute) every obligation of ``cert`` for ``policy``'s closed loop.
     Returns the certificate with the answers, the backend, its version and delta."""
     be = get_backend_guarded(backend)
     obls = policy_obligations(cert, policy)
     results = solve_obligations(obls, backend, delta=delta, timeout=timeout, workers=workers,
-                                split=split, progress=progress)
+                                split=split, progress=progress, shell=shell)
     if not be.sound:
         results = [r if r.status != UNSAT or r.backend == EXACT else
                    replace(r, status=UNKNOWN, reason=f"{backend} is not a sound backend: its "

@@ -1,0 +1,71 @@
+"""Decrease queries over the level shell against the plain form (codac), same run.
+
+    .venv/bin/python benchmarks/shell.py [--car]
+
+For each certificate: the seconds and boxes of every decrease query, plain and over the
+shell (fpl_verify.certificate.shell_decrease_query), and their ratio. Cases: the shipped
+duffing proof (2 states), the soundness corpus's triple integrator (3 states), and with
+``--car`` a one-car certificate on a shrunk initial set (4 states, sin; minutes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(name, cert, policy, workers=1):
+    from fpl_verify.verifier import check_certificate
+
+    out = {}
+    for shell in (False, True):
+        t = time.perf_counter()
+        c = check_certificate(cert, policy, backend="codac", timeout=3600, workers=workers,
+                              shell=shell)
+        dec = [r for r in c.results if r.kind == "decrease"]
+        out[shell] = (time.perf_counter() - t, sum(int(r.stats.get("boxes", 0)) for r in dec),
+                      c.verdict)
+    (t0, b0, v0), (t1, b1, v1) = out[False], out[True]
+    print(f"{name}: plain {v0} {t0:.2f} s, {b0} boxes; shell {v1} {t1:.2f} s, {b1} boxes; "
+          f"{t0 / t1:.1f}x faster, {b0 / max(b1, 1):.1f}x fewer boxes", flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--car", action="store_true")
+    args = ap.parse_args()
+    sys.path.insert(0, str(ROOT / "tests"))
+    import test_soundness as T
+
+    from fpl_verify.certificate import load_certificate
+    from fpl_verify.files import load_policy
+
+    run("duffing (proofs/duffing.cert.json)", load_certificate(ROOT / "proofs" / "duffing.cert.json"),
+        load_policy(ROOT / "proofs" / "duffing.policy.json"))
+    run("double integrator", *T._dint())
+    run("triple integrator", *T._tint())
+    if args.car:
+        import dataclasses
+
+        import numpy as np
+
+        from fpl_verify.problem import Box
+        from fpl_verify.verifier import synthesize_candidate
+
+        pol = load_policy(ROOT / "examples" / "car.learned.policy.json")
+        small = Box((-0.5, -0.5, -0.2, -0.2), (0.5, 0.5, 0.2, 0.2))
+        pol = dataclasses.replace(pol, problem=dataclasses.replace(pol.problem, initial_set=small))
+        cert = synthesize_candidate(pol, samples=20000, seed=0)
+        if isinstance(cert, str):
+            print("car (shrunk I): no candidate:", cert)
+            return
+        np.set_printoptions(precision=3)
+        run("car, I = [-0.5,0.5]^2 x [-0.2,0.2]^2", cert, pol, workers=2)
+
+
+if __name__ == "__main__":
+    main()
