@@ -30,8 +30,10 @@ def run(name, cert, policy, workers=1):
         out[shell] = (time.perf_counter() - t, sum(int(r.stats.get("boxes", 0)) for r in dec),
                       c.verdict)
     (t0, b0, v0), (t1, b1, v1) = out[False], out[True]
-    print(f"{name}: plain {v0} {t0:.2f} s, {b0} boxes; shell {v1} {t1:.2f} s, {b1} boxes; "
-          f"{t0 / t1:.1f}x faster, {b0 / max(b1, 1):.1f}x fewer boxes", flush=True)
+    line = (f"| {name} | {v0} | {t0:.2f} | {b0} | {v1} | {t1:.2f} | {b1} | {t0 / t1:.1f}x | "
+            f"{b0 / max(b1, 1):.1f}x |")
+    print(line, flush=True)
+    return line
 
 
 def main() -> None:
@@ -44,10 +46,11 @@ def main() -> None:
     from fpl_verify.certificate import load_certificate
     from fpl_verify.files import load_policy
 
-    run("duffing (proofs/duffing.cert.json)", load_certificate(ROOT / "proofs" / "duffing.cert.json"),
-        load_policy(ROOT / "proofs" / "duffing.policy.json"))
-    run("double integrator", *T._dint())
-    run("triple integrator", *T._tint())
+    lines = [run("duffing (proofs/duffing.cert.json)",
+                 load_certificate(ROOT / "proofs" / "duffing.cert.json"),
+                 load_policy(ROOT / "proofs" / "duffing.policy.json")),
+             run("double integrator", *T._dint()),
+             run("triple integrator", *T._tint())]
     if args.car:
         import dataclasses
 
@@ -62,9 +65,25 @@ def main() -> None:
         cert = synthesize_candidate(pol, samples=20000, seed=0)
         if isinstance(cert, str):
             print("car (shrunk I): no candidate:", cert)
-            return
-        np.set_printoptions(precision=3)
-        run("car, I = [-0.5,0.5]^2 x [-0.2,0.2]^2", cert, pol, workers=2)
+        else:
+            np.set_printoptions(precision=3)
+            lines.append(run("car, I = [-0.5,0.5]^2 x [-0.2,0.2]^2", cert, pol, workers=2))
+    write(lines, args)
+
+
+def write(lines: list[str], args) -> None:
+    """benchmarks/results/shell.md: this run's table (the command that made it on top)."""
+    import os
+
+    cmd = ".venv/bin/python benchmarks/shell.py" + (" --car" if args.car else "")
+    text = "\n".join([
+        "# Decrease queries: plain against the level shell (codac, same run)", "",
+        f"Command: `{cmd}`; {os.cpu_count()} cores; seconds of the whole check, boxes of "
+        "the decrease queries.", "",
+        "| certificate | plain verdict | plain s | plain boxes | shell verdict | shell s | "
+        "shell boxes | speed-up | fewer boxes |",
+        "|---|---|---|---|---|---|---|---|---|", *lines, ""])
+    (ROOT / "benchmarks" / "results" / "shell.md").write_text(text)
 
 
 if __name__ == "__main__":
