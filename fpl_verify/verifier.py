@@ -89,19 +89,60 @@ def closed_loop_rhs(policy: Policy) -> Callable[[np.ndarray], np.ndarray]:
 
 
 def closed_loop_equilibrium(policy: Policy) -> np.ndarray:
-    """A zero of f near the problem's equilibrium (a learned affine policy need not vanish
-    there exactly), shape (n,). Falls back to the nominal equilibrium."""
+    """A zero of f, shape (n,): the nominal equilibrium when f vanishes there; else Newton
+    (hybr) from it; else the end of a long closed-loop run from it, polished by Newton.
+
+    A learned policy need not vanish at the nominal point, and where an input saturates
+    there Newton from it fails (the learned ducted-fan policies: both inputs at their bounds
+    at x = 0, where f is not 0); the run finds the point the traces settle at instead. The
+    zero may lie outside G (callers check). With no zero found, the nominal point is
+    returned: callers check |f| there (:func:`is_equilibrium`)."""
     from scipy.optimize import root
 
     f = closed_loop_rhs(policy)
     x0 = np.array(policy.problem.equilibrium_state, float)
-    if np.max(np.abs(f(x0[None])[0])) < 1e-12:
+    if is_equilibrium(policy, x0, 1e-12):
         return x0
-    sol = root(lambda x: f(x[None])[0], x0, method="hybr", tol=1e-14)
-    if sol.success and np.max(np.abs(f(sol.x[None])[0])) < 1e-9 and \
-            policy.problem.goal_set.contains(sol.x[None])[0]:
-        return sol.x
-    return x0
+
+    def polish(start: np.ndarray) -> np.ndarray | None:
+        if is_equilibrium(policy, start):
+            return start
+        # hybr may report "not making good progress" at a residual of 1e-18 (the learned
+        # car policy): the residual, not the flag, decides
+        sol = root(lambda x: f(x[None])[0], start, method="hybr", tol=1e-14)
+        ok = policy.problem.domain.contains(sol.x[None])[0]
+        return sol.x if ok and is_equilibrium(policy, sol.x) else None
+
+    found = polish(x0)
+    if found is None:
+        end = settling_point(policy, x0)
+        if end is not None:
+            found = polish(end)
+    return x0 if found is None else found
+
+
+def settling_point(policy: Policy, x0: np.ndarray) -> np.ndarray | None:
+    """Where the closed loop from x0 is after 10 T (LSODA, tight tolerances), or None when
+    the run fails or blows up."""
+    from scipy.integrate import solve_ivp
+
+    f = closed_loop_rhs(policy)
+    run = solve_ivp(lambda t, x: f(x[None])[0], (0.0, 10.0 * policy.problem.horizon),
+                    np.asarray(x0, float), method="LSODA", rtol=1e-10, atol=1e-12)
+    end = run.y[:, -1]
+    return end if run.success and np.all(np.isfinite(end)) else None
+
+
+def _settles_at(policy: Policy, x_e: np.ndarray) -> bool:
+    """The closed loop from the centre of I ends within 1e-6 of x_e after 10 T."""
+    end = settling_point(policy, policy.problem.initial_set.center)
+    return end is not None and bool(np.max(np.abs(end - x_e)) < 1e-6)
+
+
+def is_equilibrium(policy: Policy, x: np.ndarray, tol: float = 1e-9) -> bool:
+    """|f(x)| < tol in every component (f the saturated closed loop)."""
+    fx = closed_loop_rhs(policy)(np.asarray(x, float)[None])[0]
+    return bool(np.all(np.isfinite(fx)) and np.max(np.abs(fx)) < tol)
 
 
 def closed_loop_jacobian(policy: Policy, x: np.ndarray) -> np.ndarray:
@@ -934,6 +975,20 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
     # dearly, and codac too past 3 states (measured on the car: 745k boxes against 540k).
     proportional = backend in ("codac", "dreal") and policy.problem.n <= 3
     center = closed_loop_equilibrium(policy)
+    goal = policy.problem.goal_set
+    if not is_equilibrium(policy, center):
+        say(f"no closed-loop equilibrium found (|f| > 1e-9 at {_fmt(center)}); candidates "
+            "are centred there")
+    elif not goal.contains(center[None])[0] and _settles_at(policy, center):
+        # Traces from I settle at x_e outside G: x_e lies in the closed invariant set
+        # S = {V <= c_out}, outside {V <= c_in} (inside G), where V' <= -eps < 0 but
+        # f(x_e) = 0: no certificate of this form exists.
+        hints.append(center)
+        return finish(NOT_VERIFIED, None,
+                      f"the closed loop's equilibrium {_fmt(center)} lies outside G: traces "
+                      "that settle there can enter G only in passing, and no certificate "
+                      "(V falling until an inner level set inside G) holds around it; "
+                      "change the policy (or try --method reach)")
     A_cl = closed_loop_jacobian(policy, center)
     eig = np.linalg.eigvals(A_cl)
     if np.max(eig.real) >= 0:
@@ -944,8 +999,9 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
         return finish(NOT_VERIFIED, None,
                       f"the closed loop's linearisation at its equilibrium {_fmt(center)} has "
                       f"the eigenvalue {eig[k]:.4g} with non-negative real part: the "
-                      "equilibrium in G is not asymptotically stable, no Lyapunov "
-                      "certificate exists")
+                      "equilibrium is not asymptotically stable, and no quadratic candidate "
+                      "comes from the linearisation (give one with --lyapunov, or try "
+                      "--method reach)")
     tube = simulate_tube(policy, rng)
     if tube.left is not None:
         x0, t, x = tube.left
@@ -1096,9 +1152,10 @@ def load_bound(path: str | os.PathLike) -> tuple[Certificate, Policy]:
 
 
 def bound_policy(path: str | os.PathLike, policy_path: str | None, policy_sha256: str | None,
-                 problem_sha256: str | None) -> Policy:
+                 problem_sha256: str | None, method: str = "lyapunov") -> Policy:
     """The policy a proof file names (relative to the proof's directory), refused when it
-    or its problem changed since the proof (the hashes the proof records)."""
+    or its problem changed since the proof (the hashes the proof records); the message
+    gives the command that regenerates a proof of this ``method``."""
     from .files import load_policy, problem_to_dict, sha256_file, sha256_json
 
     if not policy_path:
@@ -1109,7 +1166,8 @@ def bound_policy(path: str | os.PathLike, policy_path: str | None, policy_sha256
     if not ppath.is_file():
         raise BadInput(f"the policy file {policy_path!r} it proves is missing",
                        file=str(path), path="$.policy.path")
-    regen = f"the proof must be regenerated (fpl-verify check {ppath} --certificate {path})"
+    how = " --method reach" if method == "reach" else ""
+    regen = f"the proof must be regenerated (fpl-verify check {ppath}{how} --certificate {path})"
     digest = sha256_file(ppath)
     if policy_sha256 != digest:
         raise BadInput(f"the policy file {policy_path!r} has changed since the proof "
@@ -1146,7 +1204,7 @@ def load_reach_certificate(path: str | os.PathLike) -> ReachCertificateFile:
     d = read_json(path)
     validate_schema(d, "reach-certificate", name)
     policy = bound_policy(path, d["policy"].get("path"), d["policy"].get("sha256"),
-                          d["problem"].get("sha256"))
+                          d["problem"].get("sha256"), method="reach")
     names = [s.name for s in policy.problem.states]
     if d["states"] != names:
         raise BadInput(f"the certificate's states {d['states']} are not the problem's "

@@ -176,6 +176,7 @@ def test_reach_certificate_of_a_changed_policy_is_refused(reach_files):
     policy_path.write_text(json.dumps(d))
     r = recheck(cert, workers=1)
     assert r.verdict == "REFUSED" and "regenerated" in r.reason
+    assert "--method reach --certificate" in r.reason  # the command that regenerates it
 
 
 @pytest.mark.parametrize("edit, verdicts", [

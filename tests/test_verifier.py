@@ -296,3 +296,46 @@ def test_formal_loop_verifier(duffing_problem):
     # the hints lie near the equilibrium, inside the domain
     pts = np.vstack(bad.traces)
     assert duffing_problem.domain.contains(pts).all()
+
+
+# --- the closed-loop equilibrium the candidates are centred at ----------------------------------
+
+
+def test_car_equilibrium_is_found_where_newton_reports_no_progress():
+    """The learned car policy's affine term moves the equilibrium off 0; scipy's hybr stops
+    there with success=False at a residual of 1e-18: the residual decides, not the flag."""
+    from fpl_verify.verifier import closed_loop_equilibrium, is_equilibrium
+
+    policy = load_policy(ROOT / "examples" / "car.learned.policy.json")
+    assert not is_equilibrium(policy, np.zeros(4))
+    xe = closed_loop_equilibrium(policy)
+    assert is_equilibrium(policy, xe) and np.max(np.abs(xe)) > 0.01
+    assert policy.problem.goal_set.contains(xe[None])[0]
+
+
+def test_fan_equilibrium_is_found_where_the_inputs_saturate_at_the_nominal_point():
+    """At x = 0 the learned fan policy's inputs sit at their bounds and f(0) != 0; the
+    equilibrium (inputs inside U) comes from a long closed-loop run polished by Newton."""
+    from fpl_verify.verifier import closed_loop_equilibrium, closed_loop_rhs, is_equilibrium
+
+    policy = load_policy(ROOT / "examples" / "ducted_fan.learned.policy.json")
+    assert np.max(np.abs(closed_loop_rhs(policy)(np.zeros((1, 5))))) > 1.0
+    xe = closed_loop_equilibrium(policy)
+    assert is_equilibrium(policy, xe) and policy.problem.goal_set.contains(xe[None])[0]
+    u, raw = policy(xe[None])[0], policy.raw(xe[None])[0]
+    assert np.allclose(u, raw)  # no input saturated at the equilibrium
+
+
+def test_a_policy_that_settles_outside_the_goal_is_not_verified_with_the_reason():
+    """Its traces enter G only in passing (the falsifier at an accurate step finds nothing)
+    and settle at h = -0.2027, outside |h| <= 0.2: the verifier says so instead of searching."""
+    from fpl_verify.simulate import batch_simulate
+
+    policy = load_policy(ROOT / "tests" / "data" / "fan_settles_outside_goal.policy.json")
+    I = policy.problem.initial_set
+    X0 = I.sample(np.random.default_rng(0), 64)
+    assert batch_simulate(policy, X0, step=0.005).reached.all()
+    r = verify(policy, backend="codac", timeout=10, rounds=1, samples=500)
+    assert r.verdict == NOT_VERIFIED and "lies outside G" in r.reason, r.reason
+    xe = r.abstract_states()[-1]  # the equilibrium, a state for the learner
+    assert abs(xe[4]) > 0.2  # h, outside G
