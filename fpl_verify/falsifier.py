@@ -207,6 +207,29 @@ class SearchOutcome:
     cost: float  # the objective of eq. (opt-falsifier) at the optimum
 
 
+def _gradient_search(neg, z0: np.ndarray, budget: int, visited: list, to_x,
+                     cause: BaseException) -> tuple[np.ndarray, int, str, float]:
+    """Minimise ``neg`` (value, gradient) from z0 by L-BFGS-B after trust-exact failed with
+    ``cause``: (optimum z, iterations, status, value of the maximised cost or nan)."""
+    import warnings
+
+    from scipy.optimize import minimize
+
+    failed = f"trust-exact failed ({type(cause).__name__}: {cause})"
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = minimize(neg, z0, jac=True, method="L-BFGS-B",
+                           callback=lambda zk: visited.append(to_x(zk)),
+                           options={"maxiter": max(1, budget)})
+    except (ValueError, np.linalg.LinAlgError, RuntimeError) as exc:
+        return z0, budget, f"search failed: {failed}; L-BFGS-B: {type(exc).__name__}: {exc}", \
+            math.nan
+    value = -float(res.fun)
+    return res.x, int(res.nit), f"{failed}; L-BFGS-B: {res.message}", \
+        value if math.isfinite(value) else math.nan
+
+
 def adversarial_search(policy: Policy, starts: np.ndarray, iterations: int,
                        horizon: float | None = None):
     """Maximise the closed-loop cost over x0 in I from each start (S, n); yields SearchOutcome.
@@ -272,8 +295,9 @@ def adversarial_search(policy: Policy, starts: np.ndarray, iterations: int,
             value = -float(res.fun)
         except (ValueError, np.linalg.LinAlgError, RuntimeError, UnboundLocalError) as exc:
             # scipy's trust-exact can raise UnboundLocalError on an indefinite start (seen
-            # on the car); a failed local search is not a verdict, the sampling still stands
-            zs, used, status, value = z0, budget, f"search failed: {type(exc).__name__}: {exc}", math.nan
+            # on the car and the ducted fan): the same start again with L-BFGS-B (gradients
+            # only). A failed local search is not a verdict, the sampling still stands.
+            zs, used, status, value = _gradient_search(neg, z0, budget, visited, to_x, exc)
         if not np.all(np.isfinite(zs)):
             zs = z0
         used = min(used, budget)

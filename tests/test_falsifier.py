@@ -179,3 +179,23 @@ def test_the_step_is_calibrated_so_coarse_rk4_cannot_hide_a_failure():
     assert not simulate(policy, x0, step=r.step / 4).ok  # a finer step agrees
     coarse = batch_simulate(policy, x0[None, :], step=default_step(policy.problem))
     assert coarse.reached[0]  # what the old default step said
+
+
+def test_a_search_whose_trust_region_method_crashes_goes_on_with_gradients(car_problem,
+                                                                          monkeypatch):
+    """scipy's trust-exact can raise UnboundLocalError (seen on the car and the fan); the
+    search restarts from the same point with L-BFGS-B and still finds the LQR's failure."""
+    import scipy.optimize
+
+    real = scipy.optimize.minimize
+
+    def flaky(fun, x0, *a, method=None, **kw):
+        if method == "trust-exact":
+            raise UnboundLocalError("cannot access local variable 'p'")
+        return real(fun, x0, *a, method=method, **kw)
+
+    monkeypatch.setattr(scipy.optimize, "minimize", flaky)
+    lqr = lqr_policy(car_problem)
+    r = falsify(lqr, samples=50, seed=0, boundary=False, searches=2, iterations=300)
+    assert r.found and r.counterexample.source == "adversarial", r.summary()
+    assert not simulate(lqr, r.counterexample.x0).ok
