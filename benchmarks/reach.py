@@ -8,13 +8,16 @@ Rows:
 - car (examples/car.learned.policy.json, the learned one-car affine policy): the
   reach cover with a time budget; the fraction of I's volume proved when the budget
   ran out, and the leaf size that needed, which says how far the method is from a
-  proof of the whole of I.
+  proof of the whole of I;
+- the same car with the flowpipes' target the small initial set I_s of a Lyapunov
+  certificate (a chained proof), same budget: how much more of I that proves.
 Writes benchmarks/results/reach.md and reach.json.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import time
@@ -22,6 +25,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
+SMALL_I = ((-0.5, -0.5, -0.2, -0.2), (0.5, 0.5, 0.2, 0.2))  # as in benchmarks/shell.py
 
 
 def main() -> None:
@@ -32,6 +36,7 @@ def main() -> None:
 
     from fpl_verify import reach
     from fpl_verify.files import load_policy
+    from fpl_verify.problem import Box
     from fpl_verify.verifier import verify
 
     rows = []
@@ -53,6 +58,17 @@ def main() -> None:
                  "seconds": r.seconds, "boxes": None, "fraction": r.proved_fraction,
                  "reason": r.reason})
     print(rows[-1], flush=True)
+    # A chained target: the flowpipes need only reach the small initial set I_s of a
+    # Lyapunov certificate (benchmarks/shell.py --car proves one: traces from I_s reach G),
+    # not G itself. Same budget; how much more of I that proves.
+    small = Box(SMALL_I[0], SMALL_I[1])
+    chained = dataclasses.replace(car, problem=dataclasses.replace(car.problem, goal_set=small))
+    r = reach.prove(chained, workers=args.workers, max_seconds=args.car_seconds,
+                    max_leaves=10**6)
+    rows.append({"case": "car (learned), target I_s", "method": "reach into I_s",
+                 "verdict": r.verdict, "seconds": r.seconds, "boxes": None,
+                 "fraction": r.proved_fraction, "reason": r.reason})
+    print(rows[-1], flush=True)
 
     ratio = rows[1]["seconds"] / rows[0]["seconds"] if rows[0]["seconds"] > 0 else float("nan")
     lines = ["# The reach method against the Lyapunov method", "",
@@ -65,8 +81,13 @@ def main() -> None:
         boxes = "-" if row["boxes"] is None else str(row["boxes"])
         lines.append(f"| {row['case']} | {row['method']} | {row['verdict']} | "
                      f"{row['seconds']:.1f} | {boxes} | {row['fraction']:.3g} |")
+    chain = rows[3]["fraction"] / rows[2]["fraction"] if rows[2]["fraction"] > 0 else float("inf")
     lines += ["", f"Duffing: reach / Lyapunov seconds = {ratio:.1f}x (same run).",
-              "", f"Car: {rows[2].get('reason', '')}", ""]
+              "", f"Car: {rows[2].get('reason', '')}",
+              "", f"Car into I_s = {SMALL_I[0]} .. {SMALL_I[1]} (a chained proof: from I_s a "
+              "Lyapunov certificate takes every trace into G, `benchmarks/shell.py --car`): "
+              f"{rows[3].get('reason', '')}; {chain:.3g}x the volume proved into G in the "
+              "same budget.", ""]
     (HERE / "results" / "reach.md").write_text("\n".join(lines))
     (HERE / "results" / "reach.json").write_text(json.dumps(
         {"rows": rows, "ratio_duffing_reach_over_lyapunov": ratio}, indent=1, default=float))
