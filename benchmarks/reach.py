@@ -59,8 +59,8 @@ def main() -> None:
                  "reason": r.reason})
     print(rows[-1], flush=True)
     # A chained target: the flowpipes need only reach the small initial set I_s of a
-    # Lyapunov certificate (benchmarks/shell.py --car proves one: traces from I_s reach G),
-    # not G itself. Same budget; how much more of I that proves.
+    # Lyapunov certificate (from I_s it takes the traces into G), not G itself. Same
+    # budget; how much more of I the flowpipes get there.
     small = Box(SMALL_I[0], SMALL_I[1])
     chained = dataclasses.replace(car, problem=dataclasses.replace(car.problem, goal_set=small))
     r = reach.prove(chained, workers=args.workers, max_seconds=args.car_seconds,
@@ -85,7 +85,8 @@ def main() -> None:
     lines += ["", f"Duffing: reach / Lyapunov seconds = {ratio:.1f}x (same run).",
               "", f"Car: {rows[2].get('reason', '')}",
               "", f"Car into I_s = {SMALL_I[0]} .. {SMALL_I[1]} (a chained proof: from I_s a "
-              "Lyapunov certificate takes every trace into G, `benchmarks/shell.py --car`): "
+              "Lyapunov certificate on I_s would take every trace into G; only the flowpipes' "
+              "side is measured here): "
               f"{rows[3].get('reason', '')}; {chain:.3g}x the volume proved into G in the "
               "same budget.", ""]
     (HERE / "results" / "reach.md").write_text("\n".join(lines))
