@@ -36,7 +36,8 @@ def main() -> None:
     args = ap.parse_args()
     lines = ["# Regression baseline", "",
              f"Falsifier: corners and faces of I, {args.samples} random simulations, 8 searches, "
-             f"1000 adversarial iterations. Seed {args.seed}.",
+             f"1000 adversarial iterations. Seed {args.seed}. Integration step calibrated per "
+             "policy (as in the loop).",
              f"Command: `.venv/bin/python benchmarks/regression.py --traces {args.traces} "
              f"--samples {args.samples}`", "",
              "| problem | M traces | pairs | RMS residual | falsified | falsifier | seconds |",
