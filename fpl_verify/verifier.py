@@ -133,6 +133,17 @@ def settling_point(policy: Policy, x0: np.ndarray) -> np.ndarray | None:
     return end if run.success and np.all(np.isfinite(end)) else None
 
 
+def settles_outside_goal(policy: Policy) -> np.ndarray | None:
+    """The equilibrium outside G where the closed loop from the centre of I settles, or
+    None (it settles in G, or no equilibrium was found). Such a policy can satisfy "reach G
+    within T" (its traces cross G on the way) but has no certificate of the form of
+    :mod:`fpl_verify.certificate` (see :func:`verify`)."""
+    x_e = closed_loop_equilibrium(policy)
+    if not is_equilibrium(policy, x_e) or policy.problem.goal_set.contains(x_e[None])[0]:
+        return None
+    return x_e if _settles_at(policy, x_e) else None
+
+
 def _settles_at(policy: Policy, x_e: np.ndarray) -> bool:
     """The closed loop from the centre of I ends within 1e-6 of x_e after 10 T."""
     end = settling_point(policy, policy.problem.initial_set.center)

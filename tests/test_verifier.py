@@ -339,3 +339,10 @@ def test_a_policy_that_settles_outside_the_goal_is_not_verified_with_the_reason(
     assert r.verdict == NOT_VERIFIED and "lies outside G" in r.reason, r.reason
     xe = r.abstract_states()[-1]  # the equilibrium, a state for the learner
     assert abs(xe[4]) > 0.2  # h, outside G
+    # the helper `learn` uses for its note finds the same point; the shipped policies settle
+    # inside G
+    from fpl_verify.verifier import settles_outside_goal
+
+    np.testing.assert_allclose(settles_outside_goal(policy), xe, atol=1e-9)
+    for name in ("ducted_fan.learned.policy.json", "car.learned.policy.json"):
+        assert settles_outside_goal(load_policy(ROOT / "examples" / name)) is None, name

@@ -122,6 +122,16 @@ def run(args) -> int:
         summary["policy"] = args.output
     verdict = {"SUCCESS": "SUCCESS: likely correct (the falsifier found no counterexample)",
                "FAIL": "FAIL", "BUDGET": "STOPPED"}[r.outcome]
+    if r.outcome == SUCCESS and r.policy is not None:
+        from ..verifier import settles_outside_goal
+
+        x_e = settles_outside_goal(r.policy)
+        summary["equilibrium_outside_goal"] = None if x_e is None else [float(v) for v in x_e]
+        if x_e is not None and not args.json:
+            print("note: the closed loop settles at " + ", ".join(f"{v:.4g}" for v in x_e) +
+                  ", outside G: its traces reach G only in passing, and no Lyapunov "
+                  "certificate can prove it (check --method reach, or learn again with "
+                  "another --seed)", file=sys.stderr)
     if args.json:
         print(json.dumps(summary))
     else:
