@@ -133,21 +133,18 @@ def settling_point(policy: Policy, x0: np.ndarray) -> np.ndarray | None:
     return end if run.success and np.all(np.isfinite(end)) else None
 
 
-def settles_outside_goal(policy: Policy) -> np.ndarray | None:
+def settles_outside_goal(policy: Policy, x_e: np.ndarray | None = None) -> np.ndarray | None:
     """The equilibrium outside G where the closed loop from the centre of I settles, or
-    None (it settles in G, or no equilibrium was found). Such a policy can satisfy "reach G
-    within T" (its traces cross G on the way) but has no certificate of the form of
-    :mod:`fpl_verify.certificate` (see :func:`verify`)."""
-    x_e = closed_loop_equilibrium(policy)
+    None (it settles in G, or no equilibrium was found). ``x_e``: the closed loop's
+    equilibrium if already known (:func:`closed_loop_equilibrium`). Such a policy can
+    satisfy "reach G within T" (its traces cross G on the way) but has no certificate of
+    the form of :mod:`fpl_verify.certificate` (see :func:`verify`)."""
+    if x_e is None:
+        x_e = closed_loop_equilibrium(policy)
     if not is_equilibrium(policy, x_e) or policy.problem.goal_set.contains(x_e[None])[0]:
         return None
-    return x_e if _settles_at(policy, x_e) else None
-
-
-def _settles_at(policy: Policy, x_e: np.ndarray) -> bool:
-    """The closed loop from the centre of I ends within 1e-6 of x_e after 10 T."""
     end = settling_point(policy, policy.problem.initial_set.center)
-    return end is not None and bool(np.max(np.abs(end - x_e)) < 1e-6)
+    return x_e if end is not None and np.max(np.abs(end - x_e)) < 1e-6 else None
 
 
 def is_equilibrium(policy: Policy, x: np.ndarray, tol: float = 1e-9) -> bool:
@@ -986,11 +983,10 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
     # dearly, and codac too past 3 states (measured on the car: 745k boxes against 540k).
     proportional = backend in ("codac", "dreal") and policy.problem.n <= 3
     center = closed_loop_equilibrium(policy)
-    goal = policy.problem.goal_set
     if not is_equilibrium(policy, center):
         say(f"no closed-loop equilibrium found (|f| > 1e-9 at {_fmt(center)}); candidates "
             "are centred there")
-    elif not goal.contains(center[None])[0] and _settles_at(policy, center):
+    elif settles_outside_goal(policy, center) is not None:
         # Traces from I settle at x_e outside G: x_e lies in the closed invariant set
         # S = {V <= c_out}, outside {V <= c_in} (inside G), where V' <= -eps < 0 but
         # f(x_e) = 0: no certificate of this form exists.
