@@ -15,16 +15,24 @@ Grammar (``^`` and ``**`` both mean power and bind right to left)::
     NAME   := a declared symbol, or the constant ``pi``
     FUNC   := sin cos tan exp log sqrt abs tanh (one argument), min max (two or more)
 
-Decimal numbers are kept exact (``0.1`` is the rational 1/10) so that the
-backends can enclose them soundly. Limits keep a hostile file from exhausting
-memory or the stack: length, nesting depth, node count and exponent size.
+Numbers: every numeric literal (and every number of a file, see
+:func:`exact_value`) means the IEEE double nearest its decimal spelling
+(Python's ``float(text)``), taken as that double's EXACT binary value: ``0.1``
+is 3602879701896397/36028797018963968, ``10.0000001`` is not 10, nothing is
+"recognised" (no nsimplify). All arithmetic on them is then exact rational
+arithmetic, so the model the backends see is exactly the one the file spells.
+A literal that overflows a double, or a nonzero one that underflows to 0, is
+refused. Limits keep a hostile file from exhausting memory or the stack:
+length, nesting depth, node count and exponent size.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 import re
 from collections.abc import Callable, Mapping
+from fractions import Fraction
 
 import sympy as sp
 
@@ -84,23 +92,81 @@ def _tokenize(text: str) -> list[tuple[str, str, int]]:
     return tokens
 
 
+DOUBLE_MAX = 1.7976931348623157e308  # the largest finite double
+
+
+def exact_value(value: object, what: str = "number") -> sp.Rational:
+    """THE rule by which a number enters the model: the exact binary value of a double.
+
+    A Python float (or numpy floating) is its own exact value; a Python int (a JSON
+    integer) is first rounded to the nearest double, like any decimal spelling
+    (``float(text)``); a sympy Rational is kept, a sympy Float is its exact binary
+    value. Infinite, NaN or beyond-the-double-range values raise :class:`BadInput`.
+    Never ``nsimplify``, never ``Rational(repr(x))``: 10.0000001 stays 10.0000001."""
+    if isinstance(value, sp.Basic):
+        if value.is_Rational:
+            return value
+        if value.is_Float:
+            if not value.is_finite:
+                raise BadInput(f"{what} {value} is not finite")
+            return sp.Rational(value)  # the mpf's exact binary value
+        raise TypeError(f"{what}: expected a number, got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{what}: expected a number, got {type(value).__name__}")
+    try:
+        d = float(value)  # an int rounds to nearest (OverflowError beyond the range)
+    except OverflowError:
+        raise BadInput(f"{what} {_short(value)} is beyond the double range "
+                       f"(magnitude above {DOUBLE_MAX!r})") from None
+    if math.isnan(d):
+        raise BadInput(f"{what} is NaN")
+    if math.isinf(d):
+        raise BadInput(f"{what} {_short(value)} is not finite (beyond the double range)")
+    p, q = Fraction(d).as_integer_ratio()
+    return sp.Integer(p) if q == 1 else sp.Rational(p, q)
+
+
+def _short(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= 30 else text[:14] + "..." + text[-10:]
+
+
+def is_double(r: sp.Rational) -> bool:
+    """Whether a rational is exactly a (finite) double."""
+    p, q = int(r.p), int(r.q)
+    if q & (q - 1):  # not a power of two
+        return False
+    try:
+        return Fraction(p / q) == Fraction(p, q)  # int / int is correctly rounded
+    except OverflowError:
+        return False
+
+
 def _number(text: str) -> sp.Rational:
     mantissa, _, exponent = text.lower().partition("e")
     if exponent and abs(int(exponent)) > MAX_DECIMAL_EXPONENT:
         raise BadInput(f"number {text!r} is out of range")
     if len(mantissa) > MAX_DIGITS:
         raise BadInput(f"number {text!r} has too many digits")
-    return sp.Rational(text)
+    d = float(text)
+    if math.isinf(d):
+        raise BadInput(f"number {text!r} is beyond the double range")
+    if d == 0 and any(ch in "123456789" for ch in mantissa):
+        raise BadInput(f"number {text!r} underflows to 0 as a double")
+    return _number_check(exact_value(d), f"number {text!r}")
 
 
 def _in_range(c: sp.Expr) -> bool:
-    """A number within the range of a double, its numerator and denominator too
-    (``((2/3)^64)^10`` is about 1e-113 but has a 306-digit denominator)."""
+    """A number within 1e-300..1e300 in magnitude that is a double, or whose numerator
+    and denominator are within 1e300 too (``((2/3)^64)^10`` is about 1e-113 but has
+    a 306-digit denominator; the double nearest 1e-300 has a 316-digit one)."""
     if not c.is_Number or c == 0:
         return True
     if not (LIMIT_SMALL <= abs(c) <= LIMIT_LARGE):
         return False
-    return not c.is_Rational or (abs(c.p) <= LIMIT_LARGE and c.q <= LIMIT_LARGE)
+    if not c.is_Rational:
+        return True
+    return (abs(c.p) <= LIMIT_LARGE and c.q <= LIMIT_LARGE) or is_double(c)
 
 
 def _bounded(e: sp.Expr, col: int, distributed: bool = False) -> sp.Expr:
@@ -122,8 +188,10 @@ def _number_check(value: sp.Expr, what: str) -> sp.Expr:
     return value
 
 
-LIMIT_LARGE = sp.Integer(10) ** 300
-LIMIT_SMALL = sp.Rational(1, 10**300)
+# the doubles nearest 1e300 and 1e-300, exactly (so that the literals 1e300 and 1e-300
+# themselves are in range)
+LIMIT_LARGE = sp.Rational(*Fraction(1e300).as_integer_ratio())
+LIMIT_SMALL = sp.Rational(*Fraction(1e-300).as_integer_ratio())
 
 
 class _Parser:
@@ -263,10 +331,8 @@ def parse(text: object, symbols: Mapping[str, sp.Expr]) -> sp.Expr:
     if not isinstance(text, str):
         if isinstance(text, bool) or not isinstance(text, (int, float)):
             raise BadInput(f"expected an expression string or a number, got {type(text).__name__}")
-        if text != text or text in (float("inf"), float("-inf")):
-            raise BadInput("number is not finite")
-        value = sp.Rational(repr(text)) if isinstance(text, float) else sp.Integer(text)
-        return _number_check(value, f"number {text!r}")
+        value = exact_value(text)
+        return _number_check(value, f"number {_short(text)}")
     if len(text) > MAX_TEXT_LENGTH:
         raise BadInput(f"expression is longer than {MAX_TEXT_LENGTH} characters")
     if not text.strip():
@@ -311,20 +377,34 @@ _PRINT_NAMES = {
 }
 
 
-_CHUNK = 40  # digits per literal: the parser takes at most 40 (MAX_DIGITS)
+_CHUNK = 15  # digits per chunk: below 10^15 < 2^53, so every chunk literal is exact
+_BASE = "1e15"  # a double exactly (10^15 < 2^53)
 
 
 def _integer_text(n: int) -> str:
-    """An integer in literals of at most 40 digits: Horner form in 1e40 when longer
-    (exact: the grammar's decimals are rationals)."""
-    digits = str(abs(n))
-    if len(digits) <= _CHUNK:
+    """An integer in literals that are exact doubles (a literal means its double): as
+    such when it is a double, else Horner form in 1e15 (``(a*1e15 + b)``)."""
+    r = sp.Integer(n)
+    if abs(n) <= 2**53:
         return str(n)
+    if is_double(r):
+        return repr(float(n))
+    digits = str(abs(n))
     head = len(digits) % _CHUNK or _CHUNK
     text = digits[:head]
     for i in range(head, len(digits), _CHUNK):
-        text = f"({text}*1e{_CHUNK} + {int(digits[i:i + _CHUNK])})"
+        text = f"({text}*{_BASE} + {int(digits[i:i + _CHUNK])})"
     return f"(-{text})" if n < 0 else text
+
+
+def _rational_text(r: sp.Rational) -> str:
+    """A rational exactly: a double as its shortest repr (which reads back as that same
+    double), else ``(p/q)`` with exact integer texts."""
+    if r.is_Integer:
+        return _integer_text(int(r))
+    if is_double(r):
+        return repr(float(r))
+    return f"({_integer_text(int(r.p))}/{_integer_text(int(r.q))})"
 
 
 def _power_text(base: str, n: int) -> str:
@@ -350,12 +430,10 @@ def to_text(e: sp.Expr) -> str:
         return "pi"
     if e is sp.E:  # sympy turns exp(1) into the constant E
         return "exp(1)"
-    if e.is_Integer:
-        return _integer_text(int(e))
     if e.is_Rational:
-        return f"({_integer_text(int(e.p))}/{_integer_text(int(e.q))})"
-    if e.is_Float:
-        return repr(float(e))
+        return _rational_text(e)
+    if e.is_Float:  # its exact binary value (never rounded to a double on the way)
+        return _rational_text(exact_value(e))
     if e.is_Add:
         return "(" + " + ".join(to_text(a) for a in e.args) + ")"
     if e.is_Mul:

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from fractions import Fraction
+
 import pytest
 import sympy as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fpl_verify.errors import BadInput
-from fpl_verify.expr import MAX_DEPTH, parse, to_text
+from fpl_verify.expr import DOUBLE_MAX, MAX_DEPTH, exact_value, parse, to_text
 
 x, y = sp.symbols("x y", real=True)
 SYMS = {"x": x, "y": y}
@@ -22,8 +24,8 @@ SYMS = {"x": x, "y": y}
         ("x^2^3", x**8),  # right associative
         ("x**2", x**2),
         ("2^-1", sp.Rational(1, 2)),
-        ("0.1*x", x / 10),  # decimals stay exact
-        ("1e-3", sp.Rational(1, 1000)),
+        ("0.1*x", x * sp.Rational(3602879701896397, 2**55)),  # the double 0.1, exactly
+        ("1e-3", sp.Rational(*Fraction(1e-3).as_integer_ratio())),
         ("sin(x)*cos(y) - tan(x)", sp.sin(x) * sp.cos(y) - sp.tan(x)),
         ("exp(x) + log(y) + sqrt(x) + tanh(y) + abs(x)",
          sp.exp(x) + sp.log(y) + sp.sqrt(x) + sp.tanh(y) + sp.Abs(x)),
@@ -120,3 +122,79 @@ def test_random_text_never_crashes(text):
         return
     assert isinstance(e, sp.Basic)
     assert e.free_symbols <= {x, y}
+
+
+# --- the number rule: a literal is the double nearest its spelling, exactly ---------------
+
+NEAR_SIMPLE = ["10.0000001", "0.33333333", "2.718281828459045", "3.14159265358979",
+               repr(1 / 7), "0.1", "1e-3", "9.999999999999999e+299", "1.0000000000000002",
+               "12345678901234567891", "4251e-6"]
+
+
+@pytest.mark.parametrize("text", NEAR_SIMPLE)
+def test_literal_is_its_exact_double(text):
+    want = sp.Rational(*Fraction(float(text)).as_integer_ratio())
+    assert parse(text, SYMS) == want
+    assert parse(f"{text}*x", SYMS) == want * x
+    assert exact_value(float(text)) == want
+    # the same number given as a JSON float
+    assert parse(float(text), SYMS) == want
+    # nothing is snapped to a nearby simple number
+    assert parse(text, SYMS) not in (10, sp.Rational(1, 3), sp.E, sp.pi, sp.Rational(1, 7))
+
+
+def test_exact_value_rule():
+    assert exact_value(10**20 + 1) == int(float(10**20 + 1))  # a JSON integer: its double
+    assert exact_value(sp.Float(0.1)) == exact_value(0.1)
+    assert exact_value(sp.Rational(1, 3)) == sp.Rational(1, 3)
+    assert exact_value(5e-324) == sp.Rational(1, 2**1074)
+    assert exact_value(DOUBLE_MAX) == sp.Integer(int(DOUBLE_MAX))
+    for bad in (float("inf"), float("-inf"), float("nan"), 10**400, -(10**309)):
+        with pytest.raises(BadInput):
+            exact_value(bad)
+    for bad in (True, "1", None):
+        with pytest.raises(TypeError):
+            exact_value(bad)
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("1e309", "out of range"),
+    ("17976931348623159e292", "beyond the double range"),
+    ("9999999999e300", "beyond the double range"),
+    ("0.000000000000000000000000000001e-300", "underflows to 0"),
+    ("0.0001e-300", "out of range"),  # a subnormal: below the 1e-300 limit
+    ("1e301*x", "out of range"),
+    ("1e300*10*x", "out of range"),
+    ("1e-300/10*x", "out of range"),
+])
+def test_literals_beyond_the_range(text, fragment):
+    with pytest.raises(BadInput) as info:
+        parse(text, SYMS)
+    assert fragment in str(info.value)
+
+
+def test_range_limits_are_the_doubles_themselves():
+    assert parse("1e300", SYMS) == exact_value(1e300)
+    assert parse("-1e-300*x", SYMS) == -exact_value(1e-300) * x
+
+
+_doubles = st.floats(allow_nan=False, allow_infinity=False, min_value=-1e300,
+                     max_value=1e300).filter(lambda v: v == 0 or abs(v) >= 1e-300)
+
+
+@settings(max_examples=300, deadline=None)
+@given(_doubles, _doubles)
+def test_numbers_round_trip_exactly(a, b):
+    """What to_text writes reads back as the very same rational (doubles, products of
+    doubles, quotients): a certificate's V must round-trip exactly."""
+    for e in (exact_value(a) * x + exact_value(b), exact_value(a) * exact_value(b) * x,
+              x / 3 + exact_value(a) / 7):
+        try:
+            text = to_text(e)
+        except ValueError:
+            continue
+        try:
+            back = parse(text, SYMS)
+        except BadInput:  # a product out of the grammar's range: refused, never changed
+            continue
+        assert back == e, (e, text)
