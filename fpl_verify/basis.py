@@ -18,7 +18,7 @@ import numpy as np
 import sympy as sp
 
 from .errors import BadInput
-from .expr import as_expr
+from .expr import as_expr, exact_value
 from .problem import Problem
 
 
@@ -164,16 +164,19 @@ class Policy:
         return self.problem.input_box.clip(self.raw(X))
 
     def raw_expressions(self) -> tuple[sp.Expr, ...]:
+        """Theta phi(x) per input, each theta entry the exact value of its double (a
+        sympy Float would round every product it enters to its own precision)."""
         return tuple(
-            sp.Add(*[sp.Float(c, 17) * v for c, v in zip(row, self.basis.monomials) if c != 0])
+            sp.Add(*[exact_value(c, "theta") * v for c, v in zip(row, self.basis.monomials)
+                     if c != 0])
             for row in self.theta
         )
 
     def expressions(self) -> tuple[sp.Expr, ...]:
-        """sympy sat_U(pi(x)) per input: Min(Max(., lo), hi)."""
+        """sympy sat_U(pi(x)) per input: Min(Max(., lo), hi) (bounds exact)."""
         U = self.problem.input_box
         return tuple(
-            sp.Min(sp.Max(e, sp.Float(lo, 17)), sp.Float(hi, 17))
+            sp.Min(sp.Max(e, exact_value(lo)), exact_value(hi))
             for e, lo, hi in zip(self.raw_expressions(), U.lo, U.hi)
         )
 

@@ -17,12 +17,13 @@ c_in <= V, so it reaches ``{V <= c_in} within S``, which lies in G (goal), withi
 ``(c_out - c_in) / eps`` time units; with ``rate > 0`` ``W = V - c_in + eps/rate``
 obeys ``W' <= -rate W``, which gives the bound ``ln(1 + rate (c_out - c_in) / eps) / rate``.
 
-Numbers: the box bounds enter the queries as the exact rational value of their
-double (the variable bounds of every query are those doubles); the levels and
-eps as the decimal the file spells; V is the file's text parsed by the whitelist
-grammar (decimals exact). So a re-check proves exactly what the file says. The
+Numbers follow the project's one rule (:func:`~fpl_verify.expr.exact_value`): the box
+bounds, levels, eps, rate, P entries and centre enter the queries as the exact
+rational value of their double (the variable bounds of every query are those
+doubles); V is the file's text parsed by the whitelist grammar, whose literals mean
+their doubles exactly too. So a re-check proves exactly what the file says. The
 synthesis keeps these numbers short (a few significant digits, box bounds on a
-dyadic grid): exact solvers such as z3 slow down badly on long rationals.
+dyadic grid).
 """
 
 from __future__ import annotations
@@ -32,7 +33,6 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +40,7 @@ import sympy as sp
 
 from . import __version__
 from .errors import BadInput
-from .expr import parse, to_text
+from .expr import exact_value, parse, to_text
 from .problem import Box, Problem
 from .solvers.query import CANDIDATE, UNSAT, Constraint, Query
 
@@ -51,19 +51,6 @@ EXACT = "exact"  # the "backend" of obligations decided on the bounds, without a
 VERIFIED = "VERIFIED"
 NOT_VERIFIED = "NOT VERIFIED"  # an obligation has a (possibly abstract) counterexample
 UNKNOWN_VERDICT = "UNKNOWN"  # a query was not decided (timeout, refused, unknown)
-
-
-def exact_number(value: float) -> sp.Rational:
-    """The exact rational value of a double (box bounds: the same number the query's
-    variable bounds are)."""
-    p, q = Fraction(float(value)).as_integer_ratio()
-    return sp.Rational(p, q)
-
-
-def decimal_number(value: float) -> sp.Rational:
-    """The decimal a double prints as (``repr``), exactly: the number the file spells.
-    Used for the levels and eps, which appear only inside expressions."""
-    return sp.Rational(repr(float(value)))
 
 
 # --- obligations -----------------------------------------------------------------------
@@ -320,16 +307,16 @@ def verdict_of(results: Sequence[ObligationResult]) -> str:
 
 
 def quadratic_form(states: Sequence[sp.Symbol], P: np.ndarray, center: Sequence[float]) -> sp.Expr:
-    """``(x - c)' P (x - c)`` with the entries written as decimal text, then parsed back,
-    so that the expression is exactly the one a certificate file spells."""
+    """``(x - c)' P (x - c)`` with the entries' exact double values, written as text and
+    parsed back, so that the expression is exactly the one a certificate file spells."""
     n = len(states)
-    d = [s - sp.Rational(repr(float(c))) if c != 0 else s for s, c in zip(states, center)]
+    d = [s - exact_value(c, "center") if c != 0 else s for s, c in zip(states, center)]
     terms = []
     for i in range(n):
         for j in range(i, n):
-            coef = float(P[i, j]) * (1 if i == j else 2)
-            if coef != 0.0:
-                terms.append(sp.Rational(repr(coef)) * d[i] * d[j])
+            coef = exact_value(P[i, j], "P entry") * (1 if i == j else 2)  # exact
+            if coef != 0:
+                terms.append(coef * d[i] * d[j])
     V = sp.Add(*terms)
     return parse(to_text(V), {s.name: s for s in states})
 
@@ -389,7 +376,7 @@ def saturation_pieces(policy) -> list[Piece]:
     for case in itertools.product(("lo", "free", "hi"), repeat=problem.m):
         us, region, label = [], [], []
         for j, c in enumerate(case):
-            lo, hi = exact_number(U.lo[j]), exact_number(U.hi[j])
+            lo, hi = exact_value(U.lo[j]), exact_value(U.hi[j])
             if c == "lo":
                 us.append(lo)
                 region.append(Constraint(raw[j] - lo, "<="))
@@ -418,7 +405,7 @@ def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr] | Sequ
     V = cert.V.xreplace(dict(zip(cert.states, xs)))
     n = len(xs)
     B, I, G, X = cert.box, problem.initial_set, problem.goal_set, problem.domain
-    c_in, c_out, eps, rate = map(decimal_number, (cert.c_in, cert.c_out, cert.eps, cert.rate))
+    c_in, c_out, eps, rate = map(exact_value, (cert.c_in, cert.c_out, cert.eps, cert.rate))
     out: list[Obligation] = []
 
     # start: I within B (exact), and no x in I with V(x) > c_out.
@@ -452,7 +439,7 @@ def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr] | Sequ
         for side, bound in (("lo", B.lo[i]), ("hi", B.hi[i])):
             lo, hi = list(B.lo), list(B.hi)
             lo[i] = hi[i] = bound
-            face_V = V.xreplace({xs[i]: exact_number(bound)})
+            face_V = V.xreplace({xs[i]: exact_value(bound)})
             name = f"wall[{xs[i].name}={side}]"
             out.append(Obligation("wall", name, Query(xs, tuple(lo), tuple(hi),
                                                       (Constraint(face_V - c_out, "<="),), name)))
@@ -469,7 +456,7 @@ def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr] | Sequ
                                           note=f"G covers B above in {xs[i].name}"))
                     continue
                 lo[i] = max(lo[i], g)
-                rel = Constraint(xs[i] - exact_number(g), ">")
+                rel = Constraint(xs[i] - exact_value(g), ">")
             else:
                 g = G.lo[i]
                 if g <= B.lo[i]:
@@ -477,7 +464,7 @@ def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr] | Sequ
                                           note=f"G covers B below in {xs[i].name}"))
                     continue
                 hi[i] = min(hi[i], g)
-                rel = Constraint(exact_number(g) - xs[i], ">")
+                rel = Constraint(exact_value(g) - xs[i], ">")
             out.append(Obligation("goal", name, Query(
                 xs, tuple(lo), tuple(hi), (rel, Constraint(V - c_in, "<=")), name)))
 
@@ -504,7 +491,7 @@ def _shell(cert: Certificate, xs, V):
     if cert.center is None:
         return None
     zs = sp.symbols(f"_z0:{len(xs)}", real=True)
-    cs = [sp.Rational(repr(float(c))) for c in cert.center]
+    cs = [exact_value(c, "center") for c in cert.center]
     Vz = sp.expand(V.xreplace({x: c + z for x, c, z in zip(xs, cs, zs)}))
     try:
         poly = sp.Poly(Vz, *zs)
@@ -517,11 +504,11 @@ def _shell(cert: Certificate, xs, V):
     lam = float(np.linalg.eigvalsh(np.array(P.tolist(), dtype=float)).min())
     if not lam > 0:
         return None
-    mu = sp.Rational(repr(0.999 * lam))
+    mu = exact_value(0.999 * lam)
     if not (P - mu * sp.eye(n)).is_positive_definite:  # exact: z'Pz >= mu |z|^2
         return None
     R = math.sqrt(1 / float(mu)) * (1 + 1e-9)
-    while sp.Rational(repr(R)) ** 2 * mu < 1:  # |z_i| <= |z| <= 1/sqrt(mu) <= R
+    while exact_value(R) ** 2 * mu < 1:  # |z_i| <= |z| <= 1/sqrt(mu) <= R
         R *= 1 + 1e-6
     return Vz, tuple(float(c) for c in cs), zs, R, cs
 
@@ -531,7 +518,7 @@ def _sqrt_bound(q: sp.Rational, up: bool) -> float:
     r = math.sqrt(float(q))
     step = math.inf if up else -math.inf
     r = math.nextafter(math.nextafter(r, step), step)
-    while (sp.Rational(repr(r)) ** 2 < q) if up else (sp.Rational(repr(r)) ** 2 > q):
+    while (exact_value(r) ** 2 < q) if up else (exact_value(r) ** 2 > q):
         r = math.nextafter(r, step)
     return max(r, 0.0)
 
@@ -555,8 +542,8 @@ def shell_decrease_query(shell, xs, B: Box, piece: Piece, c_in, c_out, eps, rate
     cons = [Constraint(Vz - 1, "=="), Constraint(c_in - s**2, "<="),
             Constraint(s**2 - c_out, "<=")]
     for i, (c, z) in enumerate(zip(cs, zs)):
-        cons.append(Constraint(exact_number(B.lo[i]) - c - s * z, "<="))
-        cons.append(Constraint(c + s * z - exact_number(B.hi[i]), "<="))
+        cons.append(Constraint(exact_value(B.lo[i]) - c - s * z, "<="))
+        cons.append(Constraint(c + s * z - exact_value(B.hi[i]), "<="))
     cons += [Constraint(r.expr.xreplace(at), r.relation) for r in piece.region]
     # expanded, so that s cancels in every polynomial term (one occurrence of s per term
     # is what keeps interval evaluation tight)
@@ -613,8 +600,9 @@ def certificate_from_dict(d: Mapping, file: str | None = None) -> Certificate:
                 raise BadInput("P must be symmetric", path="$.V.P")
             try:
                 Vq = quadratic_form(states, P, center)
-            except (TypeError, ValueError, OverflowError):  # 2 P_ij overflows to inf
-                raise BadInput("P's entries are out of range", path="$.V.P") from None
+            except (TypeError, ValueError, OverflowError, BadInput):  # beyond 1e300
+                raise BadInput("P's entries (doubled off the diagonal) or the center are out "
+                               "of the expression range 1e-300..1e300", path="$.V.P") from None
             if sp.expand(V - Vq) != 0:
                 raise BadInput("V's text is not the quadratic form of P about the center",
                                path="$.V.text")

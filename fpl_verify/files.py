@@ -10,7 +10,9 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
+import math
 import os
+import re
 import tempfile
 from collections.abc import Mapping
 from functools import cache
@@ -42,8 +44,29 @@ MAX_JSON_DEPTH = 40
 # --- strict JSON ----------------------------------------------------------------------
 
 
-def _no_constants(name: str):
-    raise BadInput(f"{name} is not allowed in a file (numbers must be finite)")
+class _BadNumber:
+    """A JSON number that is no finite double, kept (with its spelling) until the walk
+    over the parsed value can name its JSON path."""
+
+    def __init__(self, text: str, why: str):
+        self.text, self.why = text, why
+
+
+def _no_constants(name: str) -> _BadNumber:
+    return _BadNumber(name, "is not allowed in a file (numbers must be finite)")
+
+
+def _decimal(text: str) -> float | _BadNumber:
+    """A JSON decimal by the number rule: the double nearest its spelling; a spelling
+    beyond the double range (``1e999``, which ``json`` reads as inf) or a nonzero one
+    that underflows to 0 (``1e-999``) is refused."""
+    v = float(text)
+    if math.isinf(v):
+        return _BadNumber(text, "is beyond the double range (the largest double is "
+                          "1.7976931348623157e308)")
+    if v == 0 and any(ch in "123456789" for ch in text.lower().partition("e")[0]):
+        return _BadNumber(text, "is nonzero but underflows to 0 as a double")
+    return v
 
 
 def _no_duplicates(pairs):
@@ -92,7 +115,8 @@ def loads_strict(text: str) -> object:
         elif ch in "]}":
             depth -= 1
     try:
-        obj = json.loads(text, parse_constant=_no_constants, object_pairs_hook=_no_duplicates)
+        obj = json.loads(text, parse_constant=_no_constants, parse_float=_decimal,
+                         object_pairs_hook=_no_duplicates)
     except json.JSONDecodeError as exc:
         raise BadInput(f"not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}") from None
     except (ValueError, RecursionError) as exc:
@@ -101,23 +125,34 @@ def loads_strict(text: str) -> object:
     return obj
 
 
-_DOUBLE_MAX = float(np.finfo(float).max)
-
-
 def _check_floats(obj) -> None:
-    """Every number is a finite double: no overflowing literal, no integer beyond the
-    range of a double (``float(10**400)`` would raise deep inside a loader)."""
-    stack = [obj]
+    """Every number is a finite double: no overflowing or underflowing literal, no NaN
+    or Infinity token, no integer beyond the range of a double (``float(10**400)``
+    would raise deep inside a loader). The error names the JSON path."""
+    stack = [(obj, "$")]
     while stack:
-        o = stack.pop()
+        o, path = stack.pop()
+        if isinstance(o, _BadNumber):
+            raise BadInput(f"number {o.text[:40]} {o.why}", path=path)
         if isinstance(o, float) and not np.isfinite(o):
-            raise BadInput("numbers must be finite (overflowing literal)")
-        if isinstance(o, int) and not isinstance(o, bool) and abs(o) > _DOUBLE_MAX:
-            raise BadInput("numbers must be finite (an integer beyond the range of a double)")
+            raise BadInput("numbers must be finite (overflowing literal)", path=path)
+        if isinstance(o, int) and not isinstance(o, bool):
+            try:
+                float(o)  # rounds to nearest, like any decimal spelling
+            except OverflowError:
+                raise BadInput(f"integer {str(o)[:20]}... is beyond the double range",
+                               path=path) from None
         if isinstance(o, dict):
-            stack.extend(o.values())
+            stack.extend((v, _child(path, k)) for k, v in o.items())
         elif isinstance(o, list):
-            stack.extend(o)
+            stack.extend((v, f"{path}[{i}]") for i, v in enumerate(o))
+
+
+_PLAIN_KEY = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+def _child(path: str, key: str) -> str:
+    return f"{path}.{key}" if _PLAIN_KEY.match(key) else f"{path}[{json.dumps(key)[:60]}]"
 
 
 def read_bytes_capped(path: str | os.PathLike, limit: int = MAX_FILE_BYTES) -> bytes:
@@ -227,12 +262,15 @@ def _scalar(value, symbols, path: str) -> float:
         raise exc.located(path_prefix=path) from None
     if e.free_symbols:
         raise BadInput("must be a constant expression", path=path)
+    # the number rule: the double nearest the value (exactly rounded for a rational)
     try:
-        v = float(e.evalf(30))
+        v = int(e.p) / int(e.q) if e.is_Rational else float(e.evalf(60))
+    except OverflowError:
+        raise BadInput("is beyond the double range", path=path) from None
     except (TypeError, ValueError):
         raise BadInput("is not a real constant", path=path) from None
     if not np.isfinite(v):
-        raise BadInput("is not finite", path=path)
+        raise BadInput("is not finite (beyond the double range)", path=path)
     return v
 
 

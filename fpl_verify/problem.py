@@ -25,7 +25,7 @@ import numpy as np
 import sympy as sp
 
 from .errors import BadInput
-from .expr import as_expr
+from .expr import as_expr, exact_value
 
 MAX_SIMULATION_STEPS = 10**7  # integration steps of one simulated trace, at most
 
@@ -294,16 +294,19 @@ class Problem:
     # --- working-coordinate dynamics -----------------------------------------------
     @cached_property
     def f(self) -> tuple[sp.Expr, ...]:
-        """F in working coordinates, over the same state and input symbols."""
+        """F in working coordinates, over the same state and input symbols.
+
+        Shifts and scales enter as the exact values of their doubles (the number rule,
+        :func:`~fpl_verify.expr.exact_value`): never snapped to a nearby simple number."""
         if self.coordinates is None:
             return self.dynamics
         c = self.coordinates
-        subs = {x: sp.nsimplify(x0) + x / sp.nsimplify(s) for x, x0, s in
-                zip(self.states, c.state_shift, c.state_scale)}
-        subs.update({u: sp.nsimplify(u0) + u for u, u0 in zip(self.inputs, c.input_shift)})
-        return tuple(
-            sp.nsimplify(s) * e.xreplace(subs) for s, e in zip(c.state_scale, self.dynamics)
-        )
+        shift = [exact_value(v, "state_shift") for v in c.state_shift]
+        scale = [exact_value(v, "state_scale") for v in c.state_scale]
+        ushift = [exact_value(v, "input_shift") for v in c.input_shift]
+        subs = {x: x0 + x / s for x, x0, s in zip(self.states, shift, scale)}
+        subs.update({u: u0 + u for u, u0 in zip(self.inputs, ushift)})
+        return tuple(s * e.xreplace(subs) for s, e in zip(scale, self.dynamics))
 
     @cached_property
     def _numpy_rhs(self):

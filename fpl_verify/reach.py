@@ -125,14 +125,14 @@ class ClosedLoop:
 
     def __init__(self, states: Sequence[sp.Symbol], inputs: Sequence[sp.Symbol],
                  dynamics: Sequence[sp.Expr], raw: Sequence[sp.Expr], U: Box, order: int = 4):
-        from .certificate import exact_number
+        from .expr import exact_value
         from .solvers.rounding import import_codac, upward
 
         self.states = tuple(states)
         self.inputs = tuple(inputs)
         self.dynamics = tuple(dynamics)
         self.raw_exprs = tuple(raw)
-        self.bounds = tuple((exact_number(a), exact_number(b)) for a, b in zip(U.lo, U.hi))
+        self.bounds = tuple((exact_value(a), exact_value(b)) for a, b in zip(U.lo, U.hi))
         self.U = U
         self.order = int(order)
         self.n = len(states)
