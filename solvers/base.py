@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing
+import sys
 import time
 from abc import ABC, abstractmethod
 from fractions import Fraction
@@ -98,9 +99,20 @@ class Backend(ABC):
 # --- helpers shared by the backends ---------------------------------------------------
 
 
+DOUBLE_MAX = Fraction(sys.float_info.max)  # the largest finite double, exactly
+DOUBLE_TINY = Fraction(math.ulp(0.0))  # the smallest positive (subnormal) double
+
+
+class OutOfDoubleRange(ValueError):
+    """A constant whose magnitude is beyond the largest double: no pair of finite doubles
+    encloses it, so an interval or floating-point backend cannot take the query."""
+
+
 def exact(value) -> Fraction:
     """The exact rational value of a bound or constant: a Python float is its exact
-    double, a sympy Rational or Float its exact value (a sympy Float is binary)."""
+    double, a sympy Rational or Float its exact value (a sympy Float is binary), a
+    Python int the integer itself (ints in queries come from the toolkit; file numbers
+    went through :func:`fpl_verify.expr.exact_value` before)."""
     if isinstance(value, Fraction):
         return value
     if isinstance(value, bool):
@@ -115,24 +127,41 @@ def exact(value) -> Fraction:
     if v.is_Rational:
         return Fraction(int(v.p), int(v.q))
     if v.is_Float:
+        if not v.is_finite:
+            raise ValueError(f"{v} is not finite")
         r = sp.Rational(v)  # exact binary value of the mpf
         return Fraction(int(r.p), int(r.q))
     raise TypeError(f"{value!r} is not a rational or floating-point number")
+
+
+def _shown(q: Fraction) -> str:
+    """A short text for a (possibly huge) rational: sign, leading digits, magnitude."""
+    if q == 0:
+        return "0"
+    a = abs(q)
+    e = len(str(a.numerator)) - len(str(a.denominator))  # 10^e within a factor 10 of a
+    lead = float(a / Fraction(10) ** e) if abs(e) < 5000 else 1.0
+    while lead >= 10:
+        lead, e = lead / 10, e + 1
+    while lead < 1:
+        lead, e = lead * 10, e - 1
+    return f"{'-' if q < 0 else ''}{lead:.6g}e{e:+d}"
 
 
 def enclose(value) -> tuple[float, float]:
     """The tightest pair of doubles ``lo <= value <= hi`` (equal when exactly representable).
 
     ``Interval(0.1)`` in an interval library is the double nearest 1/10, not 1/10;
-    this is what makes decimal constants sound (DESIGN.md section 4)."""
+    this is what makes decimal constants sound (DESIGN.md section 4). A value beyond the
+    largest double has no such finite pair: :class:`OutOfDoubleRange` (an enclosure
+    ``(inf, inf)`` would make codac evaluate every expression holding it as empty and
+    discard every box, i.e. answer unsat). A nonzero value below the smallest double
+    is enclosed by 0 and that double."""
     q = exact(value)
-    try:
-        d = q.numerator / q.denominator  # correctly rounded
-    except OverflowError:
-        return (math.inf, math.inf) if q > 0 else (-math.inf, -math.inf)
-    if math.isinf(d):
-        big = math.nextafter(math.inf, 0.0)
-        return (big, math.inf) if d > 0 else (-math.inf, -big)
+    if abs(q) > DOUBLE_MAX:
+        raise OutOfDoubleRange(f"constant {_shown(q)} is beyond the double range "
+                               "(no pair of doubles encloses it)")
+    d = q.numerator / q.denominator  # correctly rounded; finite here
     fd = Fraction(d)
     if fd == q:
         return d, d
@@ -158,14 +187,40 @@ def is_finite(value) -> bool:
 
 
 def finite_box(query: Query) -> str | None:
-    """None if every variable bound is finite, else a refusal reason."""
+    """None if every variable bound is finite and within the double range, else a
+    refusal reason."""
     for s, a, b in zip(query.variables, query.lower, query.upper):
         try:
             ea, eb = float(a), float(b)
+        except OverflowError:
+            return f"a bound of {s} is beyond the double range"
         except (TypeError, ValueError):
             return f"the bounds of {s} are not numbers"
         if not (math.isfinite(ea) and math.isfinite(eb)):
             return f"the box is unbounded in {s}; this backend needs finite bounds"
+    return None
+
+
+def constants_in_range(query: Query, *, tiny: bool = False) -> str | None:
+    """None if every constant of the query (and every finite bound) lies within the
+    double range, else the refusal reason ("constant ... beyond the double range").
+
+    Interval and floating-point backends (codac, dReal) and the SMT-LIB export (read
+    by solvers that parse numerals as doubles) refuse such queries, so that the verdict
+    is UNKNOWN, never unsat. With ``tiny`` a nonzero constant below the smallest double
+    is refused too (a reader may flush it to 0)."""
+    values = [v for v in (*query.lower, *query.upper) if is_finite(v)]
+    for con in query.constraints:
+        values += [n for n in sp.preorder_traversal(con.expr) if isinstance(n, sp.Number)]
+    for v in values:
+        try:
+            q = exact(v)
+        except (TypeError, ValueError) as exc:
+            return f"constant {v} is not a finite number ({exc})"
+        if abs(q) > DOUBLE_MAX:
+            return f"constant {_shown(q)} is beyond the double range"
+        if tiny and 0 < abs(q) < DOUBLE_TINY:
+            return f"constant {_shown(q)} is nonzero but below the smallest double"
     return None
 
 

@@ -42,7 +42,15 @@ from functools import reduce
 
 from fpl_verify.expr import fold
 
-from .base import Backend, enclose, exact_exponent, finite_box, powers_ok, sqrt_depth
+from .base import (
+    Backend,
+    constants_in_range,
+    enclose,
+    exact_exponent,
+    finite_box,
+    powers_ok,
+    sqrt_depth,
+)
 from .query import CANDIDATE, UNKNOWN, UNSAT, Answer, Query
 from .rounding import import_codac, upward
 
@@ -313,7 +321,7 @@ class CodacBackend(Backend):
     def accepts(self, query: Query) -> str | None:
         if not query.variables:
             return "the query has no variables"
-        return powers_ok(query) or finite_box(query)
+        return powers_ok(query) or finite_box(query) or constants_in_range(query)
 
     def _solve(self, query: Query, delta: float, timeout: float) -> Answer:
         start = time.monotonic()

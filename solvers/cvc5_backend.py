@@ -27,6 +27,7 @@ from fpl_verify.expr import fold
 from .base import (
     POLYNOMIAL_EXTRAS,
     Backend,
+    constants_in_range,
     exact,
     exact_exponent,
     functions_used,
@@ -147,7 +148,7 @@ def _value(term, tm) -> tuple[float, bool]:
         return float(q), True
     if term.isRealAlgebraicNumber():
         return _algebraic(term, tm), False
-    return float(sp.Rational(str(term))), False
+    return float(Fraction(str(term))), False  # never sympify solver text
 
 
 def _algebraic(term, tm) -> float:
@@ -253,7 +254,9 @@ class Cvc5Backend(Backend):
         extra = functions_used(query) - SUPPORTED
         if extra:
             return f"cvc5 backend cannot express {', '.join(sorted(extra))}"
-        return None
+        # cvc5's arithmetic is exact, but its transcendental reasoning and our float
+        # model checks are not made for constants no double holds: refused (UNKNOWN)
+        return constants_in_range(query)
 
     def _solve(self, query: Query, delta: float, timeout: float) -> Answer:
         start = time.perf_counter()

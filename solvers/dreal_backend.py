@@ -26,6 +26,7 @@ from fpl_verify.expr import fold
 
 from .base import (
     Backend,
+    constants_in_range,
     enclose,
     exact_exponent,
     finite_box,
@@ -150,7 +151,7 @@ class DRealBackend(Backend):
             return f"dReal backend cannot express {', '.join(sorted(extra))}"
         if not query.variables:
             return "the query has no variables"
-        return powers_ok(query) or finite_box(query)
+        return powers_ok(query) or finite_box(query) or constants_in_range(query)
 
     def _solve(self, query: Query, delta: float, timeout: float) -> Answer:
         start = time.perf_counter()

@@ -5,7 +5,8 @@ constraint, and ends with ``(check-sat)``: unsat means no point exists.
 Everything is exact and portable:
 
 * constants are exact rationals written ``(/ 1.0 10.0)`` (a float bound is its exact
-  double), negatives as ``(- ...)``;
+  double), negatives as ``(- ...)``; a query with a constant beyond the double range
+  (or nonzero below the smallest double) is refused;
 * ``Min``/``Max``/``Abs`` become ``ite`` (arguments bound once with ``let``);
 * sin, cos, tan, exp are written as such (cvc5 with QF_NRAT, dReal); tanh through exp;
 * pi, sqrt, log and fractional powers become fresh declared constants with
@@ -21,7 +22,7 @@ import re
 
 import sympy as sp
 
-from .base import exact, exact_exponent, is_finite
+from .base import OutOfDoubleRange, constants_in_range, exact, exact_exponent, is_finite
 from .query import Query
 
 # SMT-LIB reserved words and the theory symbols a solver might predefine.
@@ -195,7 +196,14 @@ class _Writer:
 
 def to_smt2(query: Query, *, logic: str | None = None) -> str:
     """The query as an SMT-LIB2 script. ``logic`` defaults to QF_NRA for polynomial
-    queries (with min/max/abs) and QF_NRAT otherwise (cvc5's name; dReal reads QF_NRA)."""
+    queries (with min/max/abs) and QF_NRAT otherwise (cvc5's name; dReal reads QF_NRA).
+
+    Raises :class:`~.base.OutOfDoubleRange` for a query with a constant beyond the double
+    range or nonzero below the smallest double: solvers that read numerals as doubles
+    (dReal) would see inf or 0 and could answer unsat wrongly."""
+    refused = constants_in_range(query, tiny=True)
+    if refused:
+        raise OutOfDoubleRange(f"query {query.name!r}: {refused}")
     w = _Writer(query)
     lines_constraints = []
     for con in query.constraints:

@@ -113,7 +113,7 @@ def model_value(v) -> tuple[float, Fraction | None]:
     if z3.is_algebraic_value(v):
         approx = v.approx(20)
         return float(Fraction(approx.numerator_as_long(), approx.denominator_as_long())), None
-    return float(sp.Rational(str(v))), None
+    return float(Fraction(str(v).rstrip('?'))), None  # never sympify solver text
 
 
 class Z3Backend(Backend):

@@ -552,3 +552,125 @@ def test_algebraic_models_are_refined():
         b = get_backend("cvc5").solve(q, timeout=10)
         assert b.status == CANDIDATE and abs(b.point[0] - math.sqrt(2)) < 1e-12
     assert codac().solve(q).status == CANDIDATE
+
+
+# --- constants beyond the double range (soundness issue 10, class 3) ----------------------
+# "Is there x in [0, 1] with c*x + 1 > 0?" is sat for EVERY c (x = 0). No backend may
+# answer unsat, whatever the magnitude of c: beyond the double range, an enclosure
+# (inf, inf) made codac evaluate the constraint as empty and discard the box.
+
+from fpl_verify.solvers.base import DOUBLE_MAX, OutOfDoubleRange  # noqa: E402
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from fpl_verify.expr import exact_value  # noqa: E402
+
+HUGE = R(2 * 10**309)
+BIG = math.nextafter(math.inf, 0.0)
+
+
+def test_enclose_refuses_what_no_double_pair_holds():
+    for v in (HUGE, -HUGE, R(10**400), R(int(BIG)) + 1, -R(int(BIG)) - R(1, 2)):
+        with pytest.raises(OutOfDoubleRange, match="beyond the double range"):
+            enclose(v)
+    assert enclose(BIG) == (BIG, BIG)
+    assert enclose(-BIG) == (-BIG, -BIG)
+    lo, hi = enclose(R(1, 10**400))  # nonzero below the smallest double: [0, 5e-324]
+    assert lo == 0.0 and hi == 5e-324
+    lo, hi = enclose(-R(1, 10**400))
+    assert lo == -5e-324 and hi == 0.0
+
+
+def _always_sat(c):
+    """x in [0, 1] with c*x + 1 > 0: sat for every c (x = 0)."""
+    return Query((x,), (0.0,), (1.0,), (Constraint(c * x + 1, ">"),), name="c*x+1>0")
+
+
+def _backends():
+    for name in BACKENDS:
+        if AVAILABLE[name][0]:
+            yield name, (codac() if name == "codac" else get_backend(name))
+
+
+@pytest.mark.parametrize("c", [HUGE, -HUGE, R(10**400), R(int(BIG)) * 2, R(1, 10**400),
+                               -R(1, 10**400), sp.Float("1e400"), sp.Float("-1e-400")])
+def test_no_backend_refutes_a_satisfiable_query_with_an_extreme_constant(c):
+    q = _always_sat(c)
+    for name, be in _backends():
+        a = be.solve(q, timeout=20)
+        assert a.status != UNSAT, (name, c, a.reason)
+        if name in ("codac", "dreal", "cvc5") and abs(exact(c)) > DOUBLE_MAX:
+            assert a.status == UNKNOWN and "beyond the double range" in a.reason, (name, a)
+    if abs(exact(c)) > DOUBLE_MAX or 0 < abs(exact(c)) < Fraction(5e-324):
+        with pytest.raises(OutOfDoubleRange):
+            to_smt2(q)
+
+
+def test_codac_overflow_inside_evaluation_keeps_the_box():
+    """Finite constants whose products overflow: outward rounding gives [big, inf], the
+    box stays, the answer is a candidate (never unsat)."""
+    t = exact_value(1e300)
+
+    def mul(*a):
+        return sp.Mul(*a, evaluate=False)
+
+    def add(*a):
+        return sp.Add(*a, evaluate=False)
+
+    cases = [
+        (add(mul(t, t, x), 1), ">", (0.0, 1.0)),  # 1e300*1e300*x + 1 > 0
+        (add(mul(t, mul(t, x)), 1), ">", (0.0, 1.0)),
+        (mul(t, t, add(x, -R(1, 2))), "==", (0.0, 1.0)),  # x = 1/2
+        (add(x**3, mul(-1, x**3), 1), ">", (1e300, 1e301)),
+        (add(sp.exp(1000 * x), mul(-1, sp.exp(1000 * x)), 1), ">", (0.0, 1.0)),
+        (add(mul(t, x, x, t), mul(-1, t, t, x), 1), ">=", (0.0, 1.0)),
+        (add(mul(exact_value(BIG), 2, x), 1), ">", (0.0, 1.0)),
+    ]
+    for expr, rel, (lo, hi) in cases:
+        q = Query((x,), (lo,), (hi,), (Constraint(expr, rel),))
+        a = codac().solve(q, timeout=20)
+        assert a.status == CANDIDATE, (expr, a.reason)
+
+
+def test_codac_refuses_bounds_beyond_the_double_range():
+    for lo, hi in ((0, 10**400), (-R(10**400), 0), (0.0, math.inf)):
+        a = codac().solve(Query((x,), (lo,), (hi,), (Constraint(x + 1, ">"),)))
+        assert a.status == UNKNOWN and "refused" in a.reason
+
+
+def test_codac_handles_a_half_infinite_enclosure_soundly():
+    """[1.797e308, inf] (what overflow gives) is a nonempty interval to codac."""
+    c = import_codac()
+    with upward():
+        k = c.Interval(BIG, math.inf)
+        assert not k.is_empty()
+        X = c.VectorVar(1)
+        g = c.AnalyticFunction([X], k * X[0] + c.Interval(1.0))
+        for centred in (False, True):
+            box = c.IntervalVector([[0.0, 1.0]])
+            c.CtcInverse(g, c.Interval(0.0, c.oo), centred).contract(box)
+            assert not box.is_empty()
+
+
+_magnitudes = st.one_of(
+    st.floats(allow_nan=False, allow_infinity=False),
+    st.sampled_from([BIG, -BIG, 5e-324, -5e-324, 2.2250738585072014e-308, 1e308, 1e-308]),
+    st.integers(-1100, 1100).map(lambda e: R(2) ** e),
+    st.tuples(st.integers(1, 10**6), st.integers(300, 320)).map(lambda t: R(t[0] * 10 ** t[1])),
+    st.tuples(st.integers(1, 10**6), st.integers(300, 340)).map(lambda t: R(1, t[0] * 10 ** t[1])),
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(_magnitudes, st.booleans())
+def test_extreme_constants_never_give_unsat(c, negate):
+    c = exact_value(c) * (-1 if negate else 1)
+    q = _always_sat(c)
+    a = codac().solve(q, timeout=10)
+    assert a.status != UNSAT, (c, a.reason)
+    if abs(exact(c)) > DOUBLE_MAX:
+        assert a.status == UNKNOWN and "beyond the double range" in a.reason
+    # a second shape: c (x - 1/2) = 0 has the solution x = 1/2 for every c
+    q2 = Query((x,), (0.0,), (1.0,), (Constraint(c * (x - R(1, 2)), "=="),))
+    assert codac().solve(q2, timeout=10).status != UNSAT
+    assert get_backend("z3").solve(q, timeout=10).status == CANDIDATE

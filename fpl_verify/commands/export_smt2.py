@@ -30,7 +30,9 @@ def run(args) -> int:
 
     from ..certificate import load_certificate, policy_obligations
     from ..errors import EXIT_INCONCLUSIVE, BadInput
+    from ..expr import to_text
     from ..files import load_policy, sha256_file, write_json_atomic
+    from ..solvers.base import OutOfDoubleRange
     from ..solvers.smtlib import to_smt2
     from ..verifier import load_bound, synthesize_candidate
 
@@ -52,19 +54,26 @@ def run(args) -> int:
                 return EXIT_INCONCLUSIVE
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
-    index = {"format": "fpl-verify/smt2-index/1", "V": str(cert.V), "c_in": cert.c_in,
+    index = {"format": "fpl-verify/smt2-index/1", "V": to_text(cert.V), "c_in": cert.c_in,
              "c_out": cert.c_out, "eps": cert.eps, "box": {"lo": list(cert.box.lo),
                                                             "hi": list(cert.box.hi)},
              "queries": []}
     k = 0
+    refused: list[str] = []
     for ob in policy_obligations(cert, policy):
         entry = {"kind": ob.kind, "name": ob.name}
         if ob.query is None:
             entry.update(decided=ob.decided, note=ob.note)
         else:
+            try:
+                text = to_smt2(ob.query, logic=args.logic)
+            except OutOfDoubleRange as exc:
+                entry["refused"] = str(exc)
+                refused.append(ob.name)
+                index["queries"].append(entry)
+                continue
             k += 1
             fname = f"{k:03d}_{_safe(ob.name)}.smt2"
-            text = to_smt2(ob.query, logic=args.logic)
             header = (f"; fpl-verify obligation {ob.name} ({ob.kind}): must be unsat\n"
                       f"; policy {args.policy or cert.policy_path}\n")
             (out / fname).write_text(header + text)
@@ -76,4 +85,8 @@ def run(args) -> int:
     else:
         print(f"wrote {k} SMT-LIB2 queries to {out} (index.json lists them; every one must be "
               "unsat)")
+    if refused:
+        print(f"not exported ({len(refused)}): {', '.join(refused)}: a constant beyond the "
+              "double range (see index.json)")
+        return EXIT_INCONCLUSIVE
     return 0
