@@ -151,3 +151,170 @@ def test_policy_saturates_and_matches_expressions(fan_problem):
 def test_policy_theta_shape_checked(car_problem):
     with pytest.raises(BadInput, match="theta has shape"):
         Policy(car_problem, Basis.affine(car_problem), np.zeros((3, 5)))
+
+
+# --- soundness issue 10, class 1: the model must not change before it is verified ----------
+# (end-to-end: problem -> closed loop -> certificate obligations -> backends -> CLI)
+
+from dataclasses import replace  # noqa: E402
+
+from fpl_verify.solvers import available_backends  # noqa: E402
+from fpl_verify.solvers.query import UNSAT  # noqa: E402
+
+from fpl_verify.certificate import VERIFIED, Certificate  # noqa: E402
+from fpl_verify.problem import Box  # noqa: E402
+from fpl_verify.verifier import check_certificate  # noqa: E402
+
+SMT = [b for b in ("z3", "cvc5") if available_backends()[b][0]]
+
+# 1-D plant x' = c - x + u in physical units, working coordinates z = s (x - x0),
+# w = u - u0, with x0 (or u0) a number within 1e-8..1e-17 of the simple constant c (a
+# rounding of it, which sympy's nsimplify snapped back to c). The policy is w = 0. Then
+# z' = s (c - x0 + u0) - z: the equilibrium sits at delta = s (c - x0 + u0), made about
+# 1e-3..1e-2 by the scale s, outside G = [-5e-4, 5e-4], and I lies beyond it: no trace
+# ever reaches G. V = z^2 with c_in = 2e-7 (inside G), c_out = 1.5 proves the SNAPPED
+# system z' = -z; on the true one the decrease fails near the inner level.
+
+NEAR = [  # (id, c as the dynamics spell it, x0 or u0, scale, which shift)
+    ("10.0000001 for 10", "10", "10.0000001", 1e4, "state"),
+    ("0.33333333 for 1/3", "1/3", "0.33333333", 1e6, "state"),
+    ("e to 16 digits", "exp(1)", "2.718281828459045", 1e13, "state"),
+    ("pi to 15 digits", "pi", "3.14159265358979", 1e12, "state"),
+    ("1/7 to 17 digits", "1/7", repr(1 / 7), 1e15, "state"),
+    ("input 0.33333333 for 1/3", "-1/3", "0.33333333", 1e6, "input"),
+    ("input 10.0000001 for 10", "-10", "10.0000001", 1e4, "input"),
+]
+
+
+def _near_problem(c: str, shift: str, scale: float, which: str, I_side: int | None = None):
+    import json
+
+    import sympy as sp
+
+    from fpl_verify.expr import exact_value, parse
+
+    x0, u0 = (float(shift), 0.0) if which == "state" else (0.0, float(shift))
+    delta = scale * (parse(c, {}) - exact_value(x0) + exact_value(u0))
+    side = I_side if I_side is not None else (1 if sp.N(delta, 30) > 0 else -1)
+    d = {"format": "fpl-verify/problem/1", "name": "near-simple", "states": ["x"],
+         "inputs": ["u"], "dynamics": {"x": f"{c} - x + u"},
+         "coordinates": {"state_shift": [x0], "state_scale": [scale], "input_shift": [u0]},
+         "domain": {"lo": [-2], "hi": [2]}, "input_box": {"lo": [-1], "hi": [1]},
+         "initial_set": {"lo": [0.5] if side > 0 else [-1], "hi": [1] if side > 0 else [-0.5]},
+         "goal_set": {"lo": [-5e-4], "hi": [5e-4]}, "horizon": 20,
+         "mpc": {"stage_weights": [1, 1], "terminal_weights": [1], "step": 0.1, "horizon": 10}}
+    return json.loads(json.dumps(d)), delta
+
+
+def _near_case(d):
+    from fpl_verify.basis import Basis, Policy
+    from fpl_verify.files import problem_from_dict
+
+    problem = problem_from_dict(d)
+    policy = Policy(problem, Basis.affine(problem), np.array([[0.0, 0.0]]))
+    cert = Certificate.quadratic(problem.states, np.array([[1.0]]), (0.0,),
+                                 Box((-1.3,), (1.3,)), 2e-7, 1.5, 1e-7, "hand")
+    return problem, policy, cert
+
+
+@pytest.mark.parametrize("name, c, shift, scale, which", NEAR, ids=[n[0] for n in NEAR])
+def test_near_simple_shift_is_not_snapped(name, c, shift, scale, which):
+    import sympy as sp
+
+    from fpl_verify.expr import exact_value, parse
+
+    d, delta = _near_problem(c, shift, scale, which)
+    assert 9e-4 <= abs(float(sp.N(delta, 30))) <= 1e-2  # the true equilibrium is outside G
+    problem, policy, cert = _near_case(d)
+    (z,), (w,) = problem.states, problem.inputs
+    # the working dynamics are the exact-double substitution, nothing snapped
+    x0, u0 = (float(shift), 0.0) if which == "state" else (0.0, float(shift))
+    s = exact_value(scale)
+    F = parse(f"{c} - x + u", {"x": z, "u": w})
+    want = s * F.xreplace({z: exact_value(x0) + z / s, w: exact_value(u0) + w})
+    assert sp.expand(problem.f[0] - want) == 0
+    assert sp.expand(problem.f[0] - (delta - z + s * w)) == 0
+    assert sp.N(problem.f[0].xreplace({z: 0, w: 0}), 30) != 0  # 0 is no equilibrium
+    # codac (and z3 where the model is polynomial) never proves the false claim
+    for backend in ["codac"] + (["z3"] if "z3" in SMT and not problem.f[0].has(sp.pi, sp.E)
+                                else []):
+        r = check_certificate(cert, policy, backend=backend, timeout=20)
+        assert r.verdict != VERIFIED, f"SOUNDNESS BUG: {name} VERIFIED by {backend}"
+        assert any(x.status != UNSAT for x in r.results if x.kind == "decrease")
+
+
+@pytest.mark.parametrize("shift", ["10.0000001", "0.33333333", repr(1 / 7)])
+def test_near_simple_twin_with_the_true_equilibrium_verifies(shift):
+    """The valid twin: the dynamics spell the same number as the shift, so z' = -z
+    exactly, and the same certificate is VERIFIED (the wrong cases fail only through the
+    true equilibrium)."""
+    d, delta = _near_problem(shift, shift, 1e6, "state", I_side=-1)
+    assert delta == 0
+    problem, policy, cert = _near_case(d)
+    for backend in ["codac"] + (["z3"] if "z3" in SMT else []):
+        r = check_certificate(cert, policy, backend=backend, timeout=20)
+        assert r.verdict == VERIFIED, [x.describe() for x in r.failures()]
+
+
+def test_near_simple_shift_not_verified_from_files(tmp_path, capsys):
+    """The same attack through the files: `recheck` of a certificate claiming VERIFIED,
+    and `check --lyapunov`, never say VERIFIED."""
+    import json
+
+    from fpl_verify.cli import main
+    from fpl_verify.files import problem_to_dict, save_policy, sha256_file, sha256_json
+
+    d, _ = _near_problem("10", "10.0000001", 1e4, "state")
+    (tmp_path / "p.json").write_text(json.dumps(d))
+    problem, policy, cert = _near_case(d)
+    save_policy(policy, tmp_path / "pol.json", problem_ref=tmp_path / "p.json")
+    forged = check_certificate(cert, policy, backend="codac", timeout=20)
+    forged = forged.with_results([replace(r, status=UNSAT) for r in forged.results],
+                                 backend="codac", backend_version="?", delta=1e-3, timeout=20)
+    forged = forged.bound_to("pol.json", sha256_file(tmp_path / "pol.json"),
+                             sha256_json(problem_to_dict(policy.problem)))
+    forged.save(tmp_path / "c.json")
+    assert json.loads((tmp_path / "c.json").read_text())["verdict"] == VERIFIED  # the claim
+    assert main(["recheck", str(tmp_path / "c.json")]) != 0
+    assert "NOT VERIFIED" in capsys.readouterr().out
+    code = main(["check", str(tmp_path / "pol.json"), "--lyapunov", "x^2", "--samples", "0",
+                 "--searches", "0", "--timeout", "20"])
+    assert code != 0
+    assert "VERIFIED" not in capsys.readouterr().out.replace("NOT VERIFIED", "")
+
+
+@pytest.mark.parametrize("scale, shift, ushift", [
+    ("0.33333333", "10.0000001", "2.718281828459045"),
+    ("2.718281828459045", "3.14159265358979", repr(1 / 7)),
+    ("3.14159265358979", "0.1", "0.33333333"),
+    (repr(1 / 7), "1e-12", "10.0000001"),
+])
+def test_scales_and_shifts_enter_as_exact_doubles(scale, shift, ushift):
+    """Nonlinear dynamics (the scale does not cancel): the working-coordinate f is the
+    exact-double substitution, and differs from what snapping would give."""
+    import json
+
+    from fpl_verify.expr import exact_value
+    from fpl_verify.files import problem_from_dict
+
+    d = {"format": "fpl-verify/problem/1", "name": "scaled", "states": ["x"], "inputs": ["u"],
+         "dynamics": {"x": "x^2/10 - x + sin(x) + u*x"},
+         "coordinates": {"state_shift": [float(shift)], "state_scale": [float(scale)],
+                         "input_shift": [float(ushift)]},
+         "domain": {"lo": [-2], "hi": [2]}, "input_box": {"lo": [-1], "hi": [1]},
+         "initial_set": {"lo": [-1], "hi": [1]}, "goal_set": {"lo": [-0.5], "hi": [0.5]},
+         "horizon": 5, "mpc": {"stage_weights": [1, 1], "terminal_weights": [1], "step": 0.1,
+                              "horizon": 10}}
+    problem = problem_from_dict(json.loads(json.dumps(d)))
+    (z,), (w,) = problem.states, problem.inputs
+    s, x0, u0 = (exact_value(float(t)) for t in (scale, shift, ushift))
+    F = problem.dynamics[0]
+    want = s * F.xreplace({z: x0 + z / s, w: u0 + w})
+    assert sp.expand(problem.f[0] - want) == 0
+    snapped = sp.nsimplify(float(scale)) * F.xreplace(
+        {z: sp.nsimplify(float(shift)) + z / sp.nsimplify(float(scale)),
+         w: sp.nsimplify(float(ushift)) + w})
+    assert sp.expand(problem.f[0] - snapped) != 0
+    # and the numeric right-hand side agrees with the exact one
+    val = float(want.xreplace({z: sp.Rational(1, 4), w: sp.Rational(1, 8)}).evalf(30))
+    assert problem.rhs(np.array([[0.25]]), np.array([[0.125]]))[0, 0] == pytest.approx(val)

@@ -412,3 +412,4 @@ def test_short_number_certificates_z3_full(name, cert, policy, expected):
 @pytest.mark.parametrize("name, cert, policy, expected", HAND_CVC5, ids=_ids(HAND_CVC5))
 def test_short_number_certificates_cvc5_full(name, cert, policy, expected):
     _hand_case(name, cert, policy, expected, "cvc5", 10)
+
