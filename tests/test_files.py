@@ -189,3 +189,86 @@ def test_validate_examples(examples_dir, capsys):
         assert cli.main(["validate", str(examples_dir / name)]) == 0
     out = capsys.readouterr().out
     assert "valid problem: ducted_fan, 5 states, 2 inputs" in out
+
+
+# --- numbers beyond the double range (soundness issue 10, class 3) -------------------------
+# json reads 1e999 as inf and 1e-999 as 0: every such number is refused, exit 3, in one
+# line naming the file and the JSON path.
+
+_MARK = 271828.25  # a number that appears nowhere else in the seeds
+
+
+def _with_number(d, where, text):
+    """The JSON text of ``d`` with the number at ``where`` (a key path) spelled ``text``."""
+    d = copy.deepcopy(d)
+    node = d
+    for k in where[:-1]:
+        node = node[k]
+    node[where[-1]] = _MARK
+    return json.dumps(d).replace(repr(_MARK), text)
+
+
+BAD_NUMBERS = ["1e999", "-1e999", "1e-999", "-2.5e-400", "NaN", "Infinity", "-Infinity",
+               "1" + "0" * 400, "17976931348623159e292"]
+
+
+@pytest.mark.parametrize("text", BAD_NUMBERS)
+def test_numbers_beyond_the_double_range_named_by_path(examples_dir, tmp_path, capsys, text):
+    base = json.loads((examples_dir / "duffing.json").read_text())
+    base["coordinates"] = {"state_shift": [0, 0], "state_scale": [1, 1], "input_shift": [0]}
+    policy = {"format": "fpl-verify/policy/1", "problem": base, "basis": "affine",
+              "theta": [[0, -2, -3]]}
+    cases = [
+        (base, ("domain", "hi", 0), "$.domain.hi[0]"),
+        (base, ("coordinates", "state_shift", 1), "$.coordinates.state_shift[1]"),
+        (base, ("coordinates", "state_scale", 0), "$.coordinates.state_scale[0]"),
+        (base, ("coordinates", "input_shift", 0), "$.coordinates.input_shift[0]"),
+        (base, ("mpc", "stage_weights", 2), "$.mpc.stage_weights[2]"),
+        (base, ("horizon",), "$.horizon"),
+        (policy, ("theta", 0, 1), "$.theta[0][1]"),
+        (policy, ("problem", "goal_set", "lo", 1), "$.problem.goal_set.lo[1]"),
+    ]
+    for i, (d, where, path) in enumerate(cases):
+        f = tmp_path / f"n{i}.json"
+        f.write_text(_with_number(d, where, text))
+        assert cli.main(["validate", str(f)]) == 3, (text, path)
+        err = capsys.readouterr().err
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert len(lines) == 1 and "Traceback" not in err, err
+        assert str(f) in lines[0] and path in lines[0], (text, path, lines[0])
+
+
+def test_certificate_numbers_beyond_the_range(tmp_path, capsys):
+    import sympy as sp
+
+    from fpl_verify.certificate import Certificate
+    from fpl_verify.problem import Box
+
+    x1, x2 = sp.symbols("x1 x2", real=True)
+    cert = Certificate.quadratic((x1, x2), np.eye(2), (0.0, 0.0), Box((-1.0, -1.0), (1.0, 1.0)),
+                                 0.01, 0.5, 0.001)
+    d = cert.to_dict()
+    for where, path in ((("c_in",), "$.c_in"), (("V", "P", 0, 1), "$.V.P[0][1]"),
+                        (("box", "lo", 1), "$.box.lo[1]"), (("eps",), "$.eps"),
+                        (("V", "center", 0), "$.V.center[0]")):
+        for text in ("1e999", "-1e-999", "NaN"):
+            f = tmp_path / "c.json"
+            f.write_text(_with_number(d, where, text))
+            assert cli.main(["recheck", str(f)]) == 3
+            out = capsys.readouterr().out
+            assert str(f) in out and path in out and "REFUSED" in out, (path, text, out)
+
+
+@pytest.mark.parametrize("expr, fragment", [
+    ("1e309*x1", "out of range"), ("x1 + 17976931348623159e292", "beyond the double range"),
+    ("0.000000000000000000000000000001e-300*x1", "underflows to 0"),
+    ("1e300*1e300*x1", "out of range"), ("x1/1e-300/1e-300", "out of range"),
+])
+def test_expression_constants_beyond_the_range(examples_dir, tmp_path, capsys, expr, fragment):
+    d = json.loads((examples_dir / "duffing.json").read_text())
+    d["dynamics"]["x2"] = expr
+    f = tmp_path / "e.json"
+    f.write_text(json.dumps(d))
+    assert cli.main(["validate", str(f)]) == 3
+    err = capsys.readouterr().err
+    assert str(f) in err and "$.dynamics.x2" in err and fragment in err, err

@@ -15,6 +15,7 @@ from __future__ import annotations
 import builtins
 import contextlib
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -30,7 +31,7 @@ from hypothesis import strategies as st
 from fpl_verify import cli
 from fpl_verify import reach as _reach  # noqa: F401 (imported before any tripwire: dataclasses exec)
 from fpl_verify.errors import BadInput
-from fpl_verify.expr import RESERVED, parse, to_text
+from fpl_verify.expr import RESERVED, exact_value, parse, to_text
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
 import fuzz_files  # noqa: E402  (the mutation engine, shared with the benchmark)
@@ -178,7 +179,71 @@ def test_numbers_beyond_the_range_of_a_double_are_refused():
     for v in (1e-320, 5e-324, 10**400, -(10**301)):
         with pytest.raises(BadInput):
             parse(v, SYMS)
-    assert parse(1e300, SYMS) == sp.Integer(10) ** 300
+    assert parse(1e300, SYMS) == exact_value(1e300)  # the double, exactly
+
+
+# --- numbers across magnitudes: the one rule, or a refusal ----------------------------------
+
+_EDGE_SPELLINGS = ["1.7976931348623157e308", "1.7976931348623158e308", "1.7976931348623159e308",
+                   "179769313486231580793728971405301e276", "5e-324", "2e-324", "3e-324",
+                   "2.4703282292062328e-324", "2.2250738585072014e-308", "1e-300", "1e300",
+                   "0.99999999999999999999e-300", "1.0000000000000000001e300", "0e999", "0.0"]
+
+
+@st.composite
+def _spellings(draw):
+    if draw(st.booleans()):
+        return draw(st.sampled_from(_EDGE_SPELLINGS))
+    digits = draw(st.text(alphabet="0123456789", min_size=1, max_size=25))
+    point = draw(st.integers(0, len(digits)))
+    mantissa = digits[:point] + ("." + digits[point:] if point < len(digits) else "")
+    if draw(st.booleans()):  # a spelling JSON takes too: no leading zeros, digits after '.'
+        head = str(int(digits[:point] or "0"))
+        tail = digits[point:]
+        mantissa = head + ("." + tail if tail else "")
+    return f"{mantissa}e{draw(st.integers(-345, 330))}"
+
+
+@settings(max_examples=400, deadline=None)
+@given(_spellings(), st.booleans())
+def test_literals_across_magnitudes(text, negative):
+    """A literal is its double exactly, within 1e-300..1e300; else refused (never inf,
+    never a nonzero turned 0, never an approximation)."""
+    text = ("-" if negative else "") + text
+    try:
+        e = parse(text, SYMS)
+    except BadInput:
+        v = float(text)
+        assert math.isinf(v) or not (1e-300 <= abs(v) <= 1e300) or v == 0 and \
+            any(c in "123456789" for c in text.lower().partition("e")[0]), text
+        return
+    v = float(text)
+    assert e == exact_value(v), text
+    assert v == 0 or 1e-300 <= abs(v) <= 1e300
+
+
+@settings(max_examples=400, deadline=None)
+@given(_spellings(), st.booleans())
+def test_file_numbers_across_magnitudes(text, negative):
+    """A JSON number is its double, or refused naming its path (json alone reads 1e999
+    as inf and 1e-999 as 0)."""
+    from fpl_verify.files import loads_strict
+
+    text = ("-" if negative else "") + text
+    try:
+        json.loads(text)
+    except ValueError:
+        return  # not a JSON number at all (a leading zero, '.5'): not this test's business
+    try:
+        obj = loads_strict('{"box": {"lo": [0, ' + text + ']}}')
+    except BadInput as exc:
+        assert exc.path == "$.box.lo[1]", str(exc)
+        v = float(text)
+        assert math.isinf(v) or v == 0, text
+        return
+    v = obj["box"]["lo"][1]
+    assert v == float(text) and math.isfinite(v)
+    assert v != 0 or not any(c in "123456789" for c in text.lower().partition("e")[0])
 
 
 # --- the file loaders under mutated files ---------------------------------------------------
