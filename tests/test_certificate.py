@@ -166,3 +166,53 @@ def test_bad_certificate_files_are_refused(duffing_problem, mutate, message):
     mutate(d)
     with pytest.raises(BadInput, match=message):
         certificate_from_dict(d, "c.json")
+
+
+# --- numbers: every certificate number enters exactly as its double ------------------------
+
+from fractions import Fraction  # noqa: E402
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from fpl_verify.expr import exact_value  # noqa: E402
+
+_entries = st.one_of(
+    st.sampled_from([10.0000001, 0.33333333, 2.718281828459045, 3.14159265358979, 1 / 7,
+                     1e-200, 4.4e299, 0.1]),
+    st.floats(min_value=-1e100, max_value=1e100, allow_nan=False).filter(
+        lambda v: v == 0 or abs(v) > 1e-100),
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(_entries, _entries, _entries, _entries, _entries)
+def test_certificate_numbers_round_trip_exactly(a, b, c, c1, c2):
+    """V written as text and read back is the same rational function as the quadratic form
+    of the exact doubles P and centre; the levels enter as their doubles."""
+    x1, x2 = sp.symbols("x1 x2", real=True)
+    P = np.array([[a, b], [b, c]])
+    try:
+        cert = Certificate.quadratic((x1, x2), P, (c1, c2), Box((-1.0, -1.0), (1.0, 1.0)),
+                                     0.33333333, 10.0000001, 1 / 7)
+    except BadInput:  # a product beyond the grammar's 1e300: refused, never altered
+        return
+    want = sum(exact_value(P[i, j]) * (v - exact_value(ci)) * (w - exact_value(cj))
+               for i, (v, ci) in enumerate(((x1, c1), (x2, c2)))
+               for j, (w, cj) in enumerate(((x1, c1), (x2, c2))))
+    assert sp.expand(cert.V - want) == 0
+    back = certificate_from_dict(json.loads(json.dumps(cert.to_dict())))
+    assert sp.expand(back.V - cert.V) == 0
+    assert (back.c_in, back.c_out, back.eps) == (0.33333333, 10.0000001, 1 / 7)
+
+
+def test_levels_enter_as_their_doubles(duffing_problem):
+    cert = _cert(duffing_problem, c_in=0.0040000001, c_out=0.99999999, eps=0.001)
+    obs = obligations(cert, duffing_problem, (duffing_problem.states[1], sp.Integer(0)))
+    start = next(o for o in obs if o.name == "start").query
+    (con,) = start.constraints
+    const = con.expr.as_coeff_Add()[0]
+    assert const == -exact_value(0.99999999) and Fraction(int(-const.p), int(const.q)) == \
+        Fraction(0.99999999)
+    dec = next(o for o in obs if o.kind == "decrease").query
+    assert any(cn.expr.has(exact_value(0.0040000001)) for cn in dec.constraints)
