@@ -25,9 +25,10 @@ import numpy as np
 import sympy as sp
 
 from .errors import BadInput
-from .expr import as_expr, exact_value
+from .expr import DOUBLE_MAX, as_expr, exact_value
 
 MAX_SIMULATION_STEPS = 10**7  # integration steps of one simulated trace, at most
+_DOUBLE_MAX = exact_value(DOUBLE_MAX)  # exactly
 
 
 def _floats(values: Sequence[float], where: str) -> tuple[float, ...]:
@@ -269,6 +270,14 @@ class Problem:
                 raise BadInput(f"state shift and scale need {n} entries", path="$.coordinates")
             if len(c.input_shift) != m:
                 raise BadInput(f"input_shift needs {m} entries", path="$.coordinates.input_shift")
+            # exact arithmetic can take the working dynamics past the double range (a scale
+            # of 1e200 times a constant 1e200): no backend could enclose such a constant
+            for s, e in zip(states, self.f):
+                for num in e.atoms(sp.Number):
+                    if abs(num) > _DOUBLE_MAX:
+                        raise BadInput(f"the working-coordinate equation {s.name}' has a "
+                                       "constant beyond the double range (scale or shift "
+                                       "too large for the dynamics)", path="$.coordinates")
         xe = _floats(self.equilibrium_state or (0.0,) * n, "$.equilibrium.state")
         ue = _floats(self.equilibrium_input or (0.0,) * m, "$.equilibrium.input")
         if len(xe) != n or len(ue) != m:

@@ -318,3 +318,21 @@ def test_scales_and_shifts_enter_as_exact_doubles(scale, shift, ushift):
     # and the numeric right-hand side agrees with the exact one
     val = float(want.xreplace({z: sp.Rational(1, 4), w: sp.Rational(1, 8)}).evalf(30))
     assert problem.rhs(np.array([[0.25]]), np.array([[0.125]]))[0, 0] == pytest.approx(val)
+
+
+def test_working_dynamics_beyond_the_double_range_refused(examples_dir, tmp_path, capsys):
+    import json
+
+    from fpl_verify import cli
+
+    d = json.loads((examples_dir / "duffing.json").read_text())
+    d["coordinates"] = {"state_shift": [0, 0], "state_scale": [1e200, 1], "input_shift": [0]}
+    d["dynamics"]["x1"] = "x2 + 1e200"  # z1' = 1e200 (x2 + 1e200): a constant of 1e400
+    f = tmp_path / "p.json"
+    f.write_text(json.dumps(d))
+    assert cli.main(["validate", str(f)]) == 3
+    err = capsys.readouterr().err
+    assert str(f) in err and "$.coordinates" in err and "beyond the double range" in err
+    d["dynamics"]["x1"] = "x2 + 1e100"  # 1e300: within range, accepted
+    f.write_text(json.dumps(d))
+    assert cli.main(["validate", str(f)]) == 0
