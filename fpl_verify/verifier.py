@@ -669,8 +669,10 @@ def solve_obligations(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND
             continue
         q0 = ob.shell_query if (shell and ob.shell_query is not None
                                 and backend in INTERVAL_BACKENDS) else ob.query
-        used[k] = q0
         refused = be.accepts(q0)
+        if refused and q0 is not ob.query and not be.accepts(ob.query):
+            q0, refused = ob.query, None  # e.g. the shell's expansion passed the double range
+        used[k] = q0
         if refused:
             results[k] = ObligationResult(ob.kind, ob.name, UNKNOWN, backend, 0.0,
                                           f"refused by {backend}: {refused}")

@@ -216,3 +216,27 @@ def test_levels_enter_as_their_doubles(duffing_problem):
         Fraction(0.99999999)
     dec = next(o for o in obs if o.kind == "decrease").query
     assert any(cn.expr.has(exact_value(0.0040000001)) for cn in dec.constraints)
+
+
+def test_constants_past_the_double_range_inside_the_tool_are_never_unsat(duffing_problem):
+    """Large P entries times large gains: the expanded shell form of the decrease query
+    holds exact constants past the double range (2e150 * 1e160). Codac refuses that form
+    (with the reason) instead of enclosing the constant by (inf, inf), which made it call
+    the query unsat; the verifier then asks the plain form, whose products overflow only
+    inside codac's outward-rounded evaluation (sound): never unsat here."""
+    from fpl_verify.solvers import get_backend
+
+    from fpl_verify.verifier import check_certificate
+
+    policy = Policy(duffing_problem, Basis.affine(duffing_problem),
+                    np.array([[0.0, -1e160, -1e160]]))
+    cert = Certificate.quadratic(duffing_problem.states, np.eye(2) * 1e150, (0.0, 0.0),
+                                 Box((-1.5, -1.5), (1.5, 1.5)), 1e148, 2.1e150, 1e140, "big")
+    ob = next(o for o in policy_obligations(cert, policy) if o.name == "decrease[u=free]")
+    codac = get_backend("codac", processes=1)
+    assert "beyond the double range" in codac.accepts(ob.shell_query)
+    assert codac.solve(ob.shell_query, timeout=10).status == "unknown"
+    r = check_certificate(cert, policy, backend="codac", timeout=10)
+    assert r.verdict != "VERIFIED"
+    free = next(x for x in r.results if x.name == "decrease[u=free]")
+    assert free.status != UNSAT, free
