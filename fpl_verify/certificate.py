@@ -39,13 +39,15 @@ import numpy as np
 import sympy as sp
 
 from . import __version__
+from .definedness import checks, conditions, query_conditions
 from .errors import BadInput
 from .expr import parse, to_text
 from .problem import Box, Problem
-from .solvers.query import CANDIDATE, UNSAT, Constraint, Query
+from .solvers.query import CANDIDATE, UNKNOWN, UNSAT, Constraint, Query
 
 CERTIFICATE_FORMAT = "fpl-verify/certificate/1"
-KINDS = ("start", "wall", "goal", "decrease")
+KINDS = ("defined", "start", "wall", "goal", "decrease")
+DEFINED = "defined"  # the kind of the definedness obligations (fpl_verify.definedness)
 EXACT = "exact"  # the "backend" of obligations decided on the bounds, without a solver
 
 VERIFIED = "VERIFIED"
@@ -86,6 +88,9 @@ class Obligation:
     # backends; a point (z, s) of it is the state center + s z
     shell_query: Query | None = None
     shell_center: tuple[float, ...] | None = None
+    # a definedness obligation of a level-shell query: needed only where the shell
+    # query is asked (interval backends)
+    for_shell: bool = False
 
 
 @dataclass(frozen=True)
@@ -406,11 +411,15 @@ def saturation_pieces(policy) -> list[Piece]:
     return out
 
 
-def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr] | Sequence[Piece]
-                ) -> list[Obligation]:
-    """Every query of the four obligations, in the order start, wall, goal, decrease.
+def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr] | Sequence[Piece],
+                system: Sequence[sp.Expr] = ()) -> list[Obligation]:
+    """Every query of the obligations, in the order defined, start, wall, goal, decrease.
     All must be unsat. ``f`` is the closed loop (sympy, over the states), or its
-    :func:`saturation_pieces` (one decrease query per piece)."""
+    :func:`saturation_pieces` (one decrease query per piece); ``system`` the expressions
+    the closed loop rests on (:func:`fpl_verify.definedness.policy_expressions`; by
+    default ``f`` itself). The definedness obligations come first: V, grad V and
+    ``system`` defined on B, then the partial subterms of each query that are not
+    literally among those (see :mod:`fpl_verify.definedness`)."""
     xs = tuple(problem.states)
     if tuple(s.name for s in cert.states) != tuple(s.name for s in xs):
         raise BadInput("the certificate's states " + str([s.name for s in cert.states])
@@ -419,6 +428,11 @@ def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr] | Sequ
     n = len(xs)
     B, I, G, X = cert.box, problem.initial_set, problem.goal_set, problem.domain
     c_in, c_out, eps, rate = map(decimal_number, (cert.c_in, cert.c_out, cert.eps, cert.rate))
+    pieces = list(f) if f and isinstance(f[0], Piece) else [Piece("", tuple(f))]
+    if not system:
+        system = [e for p in pieces for e in p.f] + [r.expr for p in pieces for r in p.region]
+    rests_on = conditions([V, *(sp.diff(V, x) for x in xs), *system])
+    defined = [_defined(ch) for ch in checks(rests_on, xs, B.lo, B.hi)]
     out: list[Obligation] = []
 
     # start: I within B (exact), and no x in I with V(x) > c_out.
@@ -483,7 +497,6 @@ def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr] | Sequ
 
     # decrease: no x in B with c_in <= V <= c_out and grad V . f > -eps - rate (V - c_in).
     margin = eps + rate * (V - c_in) if rate != 0 else eps
-    pieces = list(f) if f and isinstance(f[0], Piece) else [Piece("", tuple(f))]
     shell = _shell(cert, xs, V)
     for piece in pieces:
         name = f"decrease[{piece.label}]" if piece.label else "decrease"
@@ -495,6 +508,35 @@ def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr] | Sequ
             if shell is not None else None
         out.append(Obligation("decrease", name, q, shell_query=sq,
                               shell_center=shell[1] if sq is not None else None))
+    return defined + _query_definedness(out, {c.key for c in rests_on}) + out
+
+
+def _defined(check, for_shell: bool = False) -> Obligation:
+    if check.query is None:
+        return Obligation(DEFINED, check.name, decided=UNKNOWN, note=check.refusal,
+                          for_shell=for_shell)
+    return Obligation(DEFINED, check.name, check.query, for_shell=for_shell)
+
+
+def _query_definedness(obls: Sequence[Obligation], proven: set) -> list[Obligation]:
+    """Definedness obligations for the partial subterms of each query's constraints that
+    are not literally among ``proven`` (keys proven on B): over the query's box, under the
+    constraints before the one they occur in. A level-shell query (other variables) gets
+    its own, marked ``for_shell``."""
+    out: list[Obligation] = []
+    asked: set = set()
+    for ob in obls:
+        for q, shell in ((ob.query, False), (ob.shell_query, True)):
+            if q is None:
+                continue
+            for k, c in query_conditions(q, set() if shell else proven):
+                where = q.constraints[:k]
+                key = (c.key, q.variables, q.lower, q.upper, where)
+                if key in asked:
+                    continue
+                asked.add(key)
+                out += [_defined(ch, shell) for ch in
+                        checks([c], q.variables, q.lower, q.upper, where, place=q.name)]
     return out
 
 
@@ -568,8 +610,13 @@ def shell_decrease_query(shell, xs, B: Box, piece: Piece, c_in, c_out, eps, rate
 
 
 def policy_obligations(cert: Certificate, policy) -> list[Obligation]:
-    """The obligations for a policy's closed loop, its decrease split by saturation."""
-    return obligations(cert, policy.problem, saturation_pieces(policy))
+    """The obligations for a policy's closed loop, its decrease split by saturation; the
+    definedness ones first (V, grad V, the saturated closed loop, the policy and its basis
+    on B)."""
+    from .definedness import policy_expressions
+
+    return obligations(cert, policy.problem, saturation_pieces(policy),
+                       policy_expressions(policy))
 
 
 # --- reading a certificate file -----------------------------------------------------------

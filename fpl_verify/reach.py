@@ -28,7 +28,9 @@ Every interval operation is codac's (outward rounded, in round-upward mode, see
 care (step 4 is sound for any invertible B'). A step whose interval evaluation is
 empty or unbounded (a division by an interval holding 0) fails: no claim is made.
 Functions that are only partly defined on a box (sqrt, log, fractional powers,
-tan) are refused, since codac would silently evaluate them on the defined part.
+tan) are refused, since codac would silently evaluate them on the defined part, in
+the dynamics, the policy and its basis alike; every divisor is proven nonzero on the
+domain X (where every trace is followed) before integrating (:func:`divisors_reason`).
 
 Claims, per box J of the cover (each one a proof obligation, "unsat" when proved):
 every trace from J stays inside the domain X until ``t_J`` and lies in G at
@@ -50,7 +52,6 @@ import sympy as sp
 
 from .problem import Box
 
-REFUSED_FUNCTIONS = ("sqrt", "log", "tan")
 MAX_LEAVES = 200_000  # a cover file with more leaves is refused (a recheck must end)
 
 REACHED = "reached"
@@ -100,17 +101,41 @@ class Flowpipe:
         return self.status == REACHED
 
 
-def refused_reason(f: Sequence[sp.Expr]) -> str | None:
-    """Why the integrator cannot take this closed loop (None if it can)."""
-    for e in f:
-        for node in sp.preorder_traversal(e):
-            if isinstance(node, sp.Function):
-                name = type(node).__name__.lower()
-                if name in REFUSED_FUNCTIONS:
-                    return (f"{name} is only partly defined on a box; the validated "
-                            "integrator does not take it")
-            if isinstance(node, sp.Pow) and not node.exp.is_Integer:
-                return f"the power {node} is only partly defined on a box"
+def refused_reason(exprs: Sequence[sp.Expr]) -> str | None:
+    """Why the integrator cannot take these expressions (None if it can): every partial
+    function but division (:mod:`fpl_verify.definedness`). codac evaluates sqrt, log,
+    fractional powers on the defined part of a box only, so a flowpipe could pass where
+    the closed loop is undefined; tan is refused with them. A division by an interval
+    holding 0 gives an unbounded or empty enclosure, which fails the step; the divisors
+    are also proven nonzero on X before any integration (:func:`divisors_reason`)."""
+    from .definedness import NONZERO, conditions
+
+    for c in conditions(exprs):
+        if c.need == NONZERO and not isinstance(c.term, sp.tan):
+            continue
+        return (f"{sp.sstr(c.term)[:80]} is only partly defined on a box (or outside the "
+                "functions the validated integrator takes); the reach method refuses it")
+    return None
+
+
+def divisors_reason(policy, timeout: float = 60.0) -> str | None:
+    """None if every divisor of the closed loop, its policy and basis is proven nonzero
+    on the domain X (codac), else why not. Traces are only followed inside X, so with
+    this every expression the integrator evaluates is defined where it is evaluated."""
+    from .definedness import NONZERO, checks, conditions, policy_expressions
+    from .verifier import get_backend_guarded, solve_guarded
+
+    conds = [c for c in conditions(policy_expressions(policy)) if c.need == NONZERO]
+    if not conds:
+        return None
+    pr = policy.problem
+    be = get_backend_guarded("codac")
+    for ch in checks(conds, pr.states, pr.domain.lo, pr.domain.hi, place="X"):
+        a = solve_guarded(be, ch.query, delta=1e-3, timeout=timeout)
+        if a.status != "unsat":
+            where = f" at x = {list(a.point)}" if a.point is not None else ""
+            return (f"the closed loop is not proven defined on X: {ch.name}: {a.status}"
+                    f"{where}{': ' + a.reason if a.reason else ''}")
     return None
 
 
@@ -622,9 +647,11 @@ def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
 
     t0 = time.monotonic()
     pr = policy.problem
-    reason = refused_reason(policy.closed_loop())
+    from .definedness import policy_expressions
+
+    reason = refused_reason(policy_expressions(policy)) or divisors_reason(policy)
     if reason is not None:
-        return ReachResult(UNKNOWN, reason, None, settings, order, 0.0)
+        return ReachResult(UNKNOWN, reason, None, settings, order, time.monotonic() - t0)
     workers = workers or min(4, os.cpu_count() or 1)
     prefix, parts = presplit(pr.initial_set, 1 if workers == 1 else 4 * workers)
     deadline = time.time() + max_seconds
@@ -716,7 +743,9 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
     from .errors import SolverFailure
 
     pr = policy.problem
-    reason = refused_reason(policy.closed_loop())
+    from .definedness import policy_expressions
+
+    reason = refused_reason(policy_expressions(policy)) or divisors_reason(policy)
     if reason is not None:
         return UNKNOWN, reason, 0.0
     boxes = leaves_of(tree, pr.initial_set.lo, pr.initial_set.hi)

@@ -53,6 +53,7 @@ import sympy as sp
 
 from .basis import Basis, Policy
 from .certificate import (
+    DEFINED,
     EXACT,
     NOT_VERIFIED,
     UNKNOWN_VERDICT,
@@ -647,6 +648,54 @@ def solve_obligations(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND
                       workers: int | None = None, split: int | None = None,
                       progress: Callable[[str], None] | None = None,
                       shell: bool = True) -> list[ObligationResult]:
+    """Answer every obligation, the definedness ones first.
+
+    The definedness obligations (kind "defined", :mod:`fpl_verify.definedness`) are asked
+    one by one in their order (inner partial subterms before outer ones); at the first one
+    that is not unsat, no other obligation is asked (each is UNKNOWN "not asked"): the
+    other queries mean nothing where their expressions are undefined, and a backend must
+    not meet those points. Those marked ``for_shell`` are only needed where the level-shell
+    queries are asked (interval backends, ``shell``); elsewhere they hold vacuously."""
+    uses_shell = shell and backend in INTERVAL_BACKENDS
+    results: dict[int, ObligationResult] = {}
+    blocked: ObligationResult | None = None
+    for k, ob in enumerate(obls):
+        if ob.kind != DEFINED:
+            continue
+        if blocked is not None and ob.query is not None:
+            results[k] = _not_asked(ob, blocked, backend)
+        elif ob.for_shell and not uses_shell:
+            results[k] = ObligationResult(ob.kind, ob.name, UNSAT, EXACT, 0.0,
+                                          "not needed: no level-shell query is asked")
+        else:
+            results[k] = _solve_batch([ob], backend, delta=delta, timeout=timeout, workers=1,
+                                      split=1, progress=progress, shell=shell)[0]
+            if results[k].status != UNSAT:
+                blocked = results[k]
+    rest = [k for k in range(len(obls)) if k not in results]
+    if blocked is not None:  # only the exact ones (no backend meets a point)
+        rest, queries = [k for k in rest if obls[k].query is None], rest
+        results.update((k, _not_asked(obls[k], blocked, backend)) for k in queries
+                       if obls[k].query is not None)
+    if rest:
+        answered = _solve_batch([obls[k] for k in rest], backend, delta=delta,
+                                timeout=timeout, workers=workers, split=split,
+                                progress=progress, shell=shell)
+        results.update(zip(rest, answered))
+    return [results[k] for k in range(len(obls))]
+
+
+def _not_asked(ob: Obligation, blocked: ObligationResult, backend: str) -> ObligationResult:
+    return ObligationResult(ob.kind, ob.name, UNKNOWN, backend, 0.0,
+                            f"not asked: the definedness obligation {blocked.name!r} is "
+                            f"{blocked.status}")
+
+
+def _solve_batch(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND, *,
+                 delta: float = DEFAULT_DELTA, timeout: float = DEFAULT_TIMEOUT,
+                 workers: int | None = None, split: int | None = None,
+                 progress: Callable[[str], None] | None = None,
+                 shell: bool = True) -> list[ObligationResult]:
     """Answer every obligation: exact ones directly, queries through ``backend``.
 
     ``workers`` > 1 runs queries in that many processes; ``split`` > 1 cuts each
@@ -740,11 +789,14 @@ def check_certificate(cert: Certificate, policy: Policy, *, backend: str = DEFAU
                       delta: float = DEFAULT_DELTA, timeout: float = DEFAULT_TIMEOUT,
                       workers: int | None = None, split: int | None = None,
                       progress: Callable[[str], None] | None = None,
-                      shell: bool = True) -> Certificate:
-    """Prove (or refute) every obligation of ``cert`` for ``policy``'s closed loop.
-    Returns the certificate with the answers, the backend, its version and delta."""
+                      shell: bool = True,
+                      obligations: Sequence[Obligation] | None = None) -> Certificate:
+    """Prove (or refute) every obligation of ``cert`` for ``policy``'s closed loop
+    (``obligations``: those of :func:`policy_obligations`, when already built), the
+    definedness ones first. Returns the certificate with the answers, the backend, its
+    version and delta."""
     be = get_backend_guarded(backend)
-    obls = policy_obligations(cert, policy)
+    obls = policy_obligations(cert, policy) if obligations is None else obligations
     results = solve_obligations(obls, backend, delta=delta, timeout=timeout, workers=workers,
                                 split=split, progress=progress, shell=shell)
     if not be.sound:
@@ -1267,21 +1319,30 @@ def recheck(path: str | os.PathLike, *, backend: str | None = None, delta: float
         cert, policy = load_bound(path)
     except BadInput as exc:
         return RecheckResult(name, "REFUSED", time.perf_counter() - t0, str(exc))
+    # the obligations its V, B and levels give (definedness ones included), compared with
+    # the file's before any backend runs
+    try:
+        obls = policy_obligations(cert, policy)
+    except BadInput as exc:
+        return RecheckResult(name, "REFUSED", time.perf_counter() - t0, str(exc))
+    recorded = [r.name for r in cert.results]
+    now = [o.name for o in obls]
+    if recorded and recorded != now:
+        missing = [k for k in now if k not in recorded]
+        return RecheckResult(name, "REFUSED", time.perf_counter() - t0,
+                             "the certificate's obligations are not the ones its V, B and "
+                             "levels give" + (f" (it lacks {missing[0]!r})" if missing else "")
+                             + ": the proof must be regenerated")
     try:
         checked = check_certificate(
             cert, policy, backend=backend or cert.backend or DEFAULT_BACKEND,
             delta=delta or cert.delta or DEFAULT_DELTA,
-            timeout=timeout or cert.timeout or DEFAULT_TIMEOUT, workers=workers, split=split)
+            timeout=timeout or cert.timeout or DEFAULT_TIMEOUT, workers=workers, split=split,
+            obligations=obls)
     except BadInput as exc:
         return RecheckResult(name, "REFUSED", time.perf_counter() - t0, str(exc))
     except SolverFailure as exc:
         return RecheckResult(name, "SOLVER FAILURE", time.perf_counter() - t0, str(exc))
-    recorded = [r.name for r in cert.results]
-    now = [r.name for r in checked.results]
-    if recorded and recorded != now:
-        return RecheckResult(name, "REFUSED", time.perf_counter() - t0,
-                             "the certificate's obligations are not the ones its V, B and "
-                             "levels give: the proof must be regenerated", checked)
     reason = "" if checked.verdict == VERIFIED else _failure_reason(checked)
     return RecheckResult(name, checked.verdict, time.perf_counter() - t0, reason, checked)
 
