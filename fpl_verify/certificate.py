@@ -10,6 +10,11 @@ margin ``eps > 0``. With ``S = {x in B : V(x) <= c_out}`` the four obligations a
 * decrease: no x in B with c_in <= V <= c_out has
   ``grad V(x) . f(x) > -eps - rate (V(x) - c_in)`` (``rate >= 0``; 0 is the plain form).
 
+and before them *defined*: V, grad V, the closed loop, the policy and its basis are
+defined on all of B (one query per partial subterm: ``log(g)`` needs no x in B with
+g <= 0, and so on; see :mod:`fpl_verify.definedness`), since the backends silently drop
+the points where an expression is undefined.
+
 Each is a list of conjunctive :class:`~fpl_verify.solvers.query.Query` objects that
 must all be unsat. Together: a trace from I cannot leave S through a face of B
 (wall) or through V = c_out (decrease), V falls at rate at least eps while

@@ -128,11 +128,12 @@ def conditions(exprs: Iterable[sp.Expr]) -> list[Condition]:
         while stack:  # iterative post-order (deep trees)
             x, expanded = stack.pop()
             if expanded:
-                c = condition_of(x)
-                if c is not None and c.key not in keys and not (
-                        c.need in (NONZERO, NONNEGATIVE) and (POSITIVE, c.arg) in keys):
-                    keys.add(c.key)
-                    out.append(c)
+                node = condition_of(x)
+                for c in () if node is None else _split(node):
+                    if c.key not in keys and not (
+                            c.need in (NONZERO, NONNEGATIVE) and (POSITIVE, c.arg) in keys):
+                        keys.add(c.key)
+                        out.append(c)
                 continue
             if x in done:
                 continue
@@ -140,6 +141,23 @@ def conditions(exprs: Iterable[sp.Expr]) -> list[Condition]:
             stack.append((x, True))
             stack.extend((a, False) for a in reversed(x.args))
     return out
+
+
+def _split(c: Condition) -> list[Condition]:
+    """A divisor by its factors (``g h != 0`` iff ``g != 0`` and ``h != 0``; constant
+    factors and integer powers dropped): the level shell's expanded decrease holds the
+    same divisor in several multiples (``55 s z/2 + 66``, ``55 s^2 z/2 + 66 s``)."""
+    if c.need != NONZERO or c.arg.is_Number:
+        return [c]
+    out = []
+    for f in sp.Mul.make_args(sp.factor_terms(c.arg)):
+        if f.is_Pow and f.exp.is_Integer and f.exp > 0:
+            f = f.base
+        if f.is_Add:
+            f = f.as_content_primitive()[1]  # 5 s z/2 + 6 -> 5 s z + 12
+        if not f.is_Number:
+            out.append(Condition(c.term, NONZERO, f))
+    return out or [c]
 
 
 def partial_free(e: sp.Expr) -> bool:

@@ -19,7 +19,11 @@ The algorithm (the delta-complete family dReal belongs to, DESIGN.md section 4):
    double nearest 0.1, not 1/10), pi is codac's ``Interval.pi()``.
 
 Points where an expression is undefined (log or sqrt of a negative number,
-division by zero) are not solutions: the interval evaluation removes them.
+division by zero) are not solutions: the interval evaluation removes them. That is
+right for a query's own constraints only: what a proof rests on (a certificate's V, the
+dynamics, the policy) is proven defined on the whole box first, by obligations of its
+own (:mod:`fpl_verify.definedness`). An evaluation that overflows (``exp`` of a large
+argument) is an enclosure such as ``[1.8e308, oo]``: not empty, so no box is dropped.
 
 Rounding: codac's intervals are outward-rounded only while the FPU rounds upward,
 which ``import codac`` switches on for the whole process. This module imports

@@ -9,6 +9,13 @@ checked in floating point (``stats['real_point']``). sqrt, log, tanh and
 fractional powers are rewritten exactly (a fresh variable with its defining
 equation, or through exp). Constants are exact rationals.
 
+Undefined points: ``g/0`` is SMT-LIB's total division (an unspecified value: it can add
+candidates, never remove a solution); ``sqrt(g)``, ``log(g)`` and ``g^(p/q)`` are defined
+by equations with no solution where g is out of range (g < 0, g <= 0), so those points
+are dropped, as codac drops them, and ``tan`` is cvc5's (``sin/cos``, total in the same
+way). Right for a query's own constraints only: the verifier first proves every such g
+in range wherever a certificate's queries meet it (:mod:`fpl_verify.definedness`).
+
 cvc5 runs in a child process (:func:`~.base.run_isolated`): ``tlimit-per``
 is set to the timeout, but cvc5 overshot it up to three-fold here, so the
 child is also stopped from outside.

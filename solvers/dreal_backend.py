@@ -14,6 +14,11 @@ variable boxed by the two doubles around it, as does pi (sound for unsat, and
 the box is delta-sat anyway). Min/Max/Abs map to dReal's min/max/abs. dReal
 runs in a child process so that the timeout holds and a crash of native code
 becomes unknown.
+
+Points where an expression is undefined (sqrt, log of a negative number, division by
+zero) are dropped by dReal's interval contractors, as by codac: right for a query's own
+constraints only; what a proof rests on is proven defined first
+(:mod:`fpl_verify.definedness`).
 """
 
 from __future__ import annotations

@@ -10,6 +10,13 @@ Queries with sin, cos, tan, exp, log, tanh, sqrt, pi or fractional powers
 are refused (:meth:`Z3Backend.accepts` says which operation): z3 has no sound
 theory for them here, and replacing sin by a Taylor polynomial without a
 remainder bound is unsound (DESIGN.md section 4). Use codac or cvc5 for those.
+
+Division (a negative integer power) is SMT-LIB's total ``/``: ``g/0`` is an unspecified
+value that z3 may choose. At a point where a divisor vanishes that can only add
+solutions (a candidate whose point is not ``real_point``), never remove one, so an
+unsat stays a proof about the points where the query is defined. That every divisor of
+what a proof rests on is nonzero on B is an obligation of its own
+(:mod:`fpl_verify.definedness`), asked before any other.
 """
 
 from __future__ import annotations
