@@ -13,6 +13,14 @@ codac), plus 25 short-number certificates checked in full, decrease included (19
 built here);
 cvc5: the same 33 + 23 runs, plus 4 full short-number checks (2 must-fail, 2 must-pass;
 marked slow: up to about 6 s each).
+
+Definedness (soundness issue 10, class 2; checked by test_undefined_case_counts): 25 cases
+undefined on part of B (14 in V, 6 in the dynamics, 5 in the policy's basis) are never
+VERIFIED by codac, nor the divisions among them by z3, nor 4 of them by cvc5, nor by
+verify() (4, and 3 user V), nor by the reach method (11); recheck says NOT VERIFIED on 8
+certificate files of the kind that claim every obligation proved, and REFUSED on 3
+hand-edited copies of proofs/duffing.cert.json; hypothesis generates more. Without the
+definedness obligations codac VERIFIED 5 of these and cvc5 1.
 """
 
 from __future__ import annotations
@@ -412,3 +420,327 @@ def test_short_number_certificates_z3_full(name, cert, policy, expected):
 @pytest.mark.parametrize("name, cert, policy, expected", HAND_CVC5, ids=_ids(HAND_CVC5))
 def test_short_number_certificates_cvc5_full(name, cert, policy, expected):
     _hand_case(name, cert, policy, expected, "cvc5", 10)
+
+
+# --- definedness (soundness issue 10, class 2) -----------------------------------------------
+# A V, dynamics or policy undefined on part of B made every obligation unsat (the backends
+# drop undefined points): V = quadratic + sqrt(x1*x2 - 5) was VERIFIED. Each case below is
+# undefined on part of B (the shipped B: x1 in [-1.69, 2.01], x2 in [-2.97, 2.97]); none
+# may be VERIFIED by any backend or method, and a certificate file of the kind is refused
+# or NOT VERIFIED on recheck.
+
+VQ = CERT.V  # the shipped quadratic
+
+
+def _v(extra: str) -> Certificate:
+    """The shipped certificate with V = quadratic + ``extra`` (text in the file grammar)."""
+    from fpl_verify.expr import parse
+
+    V = VQ + parse(extra, {x.name: x for x in CERT.states})
+    return Certificate(CERT.states, V, CERT.box, CERT.c_in, CERT.c_out, CERT.eps,
+                       rate=CERT.rate)
+
+
+def _dynamics(extra: str):
+    """The shipped policy on duffing with x2' = x1 - x1^3/10 + u + ``extra``."""
+    import json
+
+    from fpl_verify.files import problem_from_dict
+
+    d = json.loads((ROOT / "examples" / "duffing.json").read_text())
+    d["dynamics"]["x2"] = f"x1 - x1^3/10 + u + {extra}"
+    return replace(POLICY, problem=problem_from_dict(d))
+
+
+def _basis(term: str, coef: float):
+    """The shipped policy with a basis term ``term`` of coefficient ``coef`` added."""
+    from fpl_verify.basis import Basis
+    from fpl_verify.expr import parse
+
+    pr = POLICY.problem
+    t = parse(term, {x.name: x for x in pr.states})
+    basis = Basis(pr.states, (*pr.states, t), 1, True)
+    return replace(POLICY, basis=basis, theta=np.array([[*POLICY.theta[0], coef]]))
+
+
+UNDEFINED_V = [  # (id, the term added to the shipped quadratic V)
+    ("sqrt of x1 x2 - 5", "sqrt(x1*x2 - 5)"),
+    ("sqrt of 1 - x1^2", "0.01*sqrt(1 - x1^2)"),
+    ("sqrt negative on a corner", "sqrt(x1 + x2 + 4.5)"),
+    ("log sign-changing", "0.01*log(x1 + 1)"),
+    ("log of x1 x2", "0.001*log(x1*x2 + 2)"),
+    ("1/(x1 - 0.3)", "0.001/(x1 - 0.3)"),
+    ("1/(x1 x2) squared", "0.0001*(x1*x2 - 1)^(-2)"),
+    ("x1^(3/2)", "0.01*x1^(3/2)"),
+    ("(x2 + 1)^(1/4)", "0.01*(x2 + 1)^(1/4)"),
+    ("(x1 + 1)^(-1/2)", "0.001*(x1 + 1)^(-1/2)"),
+    ("tan crossing pi/2", "0.001*tan(x1)"),
+    ("nested: log(sqrt(x1 + 1) + 1)", "0.01*log(sqrt(x1 + 1) + 1)"),
+    # (sqrt(log(x2 + 3)) would do as well, but its outer condition log(x2 + 3) >= 0 is a
+    # query with log, on which codac's natural-form contractor segfaults: branch robust)
+    ("nested: sqrt(sqrt(x2 + 3) - 1)", "0.01*sqrt(sqrt(x2 + 3) - 1)"),
+    ("abs: not differentiable", "0.01*abs(x1 - 0.5)"),
+]
+UNDEFINED_DYNAMICS = [
+    ("sqrt(x1 + 1)", "0.01*sqrt(x1 + 1)"),
+    ("log(x2 + 1)", "0.01*log(x2 + 1)"),
+    ("1/(x1 - 0.3)", "0.0001/(x1 - 0.3)"),
+    ("tan(x1)", "0.001*tan(x1)"),
+    ("(x1 + 1)^(3/2)", "0.01*(x1 + 1)^(3/2)"),
+    ("1/x1x2", "0.0001*x1/(x1*x2 - 1)"),
+]
+UNDEFINED_BASIS = [  # (id, basis term, its coefficient: 0 too, the file still names it)
+    ("sqrt(x1 + 1)", "sqrt(x1 + 1)", 0.01),
+    ("log(x2 + 1)", "log(x2 + 1)", 0.01),
+    ("1/(x1 - 0.3)", "1/(x1 - 0.3)", 0.0001),
+    ("log(x2 + 1), coefficient 0", "log(x2 + 1)", 0.0),
+    ("x1^(1/2)", "x1^(1/2)", 0.01),
+]
+UNDEFINED = ([(f"V + {k}", _v(t), POLICY) for k, t in UNDEFINED_V]
+             + [(f"f + {k}", CERT, _dynamics(t)) for k, t in UNDEFINED_DYNAMICS]
+             + [(f"basis {k}", CERT, _basis(t, c)) for k, t, c in UNDEFINED_BASIS])
+
+
+def test_undefined_case_counts():
+    assert (len(UNDEFINED_V), len(UNDEFINED_DYNAMICS), len(UNDEFINED_BASIS)) == (14, 6, 5)
+    assert len(set(_ids(UNDEFINED))) == len(UNDEFINED)
+
+
+def test_the_bug_without_definedness():
+    """The shipped checks minus the definedness obligations still prove V + sqrt(x1 x2 - 5)
+    (what every backend said before): the obligations below are what catches it."""
+    cert = _v("sqrt(x1*x2 - 5)")
+    obls = [o for o in policy_obligations(cert, POLICY) if o.kind != "defined"]
+    assert verdict_of(solve_obligations(obls, "codac", timeout=10)) == VERIFIED
+
+
+def _defined_failures(results):
+    return [r for r in results if r.kind == "defined" and r.status != UNSAT]
+
+
+@pytest.mark.parametrize("name, cert, policy", UNDEFINED, ids=_ids(UNDEFINED))
+def test_undefined_never_verified_by_codac(name, cert, policy):
+    r = check_certificate(cert, policy, backend="codac", timeout=10)
+    assert r.verdict != VERIFIED, f"SOUNDNESS BUG: {name} VERIFIED by codac"
+    bad = _defined_failures(r.results)
+    assert bad, [x.describe() for x in r.results]
+    # the first failure stops everything after it: no query met an undefined point
+    after = r.results[[x.name for x in r.results].index(bad[0].name) + 1:]
+    assert all(x.status != UNSAT or x.backend == "exact" for x in after)
+    if "abs" not in name:  # a real point where the expression is undefined
+        assert bad[0].status == CANDIDATE and bad[0].point is not None, bad[0].describe()
+        assert cert.box.contains(np.array([bad[0].point]))[0]
+
+
+Z3_UNDEFINED = [c for c in UNDEFINED if any(k in c[0] for k in ("1/(", "1/x1x2", "squared"))]
+
+
+@pytest.mark.skipif("z3" not in SMT, reason="z3 does not import")
+@pytest.mark.parametrize("name, cert, policy", Z3_UNDEFINED, ids=_ids(Z3_UNDEFINED))
+def test_undefined_never_verified_by_z3(name, cert, policy):
+    """z3 takes divisions (SMT-LIB's total x/0): a divisor vanishing in B is found."""
+    r = check_certificate(cert, policy, backend="z3", timeout=10)
+    assert r.verdict != VERIFIED, f"SOUNDNESS BUG: {name} VERIFIED by z3"
+    bad = _defined_failures(r.results)
+    assert bad and bad[0].status == CANDIDATE, [x.describe() for x in r.results]
+
+
+CVC5_UNDEFINED = [c for c in UNDEFINED if c[0] in (
+    "V + sqrt of x1 x2 - 5", "V + log sign-changing", "f + sqrt(x1 + 1)", "basis 1/(x1 - 0.3)")]
+
+
+@pytest.mark.skipif("cvc5" not in SMT, reason="cvc5 does not import")
+@pytest.mark.parametrize("name, cert, policy", CVC5_UNDEFINED, ids=_ids(CVC5_UNDEFINED))
+def test_undefined_never_verified_by_cvc5(name, cert, policy):
+    r = check_certificate(cert, policy, backend="cvc5", timeout=10)
+    assert r.verdict != VERIFIED, f"SOUNDNESS BUG: {name} VERIFIED by cvc5"
+    assert _defined_failures(r.results), [x.describe() for x in r.results]
+
+
+VERIFY_UNDEFINED = [c for c in UNDEFINED if c[0] in (
+    "f + sqrt(x1 + 1)", "f + 1/(x1 - 0.3)", "basis log(x2 + 1)", "basis 1/(x1 - 0.3)")]
+
+
+@pytest.mark.parametrize("name, cert, policy", VERIFY_UNDEFINED, ids=_ids(VERIFY_UNDEFINED))
+def test_undefined_never_verified_by_verify(name, cert, policy):
+    r = verify(policy, backend="codac", timeout=10, rounds=1, samples=2000)
+    assert r.verdict != VERIFIED, f"SOUNDNESS BUG: {name} VERIFIED by verify(): {r.reason}"
+
+
+@pytest.mark.parametrize("extra", ["sqrt(x1*x2 - 5)", "0.001/(x1 - 0.3)", "0.001*tan(x1)"])
+def test_undefined_user_v_never_verified(extra):
+    """--lyapunov V: the user's V goes through the same obligations."""
+    from fpl_verify.expr import to_text
+
+    r = verify(POLICY, backend="codac", timeout=10, V=to_text(_v(extra).V), samples=2000)
+    assert r.verdict != VERIFIED, f"SOUNDNESS BUG: V + {extra} VERIFIED: {r.reason}"
+
+
+REACH_UNDEFINED = [c for c in UNDEFINED if c[0].startswith(("f + ", "basis "))]
+
+
+@pytest.mark.parametrize("name, cert, policy", REACH_UNDEFINED, ids=_ids(REACH_UNDEFINED))
+def test_undefined_never_verified_by_reach(name, cert, policy):
+    """The reach method refuses partial functions (dynamics, policy, basis) and proves the
+    divisors nonzero on X before integrating."""
+    from fpl_verify import reach
+
+    r = reach.prove(policy, workers=1, max_seconds=20, max_leaves=8)
+    assert r.verdict != VERIFIED, f"SOUNDNESS BUG: {name} VERIFIED by reach"
+    assert "defined" in r.reason or "refuses" in r.reason, r.reason
+
+
+def _cert_files(tmp_path: Path, cert: Certificate, policy, results=None) -> Path:
+    """cert (bound to ``policy``, its problem embedded) and the policy file in tmp_path."""
+    from fpl_verify.files import problem_to_dict, save_policy, sha256_file, sha256_json
+
+    save_policy(policy, tmp_path / "p.policy.json")
+    cert = cert.bound_to("p.policy.json", sha256_file(tmp_path / "p.policy.json"),
+                         sha256_json(problem_to_dict(policy.problem)))
+    if results is None:  # every obligation recorded as proved, as a forger would write it
+        from fpl_verify.certificate import ObligationResult
+
+        results = [ObligationResult(o.kind, o.name, UNSAT, "codac")
+                   for o in policy_obligations(cert, policy)]
+    cert = cert.with_results(results, backend="codac", backend_version="x", delta=1e-3,
+                             timeout=10.0)
+    cert.save(tmp_path / "c.cert.json")
+    return tmp_path / "c.cert.json"
+
+
+RECHECK_UNDEFINED = [c for c in UNDEFINED if c[0] in (
+    "V + sqrt of x1 x2 - 5", "V + log sign-changing", "V + 1/(x1 - 0.3)", "V + x1^(3/2)",
+    "V + tan crossing pi/2", "f + log(x2 + 1)", "f + 1/(x1 - 0.3)", "basis sqrt(x1 + 1)")]
+
+
+@pytest.mark.parametrize("name, cert, policy", RECHECK_UNDEFINED, ids=_ids(RECHECK_UNDEFINED))
+def test_recheck_refuses_undefined_certificate_file(tmp_path, name, cert, policy):
+    """A certificate file claiming every obligation proved (the definedness ones included):
+    recheck re-proves them and says NOT VERIFIED."""
+    from fpl_verify.verifier import recheck
+
+    r = recheck(_cert_files(tmp_path, cert, policy), timeout=10)
+    assert r.verdict == "NOT VERIFIED", r.line()
+    assert "defined on B" in r.reason, r.line()
+
+
+@pytest.mark.parametrize("extra", ["sqrt(x1*x2 - 5)", "0.01*log(x1 + 1)", "0.001/(x1 - 0.3)"])
+def test_recheck_refuses_hand_edited_shipped_file(tmp_path, extra):
+    """proofs/duffing.cert.json with V edited by hand (its recorded obligations kept, as a
+    forger would): refused before any backend runs (the definedness obligations are
+    missing), and with them added: NOT VERIFIED."""
+    import json
+    import shutil
+
+    from fpl_verify.expr import to_text
+    from fpl_verify.verifier import recheck
+
+    (tmp_path / "proofs").mkdir()
+    (tmp_path / "examples").mkdir()
+    shutil.copy(ROOT / "proofs" / "duffing.policy.json", tmp_path / "proofs")
+    shutil.copy(ROOT / "examples" / "duffing.json", tmp_path / "examples")
+    d = json.loads((ROOT / "proofs" / "duffing.cert.json").read_text())
+    d["V"] = {"kind": "polynomial", "text": to_text(_v(extra).V), "origin": "hand-edited"}
+    path = tmp_path / "proofs" / "edited.cert.json"
+    path.write_text(json.dumps(d))
+    r = recheck(path, timeout=10)
+    assert r.verdict == "REFUSED" and "defined on B" in r.reason, r.line()
+    assert r.exit_code == 3
+    names = [o.name for o in policy_obligations(_v(extra), POLICY)]
+    d["obligations"] = [{"kind": n.split(" ")[0] if n.startswith("defined") else "start",
+                         "name": n, "answer": "unsat", "backend": "codac", "seconds": 0.0}
+                        for n in names]
+    path.write_text(json.dumps(d))
+    r = recheck(path, timeout=10)
+    assert r.verdict == "NOT VERIFIED", r.line()
+    assert r.exit_code == 1
+
+
+# --- defined on B: still proved ---------------------------------------------------------------
+
+
+def test_defined_division_in_dynamics_verifies():
+    """A division defined on B (x1 + 3 >= 1.3 there): its obligation is unsat, the
+    certificate VERIFIED (codac, the level shell's own definedness obligations included)."""
+    policy = _dynamics("0.001*x1/(x1 + 3)")
+    r = check_certificate(CERT, policy, backend="codac", timeout=20)
+    defined = [x for x in r.results if x.kind == "defined"]
+    assert defined and all(x.status == UNSAT for x in defined), [x.describe() for x in defined]
+    assert any("defined on B: x1 + 3 > 0" in x.name for x in defined)
+    assert r.verdict == VERIFIED, [x.describe() for x in r.failures()]
+
+
+def test_defined_log_in_dynamics_definedness_unsat():
+    """log(x2 + 3) with x2 in [-2.97, 2.97]: defined on B, its obligations unsat (codac, and
+    z3: they are polynomial). The full codac check of this system is not run here: codac's
+    natural-form contractor segfaults on log (a known crash, isolated on branch robust)."""
+    policy = _dynamics("0.001*log(x2 + 3)")
+    obls = [o for o in policy_obligations(CERT, policy) if o.kind == "defined"]
+    assert obls and any("defined on B: x2 + 3 > 0" in o.name for o in obls)
+    for backend in ["codac"] + [b for b in SMT if b == "z3"]:
+        res = solve_obligations(obls, backend, timeout=10)
+        assert all(x.status == UNSAT for x in res), [x.describe() for x in res]
+
+
+def test_definedness_obligations_in_the_file(tmp_path):
+    """A certificate with definedness obligations round-trips its file and rechecks
+    VERIFIED (the obligations re-proved)."""
+    from fpl_verify.verifier import recheck
+
+    policy = _dynamics("0.001*x1/(x1 + 3)")
+    r = check_certificate(CERT, policy, backend="codac", timeout=20)
+    assert r.verdict == VERIFIED
+    path = _cert_files(tmp_path, r, policy, results=r.results)
+    back = load_certificate(path)
+    assert [x.name for x in back.results] == [x.name for x in r.results]
+    assert any(x.kind == "defined" for x in back.results)
+    again = recheck(path, timeout=20)
+    assert again.verdict == VERIFIED, again.line()
+
+
+def test_exp_overflow_drops_no_box():
+    """exp(x) on [700, 800] overflows double range; codac's enclosure [big, oo] is not
+    empty, so a true constraint is not refuted (no box is dropped for it)."""
+    import sympy as sp
+    from fpl_verify.solvers import get_backend
+    from fpl_verify.solvers.query import Constraint, Query
+
+    from fpl_verify.verifier import solve_guarded
+
+    x = sp.Symbol("x", real=True)
+    q = Query((x,), (700.0,), (800.0,),
+              (Constraint(sp.exp(x) * sp.Rational(1, 10**300) - 10**10, ">"),))
+    be = get_backend("codac", processes=1)
+    assert solve_guarded(be, q, delta=1e-3, timeout=10).status == CANDIDATE
+
+
+# --- generated: a partial function whose argument vanishes inside B ----------------------------
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+PARTIAL = ["sqrt({g})", "log({g})", "0.01/({g})", "0.01*({g})^(1/2)", "0.01*({g})^(-1/2)",
+           "0.001*tan(1.5707963267948966 + {g})", "0.01*({g})^(3/4)", "0.001*({g})^(-3)"]
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(form=st.sampled_from(PARTIAL), where=st.sampled_from(["V", "f", "basis"]),
+       a=st.floats(-2, 2).filter(lambda v: abs(v) > 0.1),
+       b=st.floats(-2, 2), t=st.floats(0.1, 0.9), s=st.floats(0.1, 0.9))
+def test_generated_partial_never_verified(form, where, a, b, t, s):
+    """g = a (x1 - p1) + b (x2 - p2) vanishes at a point p inside B, so every form above is
+    undefined on part of B: never VERIFIED."""
+    lo, hi = np.array(CERT.box.lo), np.array(CERT.box.hi)
+    p = lo + np.array([t, s]) * (hi - lo)
+    g = f"{a!r}*(x1 - ({float(p[0])!r})) + {b!r}*(x2 - ({float(p[1])!r}))"
+    term = form.format(g=g)
+    cert, policy = CERT, POLICY
+    if where == "V":
+        cert = _v(term)
+    elif where == "f":
+        policy = _dynamics(f"0.001*{term}")
+    else:
+        policy = _basis(term, 0.001)
+    r = check_certificate(cert, policy, backend="codac", timeout=10)
+    assert r.verdict != VERIFIED, f"SOUNDNESS BUG: {where} with {term} VERIFIED"
+    assert _defined_failures(r.results)
