@@ -58,12 +58,14 @@ def run(args) -> int:
              "queries": []}
     k = 0
     for ob in policy_obligations(cert, policy):
+        if ob.for_shell:  # the exported decrease queries are in state coordinates
+            continue
         entry = {"kind": ob.kind, "name": ob.name}
         if ob.query is None:
             entry.update(decided=ob.decided, note=ob.note)
         else:
             k += 1
-            fname = f"{k:03d}_{_safe(ob.name)}.smt2"
+            fname = f"{k:03d}_{_safe(ob.name)[:100]}.smt2"
             text = to_smt2(ob.query, logic=args.logic)
             header = (f"; fpl-verify obligation {ob.name} ({ob.kind}): must be unsat\n"
                       f"; policy {args.policy or cert.policy_path}\n")
