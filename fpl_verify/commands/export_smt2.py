@@ -61,6 +61,8 @@ def run(args) -> int:
     k = 0
     refused: list[str] = []
     for ob in policy_obligations(cert, policy):
+        if ob.for_shell:  # the exported decrease queries are in state coordinates
+            continue
         entry = {"kind": ob.kind, "name": ob.name}
         if ob.query is None:
             entry.update(decided=ob.decided, note=ob.note)
@@ -73,7 +75,7 @@ def run(args) -> int:
                 index["queries"].append(entry)
                 continue
             k += 1
-            fname = f"{k:03d}_{_safe(ob.name)}.smt2"
+            fname = f"{k:03d}_{_safe(ob.name)[:100]}.smt2"
             header = (f"; fpl-verify obligation {ob.name} ({ob.kind}): must be unsat\n"
                       f"; policy {args.policy or cert.policy_path}\n")
             (out / fname).write_text(header + text)
