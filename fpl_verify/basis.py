@@ -95,7 +95,9 @@ class Basis:
 
     @cached_property
     def _term_fn(self):
-        return sp.lambdify((self.states,), self.terms, modules="numpy")
+        from .terms import numpy_function
+
+        return numpy_function((self.states,), self.terms)
 
     def features(self, X: np.ndarray) -> np.ndarray:
         """phi(x) for a batch: X (B, n) -> (B, K)."""

@@ -40,7 +40,7 @@ import sympy as sp
 
 from . import __version__
 from .errors import BadInput
-from .expr import parse, to_text
+from .expr import parse, private_symbols, to_text
 from .problem import Box, Problem
 from .solvers.query import CANDIDATE, UNSAT, Constraint, Query
 
@@ -341,8 +341,9 @@ def _lambdified(expr: sp.Expr, states: Sequence[sp.Symbol]):
     key = (sp.srepr(expr), tuple(s.name for s in states))
     fn = _LAMBDA_CACHE.get(key)
     if fn is None:
-        # lambdify generates code from a sympy tree built by the whitelist parser.
-        raw = sp.lambdify((tuple(states),), expr, modules="numpy")
+        from .terms import numpy_function
+
+        raw = numpy_function((states,), expr)
 
         def fn(X, raw=raw):
             out = raw(tuple(X.T))
@@ -503,7 +504,7 @@ def _shell(cert: Certificate, xs, V):
     quadratic, c as floats, R >= max |z_i| on {Vz = 1} proved in rationals), else None."""
     if cert.center is None:
         return None
-    zs = sp.symbols(f"_z0:{len(xs)}", real=True)
+    zs = private_symbols("z", len(xs), real=True)  # (a file may name a state _z0)
     cs = [sp.Rational(repr(float(c))) for c in cert.center]
     Vz = sp.expand(V.xreplace({x: c + z for x, c, z in zip(xs, cs, zs)}))
     try:
@@ -548,7 +549,7 @@ def shell_decrease_query(shell, xs, B: Box, piece: Piece, c_in, c_out, eps, rate
     branch-and-contract then needs boxes of a fixed size instead of ever smaller ones
     (the triple integrator: 283 boxes instead of 26,599)."""
     Vz, _, zs, R, cs = shell
-    s = sp.Symbol("_s", positive=True)
+    (s,) = private_symbols("s", 1, positive=True)
     at = {x: c + s * z for x, c, z in zip(xs, cs, zs)}
     lie = sp.Add(*[sp.diff(Vz, z) * fx.xreplace(at) for z, fx in zip(zs, piece.f)])
     margin = eps + rate * (s**2 - c_in) if rate != 0 else eps

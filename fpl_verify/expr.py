@@ -68,6 +68,24 @@ def check_name(name: object, what: str = "symbol") -> str:
     return name
 
 
+# --- the name boundary -----------------------------------------------------------------
+# A file's names are identifiers (NAME_PATTERN) and become sympy Symbols of that name.
+# Two rules keep them from colliding with anything internal:
+# * every symbol the toolkit introduces itself (chord slopes, shell variables) is a
+#   ``private_symbols`` Dummy, which equals no Symbol whatever the names, so no
+#   substitution can mistake a user's symbol for it (a file can spell ``_lambda0``);
+# * code printed from sympy trees (lambdify, the numba kernels, SMT-LIB, the solvers'
+#   variables) never prints a user's name: arguments are placeholders (lambdify with
+#   dummify, ``<arg>_<i>`` in the kernels) and solver variables are named by position,
+#   so a state named ``e``, ``E``, ``lambda``, ``abs`` or ``numpy`` means just itself.
+
+
+def private_symbols(stem: str, count: int, **assumptions) -> tuple[sp.Dummy, ...]:
+    """``count`` fresh internal symbols ``stem0, stem1, ...``: sympy Dummies, unequal to
+    every symbol a file declares (and to every other Dummy)."""
+    return tuple(sp.Dummy(f"{stem}{i}", **assumptions) for i in range(count))
+
+
 def _tokenize(text: str) -> list[tuple[str, str, int]]:
     tokens = []
     pos = 0

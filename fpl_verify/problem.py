@@ -25,7 +25,7 @@ import numpy as np
 import sympy as sp
 
 from .errors import BadInput
-from .expr import as_expr
+from .expr import as_expr, check_name
 
 MAX_SIMULATION_STEPS = 10**7  # integration steps of one simulated trace, at most
 
@@ -220,6 +220,10 @@ class Problem:
             raise BadInput("at least one state is needed", path="$.states")
         if m == 0:
             raise BadInput("at least one input is needed", path="$.inputs")
+        for s in states + inputs:  # (a file's names are checked as they are read)
+            if not isinstance(s, sp.Symbol):
+                raise BadInput(f"{s!r} is not a symbol", path="$.states")
+            check_name(s.name, "state" if s in states else "input")
         names = [s.name for s in states + inputs]
         if len(set(names)) != len(names):
             raise BadInput("state and input names must be distinct", path="$.states")
@@ -307,8 +311,9 @@ class Problem:
 
     @cached_property
     def _numpy_rhs(self):
-        # lambdify generates code from our own sympy tree (never from file text).
-        return sp.lambdify((self.states, self.inputs), self.f, modules="numpy")
+        from .terms import numpy_function
+
+        return numpy_function((self.states, self.inputs), self.f)
 
     def rhs(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         """Working-coordinate right-hand side; X (B, n), U (B, m) -> (B, n)."""

@@ -48,6 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import sympy as sp
 
+from .expr import private_symbols
 from .problem import Box
 
 REFUSED_FUNCTIONS = ("sqrt", "log", "tan")
@@ -151,7 +152,8 @@ class ClosedLoop:
             if affine:
                 # f~(x, l) = F(x, l o pi(x)) and H(x) = dF/du: where the inputs straddle a
                 # bound, sat(pi_j) = l_j pi_j + e_j with e_j in a computed interval
-                lam = sp.symbols(f"_lambda0:{self.m}", real=True)
+                # (private: a file may name a state _lambda0)
+                lam = private_symbols("lambda", self.m, real=True)
                 sub = {u: lj * e for u, lj, e in zip(inputs, lam, raw)}
                 self.surrogate = self._function([e.xreplace(sub) for e in dynamics],
                                                 self.states + tuple(lam))

@@ -1,13 +1,24 @@
-"""Sympy trees folded into the algebras of casadi and numba-compiled numpy code."""
+"""Sympy trees folded into the algebras of casadi and numba-compiled numpy code, and
+compiled into numpy functions."""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import sympy as sp
 
 from .expr import fold
+
+
+def numpy_function(args: Sequence[Sequence[sp.Symbol]], exprs):
+    """``sympy.lambdify`` with numpy over the argument groups ``args`` (each a sequence of
+    symbols, passed as one sequence of arrays), from our own sympy trees (never file text).
+
+    ``dummify`` is the name boundary (see fpl_verify.expr): every argument is printed as
+    a placeholder, so no user name reaches the generated code, where it could shadow
+    the printer's names (``e`` is how lambdify prints exp(1); ``exp``, ``numpy``, ...)."""
+    return sp.lambdify(tuple(tuple(a) for a in args), exprs, modules="numpy", dummify=True)
 
 
 def to_casadi(e: sp.Expr, env: Mapping[sp.Symbol, object]):

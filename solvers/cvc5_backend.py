@@ -54,7 +54,8 @@ class _Builder:
         self.K = cvc5.Kind
         self.tm = tm
         self.real = tm.getRealSort()
-        self.xs = [tm.mkConst(self.real, s.name) for s in query.variables]
+        # named by position (as in every backend), never by the user's names
+        self.xs = [tm.mkConst(self.real, f"x{i}") for i in range(len(query.variables))]
         self.index = dict(zip(query.variables, self.xs))
         self.side: list = []  # defining assertions of auxiliary variables
         self.aux = 0

@@ -49,7 +49,7 @@ def _dreal():
 def dreal_formula(query: Query):
     """``(variables, formula)`` in dReal's terms (bounds and constant enclosures included)."""
     dr = _dreal()
-    xs = [dr.Variable(s.name) for s in query.variables]
+    xs = [dr.Variable(f"x{i}") for i in range(len(query.variables))]  # by position
     index = dict(zip(query.variables, xs))
     side = []
     constants: dict[tuple[float, float], object] = {}

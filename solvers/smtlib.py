@@ -32,8 +32,9 @@ _RESERVED = {
     "to_real", "to_int", "is_int", "sin", "cos", "tan", "exp", "log", "sqrt", "pi",
     "real", "Real", "Int", "Bool", "min", "max", "pow", "tanh", "sinh", "cosh", "asin",
     "acos", "atan", "atan2", "arcsin", "arccos", "arctan", "e", "exponential", "sine",
-    "cosine", "tangent",
+    "cosine", "tangent", "rem", "divisible", "power", "root-obj", "euler", "arith",
 }
+_RESERVED_LOWER = {w.lower() for w in _RESERVED}  # (solvers differ in case rules)
 _SIMPLE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _LOGIC = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
@@ -61,11 +62,15 @@ def numeral(value) -> str:
 class _Writer:
     def __init__(self, query: Query):
         self.query = query
-        taken = {s.name for s in query.variables}
+        # one distinct SMT-LIB symbol per variable: its own name when that is a plain,
+        # unreserved identifier not yet taken (two symbols may share a name: a user's
+        # state and an internal Dummy), else a fresh v_<name>_<i>; fpl_ is the prefix of
+        # the auxiliary names, never given to a variable
+        self.taken: set[str] = set()
         self.names = {}
-        for s in query.variables:
-            self.names[s] = self._symbol(s.name, taken)
-        self.taken = taken | set(self.names.values())
+        for i, s in enumerate(query.variables):
+            self.names[s] = self._symbol(s.name, i, self.taken)
+            self.taken.add(self.names[s])
         self.aux_decls: list[str] = []
         self.aux_asserts: list[str] = []
         self.cache: dict[sp.Expr, str] = {}
@@ -73,13 +78,16 @@ class _Writer:
         self.pi_name: str | None = None
 
     @staticmethod
-    def _symbol(name: str, taken: set[str]) -> str:
-        if _SIMPLE.match(name) and name not in _RESERVED:
+    def _symbol(name: str, i: int, taken: set[str]) -> str:
+        if (_SIMPLE.match(name) and name.lower() not in _RESERVED_LOWER
+                and not name.startswith("fpl_") and name not in taken):
             return name
-        safe = re.sub(r"[^A-Za-z0-9_]", "_", name)
-        candidate = f"|{name}|" if "|" not in name and "\\" not in name else f"v_{safe}"
+        # (not |name|: SMT-LIB makes |abs| and abs the same symbol)
+        safe = re.sub(r"[^A-Za-z0-9_]", "_", name)[:64]
+        candidate, k = f"v_{safe}_{i}", 0
         while candidate in taken:
-            candidate = f"v_{safe}_{len(taken)}"
+            k += 1
+            candidate = f"v_{safe}_{i}_{k}"
         return candidate
 
     def fresh(self, stem: str) -> str:

@@ -43,7 +43,9 @@ def _z3():
 def z3_terms(query: Query, ctx=None):
     """``(variables, assertions)`` as z3 terms in context ``ctx`` (bounds included)."""
     z3 = _z3()
-    xs = [z3.Real(s.name, ctx) for s in query.variables]
+    # named by position: z3 identifies constants by name, and two of a query's symbols may
+    # share one (a user's state and an internal Dummy); see fpl_verify.expr
+    xs = [z3.Real(f"x{i}", ctx) for i in range(len(query.variables))]
     index = dict(zip(query.variables, xs))
 
     def number(v):

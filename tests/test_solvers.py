@@ -488,13 +488,15 @@ def test_dreal_transcendental():
 # --- SMT-LIB details ----------------------------------------------------------------------
 
 
-def test_smt2_quotes_reserved_names_and_keeps_strictness():
+def test_smt2_renames_reserved_names_and_keeps_strictness():
     import z3
 
     ite, let = sp.symbols("ite let")
     q = Query((ite, let), (0, 0), (1, 1), (Constraint(ite + let - 2, ">="),))
     text = to_smt2(q)
-    assert "|ite|" in text and "|let|" in text
+    # (|ite| would be ite itself in SMT-LIB: reserved names are renamed, not quoted)
+    assert "(declare-fun v_ite_0 () Real)" in text and "(declare-fun v_let_1 () Real)" in text
+    assert "|" not in text
     s = z3.Solver()
     s.add(z3.parse_smt2_string(text))
     assert s.check() == z3.sat  # ite = let = 1
