@@ -42,6 +42,7 @@ import json
 import math
 import os
 import random
+import re
 import shutil
 import signal
 import subprocess
@@ -231,6 +232,34 @@ def _declared_names(doc) -> list[str]:
     return out or ["x1", "x2"]
 
 
+# Names a file may declare that the toolkit's machinery uses or prints itself (reach's
+# chord slopes, the certificate shell's variables, the kernels' placeholders and module
+# names, lambdify's e for exp(1), sympy's constants, Python keywords and builtins,
+# SMT-LIB's words, the solvers' positional names): see fpl_verify.expr, the name boundary.
+SHADOWING = ["e", "E", "I", "S", "N", "O", "Q", "oo", "nan", "zoo", "_lambda0", "_lambda1",
+             "lambda", "gamma", "beta", "_z0", "_z1", "_s", "z0", "s", "x_0", "x_1", "u_0",
+             "t_0", "out", "math", "numba", "np", "numpy", "X", "U", "phi", "theta", "i", "h",
+             "sum", "range", "len", "float", "int", "None", "def", "Dummy_1", "_Dummy_2",
+             "ite", "let", "assert", "Real", "fpl_pi1", "v_ite_0", "x0", "x1"]
+
+
+def _rename_everywhere(doc, old: str, new: str):
+    """``old`` renamed to ``new`` in every key and as a whole word in every string (not
+    inside a number such as 1e3): the same model under another name, or a clash."""
+    word = re.compile(rf"(?<![A-Za-z0-9_.]){re.escape(old)}(?![A-Za-z0-9_])")
+
+    def go(v):
+        if isinstance(v, dict):
+            return {(new if k == old else k): go(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [go(x) for x in v]
+        if isinstance(v, str):
+            return word.sub(new, v)
+        return v
+
+    return go(doc)
+
+
 def _mutate_doc(doc, ch, marker, kind: str):
     """One structural mutation of a parsed JSON document (in place where possible);
     returns the new document."""
@@ -316,6 +345,9 @@ def _mutate_doc(doc, ch, marker, kind: str):
             value = [value] if ch.chance(0.5) else {"a": value}
         return _set(doc, path, value)
     if kind == "rename":
+        declared = [n for n in _declared_names(doc) if n not in ("x1", "x2")]
+        if declared and ch.chance(0.5):  # a declared name, everywhere, to a shadowing one
+            return _rename_everywhere(doc, ch.choice(declared), ch.choice(SHADOWING))
         paths = [p for p, v in _nodes(doc) if isinstance(v, dict) and v]
         if not paths:
             return doc

@@ -36,7 +36,11 @@ sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
 import fuzz_files  # noqa: E402  (the mutation engine, shared with the benchmark)
 
 x1, x2, u = sp.symbols("x1 x2 u", real=True)
-SYMS = {"x1": x1, "x2": x2, "u": u}
+# and declared names that shadow internal or printed ones (fpl_verify.expr, the name
+# boundary): lambdify's e for exp(1), reach's chord slopes, the shell's s, a kernel
+# placeholder, a Python keyword, a lambdify Dummy's printed name
+SHADOWING = ("e", "_lambda0", "_s", "x_0", "lambda", "Dummy_1")
+SYMS = {"x1": x1, "x2": x2, "u": u} | {n: sp.Symbol(n, real=True) for n in SHADOWING}
 MARKER = "ROBUSTNESS_PWNED"
 
 
@@ -96,8 +100,8 @@ def _check_accepted(text, e):
     # every name in the text is declared, a function or a constant
     names = _names_in(text)
     assert names <= set(SYMS) | RESERVED, (text, names)
-    # what was accepted prints back into the grammar and parses again
-    assert parse(to_text(e), SYMS).free_symbols == e.free_symbols
+    # what was accepted prints back into the grammar and parses again, to itself
+    assert parse(to_text(e), SYMS) == e, (text, to_text(e))
 
 
 def _names_in(text: str) -> set[str]:
@@ -111,7 +115,8 @@ TOKENS = ["x1", "x2", "u", "w", "zz", "x3", "X1", "pi", "E", "I", "e", "1", "0",
           "sin", "cos", "tan", "exp", "log", "sqrt", "abs", "tanh", "min", "max", "eval",
           "exec", "__import__", "os", ".", "system", "'", '"', ";", "lambda", ":", "[", "]",
           "{", "}", "=", "==", "<", "!", "@", "#", "\\", "\x00", "\u00e9", "\u202e", "\n",
-          "import", "open", "Symbol", "sympify", "__class__", "if", "else"]
+          "import", "open", "Symbol", "sympify", "__class__", "if", "else", *SHADOWING,
+          "_lambda1", "_z0", "oo", "zoo", "nan", "S", "N", "O", "Q", "gamma", "beta"]
 
 
 @settings(max_examples=400, deadline=None)
@@ -140,6 +145,37 @@ def test_random_expressions_from_the_fuzzer(data):
     e = _parse_guarded(text)
     if e is not None:
         _check_accepted(text, e)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.sampled_from(["car", "ducted_fan", "duffing"]), st.data())
+def test_a_model_renamed_to_shadowing_names_is_the_same_model(example, data):
+    """A declared name of an example renamed (everywhere) to one the machinery uses or
+    prints itself: refused as a clash, or exactly the same dynamics, numerically (numpy
+    and the numba kernels' source) and symbolically."""
+    import numpy as np
+
+    from fpl_verify.files import problem_from_dict
+    from fpl_verify.simulate import generated_source
+
+    text = (Path(__file__).parents[1] / "examples" / f"{example}.json").read_text()
+    base = problem_from_dict(json.loads(text))
+    doc = json.loads(text)
+    old = data.draw(st.sampled_from(fuzz_files._declared_names(doc)))
+    new = data.draw(st.sampled_from(fuzz_files.SHADOWING + list(SHADOWING)))
+    try:
+        p = problem_from_dict(fuzz_files._rename_everywhere(doc, old, new))
+    except BadInput as exc:  # the new name clashes with another declared one
+        assert new in _names_in(text) or new in RESERVED, (old, new, str(exc))
+        return
+    rng = np.random.default_rng(0)
+    X, U = base.domain.sample(rng, 40), base.input_box.sample(rng, 40)
+    np.testing.assert_allclose(p.rhs(X, U), base.rhs(X, U), rtol=1e-12, atol=1e-12)
+    ren = dict(zip(p.states + p.inputs, base.states + base.inputs))
+    assert tuple(e.xreplace(ren) for e in p.f) == base.f
+    args = [("x", p.states), ("u", p.inputs)]
+    assert generated_source("rhs_into", args, p.f) == generated_source(
+        "rhs_into", [("x", base.states), ("u", base.inputs)], base.f)
 
 
 def test_injection_strings_never_run(tmp_path):
