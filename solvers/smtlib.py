@@ -139,6 +139,8 @@ class _Writer:
                 self.aux_asserts.append(f"(assert (< {numeral(PI_LOW)} {self.pi_name}))")
                 self.aux_asserts.append(f"(assert (< {self.pi_name} {numeral(PI_HIGH)}))")
             return self.pi_name
+        if e is sp.E:  # exp(1), which sympy evaluates to the constant E
+            return "(exp 1.0)"
         if e.is_Number:
             return numeral(e)
         if e.is_Add:
@@ -211,7 +213,7 @@ def to_smt2(query: Query, *, logic: str | None = None) -> str:
         rel = "=" if con.relation == "==" else con.relation
         lines_constraints.append(f"(assert ({rel} {t} 0.0))")
     transcendental = w.pi_name is not None or any(
-        isinstance(n, (*_TRANSCENDENTAL, sp.tanh, sp.log))
+        isinstance(n, (*_TRANSCENDENTAL, sp.tanh, sp.log)) or n is sp.E
         for c in query.constraints for n in sp.preorder_traversal(c.expr))
     if logic is None:
         logic = "QF_NRAT" if transcendental else "QF_NRA"

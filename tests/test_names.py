@@ -373,3 +373,64 @@ def test_private_symbols_equal_no_declared_symbol():
     assert all(z != sp.Symbol(z.name, real=True) for z in zs)
     assert private_symbols("_z", 2, real=True) != zs  # fresh on every call
     assert math.isfinite(float(zs[0].subs(zs[0], 1)))
+
+
+def test_check_recheck_and_export_with_shadowing_names(tmp_path, capsys):
+    """End to end through the commands: a certificate over states named e and _s (exp(1)
+    in the dynamics) is written, re-proved from its file, and exported as SMT-LIB."""
+    import z3
+
+    from fpl_verify.cli import main
+
+    codes = {}
+    for tag, names in (("shadow", ("e", "_s", "_z0", "s")), ("innocent", INNOCENT)):
+        pol = policy_of(names)
+        path, cert = tmp_path / f"{tag}.policy.json", tmp_path / f"{tag}.cert.json"
+        save_policy(pol, path)
+        a, b = names[:2]
+        run = ["check", str(path), "--certificate", str(cert), "--samples", "2000",
+               "--searches", "1", "--iterations", "20"]
+        codes[tag] = [main(run), main(["check", "--certificate", str(cert)]),
+                      main(run[:2] + ["--lyapunov", f"2*{a}^2 + {a}*{b} + {b}^2",
+                                      "--samples", "2000", "--searches", "1",
+                                      "--iterations", "20"])]
+        d = json.loads(cert.read_text())
+        assert d["states"] == [a, b]
+        out = tmp_path / f"{tag}.smt"
+        assert main(["export-smt2", str(path), "--certificate", str(cert), "-o", str(out)]) == 0
+        index = json.loads((out / "index.json").read_text())
+        for q in index["queries"]:
+            if "file" in q and q["name"].startswith(("start", "wall", "goal")):
+                s = z3.Solver()
+                s.from_file(str(out / q["file"]))
+                assert s.check() == z3.unsat, q["name"]
+        capsys.readouterr()
+    assert codes["shadow"] == codes["innocent"] == [0, 0, 0]
+
+
+@pytest.mark.parametrize("theta", [THETA, THETA * 0.01], ids=["correct", "gains-scaled-0.01"])
+def test_falsifier_finds_what_it_finds_on_the_innocent_model(theta):
+    """The falsifier (numba kernel, cost function, adversarial search) on a model with a
+    state named e and exp(1) in its dynamics, and shadowed kernel placeholders."""
+    from fpl_verify.falsifier import falsify
+
+    runs = [falsify(policy_of(names, theta), samples=3000, searches=1, iterations=30, seed=3)
+            for names in (INNOCENT, ("e", "x_0", "u_0", "out"))]
+    a, b = runs
+    assert a.found == b.found == (theta is not THETA)
+    assert a.simulations == b.simulations and a.step == b.step
+    if a.found:
+        same(a.counterexample.x0, b.counterexample.x0)
+        assert a.counterexample.reason == b.counterexample.reason.replace("(e =", "(x1 =")
+
+
+def test_smt2_writes_exp_1():
+    """sympy evaluates exp(1) to the constant E, which the SMT-LIB writer now spells
+    (export-smt2 of a model with exp(1) was an internal error)."""
+    from fpl_verify.solvers.query import Constraint, Query
+    from fpl_verify.solvers.smtlib import to_smt2
+
+    x = sp.Symbol("e", real=True)
+    text = to_smt2(Query((x,), (0,), (1,), (Constraint(x * sp.E - 3, ">="),)))
+    assert "(exp 1.0)" in text and "(set-logic QF_NRAT)" in text
+    assert "(declare-fun e " not in text  # a user's e is not a solver's e
