@@ -338,7 +338,7 @@ _LAMBDA_CACHE: dict = {}
 
 
 def _lambdified(expr: sp.Expr, states: Sequence[sp.Symbol]):
-    key = (sp.srepr(expr), tuple(s.name for s in states))
+    key = (sp.srepr(expr), tuple(sp.srepr(s) for s in states))
     fn = _LAMBDA_CACHE.get(key)
     if fn is None:
         from .terms import numpy_function

@@ -8,7 +8,7 @@ from collections.abc import Mapping, Sequence
 
 import sympy as sp
 
-from .expr import fold
+from .expr import as_expr, fold
 
 
 def numpy_function(args: Sequence[Sequence[sp.Symbol]], exprs):
@@ -17,7 +17,13 @@ def numpy_function(args: Sequence[Sequence[sp.Symbol]], exprs):
 
     ``dummify`` is the name boundary (see fpl_verify.expr): every argument is printed as
     a placeholder, so no user name reaches the generated code, where it could shadow
-    the printer's names (``e`` is how lambdify prints exp(1); ``exp``, ``numpy``, ...)."""
+    the printer's names (``e`` is how lambdify prints exp(1); ``exp``, ``numpy``, ...).
+    A symbol that is not an argument would be printed by its name: refused."""
+    declared = {s for a in args for s in a}
+    trees = exprs if isinstance(exprs, (list, tuple)) else (exprs,)
+    free = set().union(*(as_expr(e).free_symbols for e in trees)) if trees else set()
+    if free - declared:
+        raise ValueError(f"symbols {sorted(map(str, free - declared))} are not arguments")
     return sp.lambdify(tuple(tuple(a) for a in args), exprs, modules="numpy", dummify=True)
 
 

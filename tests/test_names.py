@@ -434,3 +434,14 @@ def test_smt2_writes_exp_1():
     text = to_smt2(Query((x,), (0,), (1,), (Constraint(x * sp.E - 3, ">="),)))
     assert "(exp 1.0)" in text and "(set-logic QF_NRAT)" in text
     assert "(declare-fun e " not in text  # a user's e is not a solver's e
+
+
+def test_numpy_functions_take_no_symbol_that_is_not_an_argument():
+    """A free symbol would be printed by its name (``e`` would read numpy's e)."""
+    from fpl_verify.terms import numpy_function
+
+    e, x = sp.symbols("e x", real=True)
+    with pytest.raises(ValueError, match="not arguments"):
+        numpy_function(((x,),), e + x)
+    f = numpy_function(((e,),), [e * sp.E, sp.Integer(2)])
+    assert f((np.array([1.0]),))[0][0] == math.e
