@@ -445,3 +445,23 @@ def test_numpy_functions_take_no_symbol_that_is_not_an_argument():
         numpy_function(((x,),), e + x)
     f = numpy_function(((e,),), [e * sp.E, sp.Integer(2)])
     assert f((np.array([1.0]),))[0][0] == math.e
+
+
+def test_python_api_symbols_without_assumptions_shadowing_placeholders(innocent):
+    """States built in Python as plain Symbols named like the kernels' placeholders
+    (equal to them as sympy objects), swapped: the kernel source is still exact."""
+    from dataclasses import replace
+
+    from fpl_verify.simulate import generated_function
+
+    q = innocent.problem
+    new = sp.symbols("x_1 x_0 u_0")  # no assumptions: equal to the placeholder Symbols
+    ren = dict(zip(q.states + q.inputs, new))
+    p = replace(q, states=new[:2], inputs=new[2:], basis=None,
+                dynamics=tuple(e.xreplace(ren) for e in q.dynamics))
+    same(p.rhs(POINTS, INPUTS), q.rhs(POINTS, INPUTS))
+    fp = generated_function("rhs_into", [("x", p.states), ("u", p.inputs)], p.f)
+    for x, w in zip(POINTS[:16], INPUTS[:16]):
+        out = np.zeros(2)
+        fp(x, w, out)
+        same(out, q.rhs(x[None], w[None])[0])
