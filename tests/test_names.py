@@ -13,6 +13,7 @@ model with innocent names (x1, x2, u, k), and no verdict may differ.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 
@@ -24,6 +25,7 @@ from fpl_verify.basis import Basis, Policy
 from fpl_verify.errors import BadInput
 from fpl_verify.files import problem_from_dict, save_policy
 
+HAVE_CVC5 = importlib.util.find_spec("cvc5") is not None  # (an optional backend)
 INNOCENT = ("x1", "x2", "u", "k")
 # (state a, state b, input, constant): each set shadows something internal
 SHADOWS = [
@@ -259,8 +261,8 @@ def test_certificates_evaluate_and_round_trip(names, innocent):
 
 
 def _solver_answers(names) -> list[str]:
-    """z3's answers (on the exported SMT-LIB text, and through the backend) to every
-    obligation of a quadratic certificate, shell queries included."""
+    """z3's answers (on the exported SMT-LIB text, and through the backend), codac's and
+    cvc5's to every obligation of a quadratic certificate, shell queries included."""
     import z3
     from fpl_verify.solvers import get_backend
     from fpl_verify.solvers.smtlib import to_smt2
@@ -279,7 +281,11 @@ def _solver_answers(names) -> list[str]:
                 s = z3.Solver()
                 s.add(z3.parse_smt2_string(to_smt2(q)))
                 row.append((q.name, str(s.check()),
-                            get_backend("z3").solve(q, delta=1e-3, timeout=60.0).status))
+                            get_backend("z3").solve(q, delta=1e-3, timeout=60.0).status,
+                            get_backend("codac").solve(q, delta=1e-3, timeout=60.0).status,
+                            # cvc5 where it is quick (it times out on some decrease queries)
+                            get_backend("cvc5").solve(q, delta=1e-3, timeout=60.0).status
+                            if ob.kind != "decrease" and HAVE_CVC5 else ""))
     return row
 
 
@@ -293,12 +299,13 @@ def innocent_answers():
                                    ("v_ite_0", "ite", "assert", "Real"), ("e", "E", "I", "S")],
                          ids=["z0-s", "s-z1", "x1-x0", "ite-let", "v_ite_0-ite", "e-E"])
 def test_solver_queries_answer_as_the_innocent_ones(names, innocent_answers):
-    """z3 (variables named by position) and the SMT-LIB export (names unique, reserved
-    ones renamed): the same answers, obligation by obligation (the names in the
+    """z3, cvc5, codac (variables named by position) and the SMT-LIB export (names
+    unique, reserved ones renamed): the same answers, obligation by obligation (the names in the
     obligations' labels aside)."""
     answers = _solver_answers(names)
     assert [a[1:] for a in answers] == [a[1:] for a in innocent_answers]
-    assert ("sat", "candidate") in [a[1:] for a in answers]  # (the start obligation)
+    assert ("sat", "candidate", "candidate", "candidate" if HAVE_CVC5 else "") in \
+        [a[1:] for a in answers]  # (the start obligation: V > c_out somewhere in I)
     assert [a[1] for a in answers].count("unsat") >= 10
 
 
