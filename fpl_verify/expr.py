@@ -77,7 +77,7 @@ def check_name(name: object, what: str = "symbol") -> str:
 # * code printed from sympy trees (lambdify, the numba kernels, SMT-LIB, the solvers'
 #   variables) never prints a user's name: arguments are placeholders (lambdify with
 #   dummify, ``<arg>_<i>`` in the kernels) and solver variables are named by position,
-#   so a state named ``e``, ``E``, ``lambda``, ``abs`` or ``numpy`` means just itself.
+#   so a state named ``e``, ``E``, ``lambda``, ``gamma`` or ``numpy`` means just itself.
 
 
 def private_symbols(stem: str, count: int, **assumptions) -> tuple[sp.Dummy, ...]:
