@@ -472,3 +472,21 @@ def test_python_api_symbols_without_assumptions_shadowing_placeholders(innocent)
         out = np.zeros(2)
         fp(x, w, out)
         same(out, q.rhs(x[None], w[None])[0])
+
+
+def test_plot_legends_show_names_starting_with_an_underscore(tmp_path, monkeypatch):
+    """matplotlib leaves out automatic legend labels starting with _ (_lambda0, _s)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from fpl_verify.commands.simulate import _plot
+    from fpl_verify.simulate import simulate
+
+    pol = policy_of(("_lambda0", "_s", "_u", "k"))
+    seen = []
+    monkeypatch.setattr(plt, "close", lambda fig: seen.append(
+        [[t.get_text() for t in ax.get_legend().get_texts()] for ax in fig.axes]))
+    _plot(simulate(pol, [0.9, -0.8]), pol.problem, str(tmp_path / "p.png"))
+    assert seen == [[["_lambda0", "_s", "G"], ["_u"]]]

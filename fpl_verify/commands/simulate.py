@@ -102,22 +102,24 @@ def _plot(trace, problem, path: str) -> None:
     from ..errors import BadInput
 
     fig, (ax_x, ax_u) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
-    for i, s in enumerate(problem.states):
-        ax_x.plot(trace.times, trace.states[:, i], label=s.name)
+    # legends with explicit labels: matplotlib leaves out a label starting with _ (a state
+    # may be named _lambda0)
+    handles = [ax_x.plot(trace.times, trace.states[:, i])[0] for i in range(problem.n)]
+    labels = [s.name for s in problem.states]
     G = problem.goal_set
     if all(lo == G.lo[0] for lo in G.lo) and all(hi == G.hi[0] for hi in G.hi):
-        ax_x.axhspan(G.lo[0], G.hi[0], color="tab:green", alpha=0.2, label="G")
+        handles.append(ax_x.axhspan(G.lo[0], G.hi[0], color="tab:green", alpha=0.2))
+        labels.append("G")
     if trace.reached_goal_at is not None:
         ax_x.axvline(trace.reached_goal_at, color="tab:green", ls="--", lw=1)
     ax_x.set_ylabel("state")
-    ax_x.legend(loc="best", fontsize=8)
+    ax_x.legend(handles, labels, loc="best", fontsize=8)
     verdict = "reaches G" if trace.ok else f"fails: {trace.reason}"
     ax_x.set_title(f"{problem.name}: {verdict}", fontsize=10)
-    for i, s in enumerate(problem.inputs):
-        ax_u.plot(trace.times, trace.inputs[:, i], label=s.name)
+    handles = [ax_u.plot(trace.times, trace.inputs[:, i])[0] for i in range(problem.m)]
     ax_u.set_ylabel("saturated input")
     ax_u.set_xlabel("t [s]")
-    ax_u.legend(loc="best", fontsize=8)
+    ax_u.legend(handles, [s.name for s in problem.inputs], loc="best", fontsize=8)
     fig.tight_layout()
     try:
         fig.savefig(path, dpi=110)
