@@ -46,7 +46,7 @@ import sympy as sp
 from . import __version__
 from .definedness import checks, conditions, query_conditions
 from .errors import BadInput
-from .expr import exact_value, parse, to_text
+from .expr import exact_value, parse, private_symbols, to_text
 from .problem import Box, Problem
 from .solvers.query import CANDIDATE, UNKNOWN, UNSAT, Constraint, Query
 
@@ -335,11 +335,12 @@ _LAMBDA_CACHE: dict = {}
 
 
 def _lambdified(expr: sp.Expr, states: Sequence[sp.Symbol]):
-    key = (sp.srepr(expr), tuple(s.name for s in states))
+    key = (sp.srepr(expr), tuple(sp.srepr(s) for s in states))
     fn = _LAMBDA_CACHE.get(key)
     if fn is None:
-        # lambdify generates code from a sympy tree built by the whitelist parser.
-        raw = sp.lambdify((tuple(states),), expr, modules="numpy")
+        from .terms import numpy_function
+
+        raw = numpy_function((states,), expr)
 
         def fn(X, raw=raw):
             out = raw(tuple(X.T))
@@ -537,7 +538,7 @@ def _shell(cert: Certificate, xs, V):
     quadratic, c as floats, R >= max |z_i| on {Vz = 1} proved in rationals), else None."""
     if cert.center is None:
         return None
-    zs = sp.symbols(f"_z0:{len(xs)}", real=True)
+    zs = private_symbols("z", len(xs), real=True)  # (a file may name a state _z0)
     cs = [exact_value(c, "center") for c in cert.center]
     Vz = sp.expand(V.xreplace({x: c + z for x, c, z in zip(xs, cs, zs)}))
     try:
@@ -582,7 +583,7 @@ def shell_decrease_query(shell, xs, B: Box, piece: Piece, c_in, c_out, eps, rate
     branch-and-contract then needs boxes of a fixed size instead of ever smaller ones
     (the triple integrator: 283 boxes instead of 26,599)."""
     Vz, _, zs, R, cs = shell
-    s = sp.Symbol("_s", positive=True)
+    (s,) = private_symbols("s", 1, positive=True)
     at = {x: c + s * z for x, c, z in zip(xs, cs, zs)}
     lie = sp.Add(*[sp.diff(Vz, z) * fx.xreplace(at) for z, fx in zip(zs, piece.f)])
     margin = eps + rate * (s**2 - c_in) if rate != 0 else eps
