@@ -16,6 +16,9 @@ must all be unsat. Together: a trace from I cannot leave S through a face of B
 c_in <= V, so it reaches ``{V <= c_in} within S``, which lies in G (goal), within
 ``(c_out - c_in) / eps`` time units; with ``rate > 0`` ``W = V - c_in + eps/rate``
 obeys ``W' <= -rate W``, which gives the bound ``ln(1 + rate (c_out - c_in) / eps) / rate``.
+A fifth obligation, ``time``, decided exactly in rationals (:func:`reach_time_bound`),
+asks that bound to be at most the problem's horizon T: VERIFIED means every trace
+from I reaches G within T and never leaves B, inside X.
 
 Numbers: the box bounds enter the queries as the exact rational value of their
 double (the variable bounds of every query are those doubles); the levels and
@@ -43,9 +46,10 @@ from .errors import BadInput
 from .expr import parse, to_text
 from .problem import Box, Problem
 from .solvers.query import CANDIDATE, UNSAT, Constraint, Query
+from .solvers.query import UNKNOWN as UNKNOWN_STATUS
 
 CERTIFICATE_FORMAT = "fpl-verify/certificate/1"
-KINDS = ("start", "wall", "goal", "decrease")
+KINDS = ("start", "wall", "goal", "decrease", "time")
 EXACT = "exact"  # the "backend" of obligations decided on the bounds, without a solver
 
 VERIFIED = "VERIFIED"
@@ -64,6 +68,119 @@ def decimal_number(value: float) -> sp.Rational:
     """The decimal a double prints as (``repr``), exactly: the number the file spells.
     Used for the levels and eps, which appear only inside expressions."""
     return sp.Rational(repr(float(value)))
+
+
+# --- the time bound ----------------------------------------------------------------------
+#
+# The certificate proves "G within its bound"; VERIFIED needs bound <= T (the problem's
+# horizon). The bound is computed from the same exact numbers the obligations use, in
+# rationals: exactly for rate = 0, between rigorous rational bounds of the logarithm for
+# rate > 0 (never a float: a rounding could turn bound > T by an ulp into <= T).
+
+
+def proof_numbers(cert: Certificate) -> tuple[Fraction, Fraction, Fraction, Fraction]:
+    """(c_in, c_out, eps, rate) exactly as :func:`obligations` reads them."""
+    out = []
+    for v in (cert.c_in, cert.c_out, cert.eps, cert.rate):
+        r = decimal_number(v)
+        out.append(Fraction(int(r.p), int(r.q)))
+    return tuple(out)
+
+
+def _atanh_bounds(s: Fraction, terms: int) -> tuple[Fraction, Fraction]:
+    """lo <= atanh(s) <= hi for 0 <= s < 1: the series sum s^(2j+1) / (2j+1), its first
+    ``terms`` terms below (every term is positive), plus the tail's bound
+    s^(2N+1) / ((2N+1) (1 - s^2)) above."""
+    total, power, s2 = Fraction(0), s, s * s
+    for j in range(terms):
+        total += power / (2 * j + 1)
+        power *= s2
+    return total, total + power / ((2 * terms + 1) * (1 - s2))
+
+
+def ln_bounds(z: Fraction, terms: int = 40) -> tuple[Fraction, Fraction]:
+    """lo <= ln z <= hi for a rational z >= 1, in exact rationals: z = 2^k m with
+    1 <= m < 2, ln m = 2 atanh((m - 1) / (m + 1)), ln 2 = 2 atanh(1/3)."""
+    if z < 1:
+        raise ValueError("ln_bounds needs z >= 1")
+    k = max(z.numerator.bit_length() - z.denominator.bit_length() - 1, 0)
+    while z / 2**k >= 2:
+        k += 1
+    m = z / 2**k
+    m_lo, m_hi = _atanh_bounds((m - 1) / (m + 1), terms)
+    two_lo, two_hi = _atanh_bounds(Fraction(1, 3), terms)
+    return 2 * (k * two_lo + m_lo), 2 * (k * two_hi + m_hi)
+
+
+def reach_time_bound(cert: Certificate, terms: int = 40) -> tuple[Fraction, Fraction]:
+    """lo <= the certificate's time bound <= hi, exact rationals (equal when rate = 0):
+    (c_out - c_in) / eps, or ln(1 + rate (c_out - c_in) / eps) / rate."""
+    c_in, c_out, eps, rate = proof_numbers(cert)
+    gap = c_out - c_in
+    if rate == 0:
+        return gap / eps, gap / eps
+    lo, hi = ln_bounds(1 + rate * gap / eps, terms)
+    return lo / rate, hi / rate
+
+
+def meets_horizon(cert: Certificate, horizon: float) -> bool | None:
+    """Whether the time bound is at most T (the double ``horizon``, exactly); None when
+    the rational enclosure of the logarithm cannot decide it (the bound is within about
+    1e-400 of T)."""
+    T = Fraction(float(horizon))
+    for terms in (40, 400):
+        lo, hi = reach_time_bound(cert, terms)
+        if hi <= T:
+            return True
+        if lo > T:
+            return False
+    return None
+
+
+def upward_float(q: Fraction) -> float:
+    """The least double >= q."""
+    f = float(q)
+    while Fraction(f) < q:
+        f = math.nextafter(f, math.inf)
+    return f
+
+
+def seconds_text(q: Fraction, horizon: float | None = None) -> str:
+    """q seconds rounded up to 4 significant digits, more when needed to keep the
+    printed number on q's side of ``horizon`` (``q > T`` never prints as T)."""
+    import decimal
+
+    T = None if horizon is None else Fraction(float(horizon))
+    for digits in range(4, 21):
+        ctx = decimal.Context(prec=digits, rounding=decimal.ROUND_CEILING)
+        d = ctx.divide(decimal.Decimal(q.numerator), decimal.Decimal(q.denominator))
+        text = format(d.normalize(), "f")
+        if T is None or (Fraction(text) <= T) == (q <= T):
+            break
+    return text
+
+
+def horizon_text(horizon: float) -> str:
+    text = repr(float(horizon))
+    return text[:-2] if text.endswith(".0") else text
+
+
+def time_obligation(cert: Certificate, problem: Problem) -> Obligation:
+    """The time bound against the problem's horizon T, decided exactly (no solver)."""
+    T = float(problem.horizon)
+    hi = reach_time_bound(cert)[1]
+    within = meets_horizon(cert, T)
+    shown, t = seconds_text(hi, T), horizon_text(T)
+    if within:
+        return Obligation("time", "time[bound <= T]", decided=UNSAT,
+                          note=f"proves G within {shown} s, the horizon T is {t} s")
+    if within is None:
+        return Obligation("time", "time[bound <= T]", decided=UNKNOWN_STATUS,
+                          note=f"the time bound (about {shown} s) cannot be separated from "
+                               f"the horizon T = {t} s")
+    return Obligation("time", "time[bound <= T]", decided=CANDIDATE,
+                      note=f"proves G within {shown} s, the horizon T is {t} s: the bound "
+                           "(from the levels, eps and rate) must be at most T")
 
 
 # --- obligations -----------------------------------------------------------------------
@@ -245,11 +362,9 @@ class Certificate:
     @property
     def reach_time(self) -> float:
         """The bound on the time to reach {V <= c_in} (inside G): (c_out - c_in) / eps,
-        or ln(1 + rate (c_out - c_in) / eps) / rate when rate > 0."""
-        gap = self.c_out - self.c_in
-        if self.rate > 0:
-            return math.log1p(self.rate * gap / self.eps) / self.rate
-        return gap / self.eps
+        or ln(1 + rate (c_out - c_in) / eps) / rate when rate > 0; a double at or above
+        the exact bound of the numbers the obligations use (:func:`reach_time_bound`)."""
+        return upward_float(reach_time_bound(self)[1])
 
     @property
     def verdict(self) -> str:
@@ -408,8 +523,9 @@ def saturation_pieces(policy) -> list[Piece]:
 
 def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr] | Sequence[Piece]
                 ) -> list[Obligation]:
-    """Every query of the four obligations, in the order start, wall, goal, decrease.
-    All must be unsat. ``f`` is the closed loop (sympy, over the states), or its
+    """Every query of the four obligations, in the order start, wall, goal, decrease,
+    then the time bound against T (:func:`time_obligation`). All must be unsat.
+    ``f`` is the closed loop (sympy, over the states), or its
     :func:`saturation_pieces` (one decrease query per piece)."""
     xs = tuple(problem.states)
     if tuple(s.name for s in cert.states) != tuple(s.name for s in xs):
@@ -495,6 +611,7 @@ def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr] | Sequ
             if shell is not None else None
         out.append(Obligation("decrease", name, q, shell_query=sq,
                               shell_center=shell[1] if sq is not None else None))
+    out.append(time_obligation(cert, problem))  # the bound those four give, against T
     return out
 
 

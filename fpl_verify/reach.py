@@ -610,7 +610,19 @@ class ReachResult:
 
     @property
     def reach_time(self) -> float:
+        """The largest time at which a leaf's enclosure lies in G (each an upward-rounded
+        sum of the steps, so at or above the exact time)."""
         return max((p.time for p in self.cover.leaves), default=0.0) if self.cover else 0.0
+
+
+def time_text(reach_time: float, horizon: float) -> str:
+    """"proves G within ... s, the horizon T is ... s" for a reach proof."""
+    from fractions import Fraction
+
+    from .certificate import horizon_text, seconds_text
+
+    return (f"proves G within {seconds_text(Fraction(float(reach_time)), horizon)} s, "
+            f"the horizon T is {horizon_text(horizon)} s")
 
 
 def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
@@ -667,6 +679,11 @@ def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
     if why:
         return ReachResult(UNKNOWN, f"{why} ({frac:.1%} of I's volume proved)", None,
                            settings, order, seconds, frac)
+    late = [p for p in leaves if not p.time <= float(pr.horizon)]
+    if late:  # integrate() stops at T, so this does not happen; never VERIFIED past T
+        return ReachResult(NOT_VERIFIED, f"a leaf reaches G only at t = {late[0].time:.6g} s, "
+                           f"after the horizon T = {pr.horizon:g} s", None, settings, order,
+                           seconds, frac)
     return ReachResult(VERIFIED, "", Cover(tuple(tree), tuple(leaves)), settings, order,
                        seconds, 1.0)
 
@@ -743,7 +760,9 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
             except multiprocessing.TimeoutError:
                 pool.terminate()
                 raise late from None
-    bad = [p for p in pipes if not p.reached]
+    # integrate() stops at the horizon; a leaf past it is never proved (checked again here:
+    # the times the file records are never read, only these recomputed ones)
+    bad = [p for p in pipes if not p.reached or not p.time <= float(pr.horizon)]
     if bad:
         p = bad[0]
         return (NOT_VERIFIED, f"{len(bad)} of {len(pipes)} leaves not proved; the first, "

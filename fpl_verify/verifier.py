@@ -914,8 +914,8 @@ class VerificationResult:
             c = self.certificate
             return (f"VERIFIED by {c.backend} (delta {c.delta:g}): {c.kind} V ({c.origin}), "
                     f"c_in {c.c_in:.4g} < c_out {c.c_out:.4g}, eps {c.eps:.3g}, rate "
-                    f"{c.rate:.3g}: every trace "
-                    f"from I reaches G within {c.reach_time:.4g} s; "
+                    f"{c.rate:.3g}: every trace from I reaches G within T and never "
+                    f"leaves X ({time_note(c)}); "
                     f"{len(c.results)} obligations in {c.seconds:.1f}s")
         return f"{self.verdict}: {self.reason}"
 
@@ -1244,9 +1244,11 @@ def recheck_reach(path: str | os.PathLike, *, workers: int | None = None,
     name = str(path)
     try:
         f = load_reach_certificate(path)
-        verdict, reason, _ = reach.recheck_cover(f.policy, f.data["cover"]["tree"], f.settings,
+        verdict, reason, t = reach.recheck_cover(f.policy, f.data["cover"]["tree"], f.settings,
                                                  f.order, workers=workers,
                                                  timeout=timeout or 600.0)
+        if verdict == VERIFIED:  # the recomputed time, never the file's reach_time
+            reason = reach.time_text(t, f.policy.problem.horizon)
     except BadInput as exc:
         return RecheckResult(name, "REFUSED", time.perf_counter() - t0, str(exc))
     except SolverFailure as exc:
@@ -1276,14 +1278,22 @@ def recheck(path: str | os.PathLike, *, backend: str | None = None, delta: float
         return RecheckResult(name, "REFUSED", time.perf_counter() - t0, str(exc))
     except SolverFailure as exc:
         return RecheckResult(name, "SOLVER FAILURE", time.perf_counter() - t0, str(exc))
-    recorded = [r.name for r in cert.results]
-    now = [r.name for r in checked.results]
+    # the time obligation is recomputed from the numbers and T, never read from the file
+    # (files written before it existed do not record it)
+    recorded = [r.name for r in cert.results if r.kind != "time"]
+    now = [r.name for r in checked.results if r.kind != "time"]
     if recorded and recorded != now:
         return RecheckResult(name, "REFUSED", time.perf_counter() - t0,
                              "the certificate's obligations are not the ones its V, B and "
                              "levels give: the proof must be regenerated", checked)
-    reason = "" if checked.verdict == VERIFIED else _failure_reason(checked)
+    reason = time_note(checked) if checked.verdict == VERIFIED else _failure_reason(checked)
     return RecheckResult(name, checked.verdict, time.perf_counter() - t0, reason, checked)
+
+
+def time_note(cert: Certificate) -> str:
+    """The time obligation's note of a checked certificate ("proves G within ... s, the
+    horizon T is ... s"), or ""."""
+    return next((r.reason for r in cert.results if r.kind == "time"), "")
 
 
 def _format_of(path: str | os.PathLike) -> str:

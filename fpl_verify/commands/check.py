@@ -165,9 +165,9 @@ def _reach(args, policy, out: dict, falsified, say) -> int:
                     "reach_time": r.reach_time}
     if r.verdict == reach.VERIFIED:
         code, verdict = EXIT_OK, "VERIFIED"
-        text = (f"VERIFIED: every trace from I reaches G within {r.reach_time:.4g} s "
-                f"(validated flowpipes from {len(r.cover.leaves)} boxes covering I, "
-                f"{r.seconds:.1f} s)")
+        text = (f"VERIFIED: every trace from I reaches G within T without leaving X "
+                f"({reach.time_text(r.reach_time, policy.problem.horizon)}; validated "
+                f"flowpipes from {len(r.cover.leaves)} boxes covering I, {r.seconds:.1f} s)")
         if args.certificate:
             d = reach.certificate_dict(r, policy, Path(args.policy), Path(args.certificate))
             write_json_atomic(args.certificate, d)
