@@ -26,9 +26,10 @@ the search with that reason, and the traces' states seed the SDP.
 Levels for a quadratic V are closed forms: ``c_in = min_i g_i^2 / (P^-1)_ii``
 (the largest ellipsoid in G, shrunk), ``c_out = max`` of V over I's corners
 (exact: V is convex), B = the ellipsoid's bounding box ``x_c +- sqrt(c_out
-(P^-1)_ii)`` (enlarged slightly, refused if it leaves X); eps is half the
-smallest decrease found by sampling the annulus (and, for interval backends on
-up to 3 states, a proportional part ``rate`` for a logarithmic reach-time bound).
+(P^-1)_ii)`` (enlarged slightly, refused if it leaves X); eps (and, for interval
+backends on up to 3 states, a proportional part ``rate``) give the smallest time bound
+the sampled decrease in the annulus allows, half of it kept in reserve; a candidate
+whose bound exceeds the horizon T is dropped before any solver runs.
 Every number is kept short (P to 3 or 6 significant digits, levels to 4, B on a
 dyadic grid): z3 is many times slower on long rationals.
 
@@ -75,8 +76,7 @@ GOAL_SHRINK = 0.9  # c_in: this fraction of the largest level set inside G
 START_MARGIN = 1.001  # c_out: this factor above V's maximum over I
 BOX_MARGIN = 1.02  # B: the sublevel set's bounding box, enlarged by this factor
 DOMAIN_SHRINK = 0.97  # the SDP keeps {V <= 1} inside this fraction of X
-EPS_FRACTION = 0.5  # eps: this fraction of the smallest sampled decrease
-RATE_FRACTION = 0.5  # rate: this fraction of the largest the samples allow
+EPS_FRACTION = 0.5  # eps + rate (V - c_in): this fraction of the sampled decrease
 
 
 # --- the closed loop, numerically ---------------------------------------------------------
@@ -389,22 +389,50 @@ def _screen(policy: Policy, P: np.ndarray, center: np.ndarray, origin: str,
         return Screening(origin, None, f"V increases at sampled points of the annulus "
                          f"(max grad V . f = {worst:.4g} at x = {_fmt(Z[order[0]])})",
                          Z[order])
-    eps = round_sig(EPS_FRACTION * -worst, 3, "down")
     Vz = np.einsum("bi,ij,bj->b", D, P, D)
-    rate = margin_rate(Vdot, Vz, c_in, eps) if proportional else 0.0
+    eps, rate = fastest_margin(Vdot, Vz, c_in, c_out, proportional)
     cert = Certificate.quadratic(problem.states, P, center, B, c_in, c_out, eps, origin, rate)
-    return Screening(origin, cert)
+    late = beyond_horizon(cert, problem)
+    return Screening(origin, None, late) if late else Screening(origin, cert)
 
 
-def margin_rate(Vdot: np.ndarray, V: np.ndarray, c_in: float, eps: float) -> float:
-    """The rate of the decrease condition ``V' <= -eps - rate (V - c_in)``: this fraction of
-    the largest one the annulus samples allow (rounded down; 0 if none)."""
-    above = V > c_in * (1 + 1e-6)
-    if not above.any():
-        return 0.0
-    ratios = (-Vdot[above] - eps) / (V[above] - c_in)
-    r = RATE_FRACTION * float(np.min(ratios))
-    return round_sig(r, 3, "down") if r > 0 and math.isfinite(r) else 0.0
+def beyond_horizon(cert: Certificate, problem: Problem) -> str:
+    """Why a candidate cannot prove "within T" (its bound exceeds the horizon), or ""."""
+    from .certificate import horizon_text, meets_horizon, reach_time_bound, seconds_text
+
+    if meets_horizon(cert, problem.horizon):
+        return ""
+    shown = seconds_text(reach_time_bound(cert)[1], problem.horizon)
+    return (f"the decrease the samples allow (eps {cert.eps:.3g}, rate {cert.rate:.3g}) "
+            f"proves G within {shown} s at best, beyond the horizon T = "
+            f"{horizon_text(problem.horizon)} s")
+
+
+def fastest_margin(Vdot: np.ndarray, V: np.ndarray, c_in: float, c_out: float,
+                   proportional: bool = True) -> tuple[float, float]:
+    """(eps, rate) of ``V' <= -eps - rate (V - c_in)`` with the smallest time bound the
+    annulus samples allow, keeping EPS_FRACTION of each sampled decrease in reserve
+    (``eps + rate (V_j - c_in) <= EPS_FRACTION (-V'_j)``). For a fixed rate the largest eps
+    is a minimum over the samples; the bound falls in both, so a search over the rate
+    (0 and a log grid up to the largest feasible one) picks the pair. Both are rounded
+    down to 3 digits (still feasible). ``proportional=False``: rate 0 (exact solvers pay
+    dearly for the proportional part)."""
+    D = EPS_FRACTION * -np.asarray(Vdot, float)
+    above = np.maximum(np.asarray(V, float) - c_in, 0.0)
+    gap = c_out - c_in
+    eps0 = round_sig(float(D.min()), 3, "down")
+    if not proportional or not eps0 > 0:
+        return eps0, 0.0
+    best = (gap / eps0, eps0, 0.0)
+    pos = above > 0
+    if pos.any():
+        top = float(np.min(D[pos] / above[pos]))
+        for r in np.geomspace(top * 1e-4, top, 120) if top > 0 and math.isfinite(top) else ():
+            r3 = round_sig(float(r), 3, "down")
+            eps = round_sig(float(np.min(D - r3 * above)), 3, "down")
+            if r3 > 0 and eps > 0 and math.log1p(r3 * gap / eps) / r3 < best[0]:
+                best = (math.log1p(r3 * gap / eps) / r3, eps, r3)
+    return best[1], best[2]
 
 
 def _fmt(x) -> str:
@@ -840,9 +868,8 @@ def user_certificate(policy: Policy, V: sp.Expr | str, *, rng: np.random.Generat
     if d.max() >= 0:
         return (f"V increases at sampled points of the annulus (max grad V . f = "
                 f"{d.max():.4g} at x = {_fmt(Z[np.argmax(d)])})")
-    eps = round_sig(EPS_FRACTION * float(-d.max()), 3, "down")
-    return Certificate(tuple(xs), V, B, c_in, c_out, eps, origin="user",
-                       rate=margin_rate(d, fV(Z), c_in, eps))
+    eps, rate = fastest_margin(d, fV(Z), c_in, c_out)
+    return Certificate(tuple(xs), V, B, c_in, c_out, eps, origin="user", rate=rate)
 
 
 def derivative_fn(policy: Policy, V: sp.Expr) -> Callable[[np.ndarray], np.ndarray]:
