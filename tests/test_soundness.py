@@ -1,9 +1,17 @@
 """Soundness corpus: certificates and policies made wrong are never VERIFIED; valid variations
-of the shipped duffing proof (proofs/duffing.cert.json) are VERIFIED, and the backends never
-contradict each other on a definite answer (unsat against a candidate violated in floating point).
+of a duffing proof (tests/data/duffing_28s.cert.json, once shipped in proofs/) are VERIFIED, and
+the backends never contradict each other on a definite answer (unsat against a candidate
+violated in floating point). Every VERIFIED here also passes the differential check
+(tests/differential.py: scipy traces from I reach G within T without leaving X).
+
+That certificate proves G within 28.02 s, beyond duffing's horizon T = 10 s (the case
+"T=10" below): the corpus is about the four obligations, so its problems take T = 6000 s
+(LONG_T, which every must-pass case's bound meets: the longest, rate 0, is 5079 s); the double
+integrator's T is 6000 s and the triple integrator's 1e5 s for the same reason. The time bound
+against T has its own cases in tests/test_horizon.py.
 
 Cases per backend (checked by test_case_counts):
-codac: 56 + 6 must-fail (56 certificate checks, 6 verify() runs), 23 + 4 must-pass (23
+codac: 57 + 6 must-fail (57 certificate checks, 6 verify() runs), 23 + 4 must-pass (23
 certificate checks, 4 verify() runs), and the 25 short-number cases below as the reference;
 z3: the obligations of the defect's kind in the 33 must-fail certificate cases whose defect
 lies in start/wall/goal, and all start/wall/goal obligations of the 23 must-pass ones (the
@@ -36,9 +44,13 @@ from fpl_verify.files import load_policy
 from fpl_verify.problem import Box
 from fpl_verify.verifier import check_certificate, solve_obligations, verify
 
+from differential import reach_failures
+
 ROOT = Path(__file__).resolve().parents[1]
-CERT = load_certificate(ROOT / "proofs" / "duffing.cert.json")
-POLICY = load_policy(ROOT / "proofs" / "duffing.policy.json")
+CERT = load_certificate(ROOT / "tests" / "data" / "duffing_28s.cert.json")
+POLICY_T10 = load_policy(ROOT / "proofs" / "duffing.policy.json")  # the real T = 10 s
+LONG_T = 6000.0
+POLICY = replace(POLICY_T10, problem=replace(POLICY_T10.problem, horizon=LONG_T))
 SMT = [b for b in ("z3", "cvc5") if available_backends()[b][0]]
 SMT_KINDS = ("start", "wall", "goal")  # polynomial queries the SMT backends decide quickly
 
@@ -134,6 +146,8 @@ WRONG = [
     ("G shifted", CERT, _problem(goal_set=Box((-0.05, -0.2), (0.12, 0.2))), "goal"),
     ("X shrunk", CERT, _problem(domain=Box((-2.5, -2.5), (2.5, 2.5))), "wall"),
     ("X shrunk x2", CERT, _problem(domain=Box((-3.0, -2.9), (3.0, 2.9))), "wall"),
+    # the problem's own horizon: the certificate proves 28.02 s, T is 10 s
+    ("T=10", CERT, POLICY_T10, "time"),
 ]
 
 # valid variations: each keeps every obligation true
@@ -223,7 +237,7 @@ def _double_integrator():
     from fpl_verify.files import problem_from_dict
 
     d = json.loads((ROOT / "examples" / "duffing.json").read_text())
-    d.update(name="double-integrator", dynamics={"x1": "x2", "x2": "u"},
+    d.update(name="double-integrator", dynamics={"x1": "x2", "x2": "u"}, horizon=LONG_T,
              domain={"lo": [-4, -4], "hi": [4, 4]}, input_box={"lo": [-10], "hi": [10]})
     return problem_from_dict(d)
 
@@ -265,7 +279,7 @@ def _triple_integrator():
              dynamics={"x1": "x2", "x2": "x3", "x3": "u"},
              domain={"lo": [-8] * 3, "hi": [8] * 3}, input_box={"lo": [-100], "hi": [100]},
              initial_set={"lo": [-1] * 3, "hi": [1] * 3},
-             goal_set={"lo": [-0.2] * 3, "hi": [0.2] * 3},
+             goal_set={"lo": [-0.2] * 3, "hi": [0.2] * 3}, horizon=1e5,
              mpc={"stage_weights": [1, 1, 1, 1], "terminal_weights": [10, 10, 10],
                   "step": 0.2, "horizon": 10})
     return problem_from_dict(d)
@@ -309,7 +323,7 @@ def _ids(cases):
 
 def test_case_counts():
     """The module docstring's counts are the corpus's."""
-    assert (len(WRONG), len(WRONG_POLICIES), len(RIGHT), len(RIGHT_POLICIES)) == (56, 6, 23, 4)
+    assert (len(WRONG), len(WRONG_POLICIES), len(RIGHT), len(RIGHT_POLICIES)) == (57, 6, 23, 4)
     assert len(WRONG_SMT) == 33
     assert [sum(c[3] == VERIFIED for c in h) for h in (HAND, HAND_CVC5)] == [6, 2]
     assert (len(HAND), len(HAND_CVC5)) == (25, 4)
@@ -322,7 +336,8 @@ def test_wrong_certificate_never_verified_by_codac(name, cert, policy, defect):
     assert r.verdict != VERIFIED, f"SOUNDNESS BUG: {name} VERIFIED by codac"
     # the defect is found where it lies, at a point that violates the obligation in floating
     # point: the case is really wrong (not only beyond codac's delta)
-    assert any(x.status == CANDIDATE and x.real for x in r.results if x.kind == defect), \
+    assert any(x.status == CANDIDATE and (x.real or x.kind == "time") for x in r.results
+               if x.kind == defect), \
         (name, [(x.name, x.status) for x in r.results])
 
 
@@ -330,6 +345,7 @@ def test_wrong_certificate_never_verified_by_codac(name, cert, policy, defect):
 def test_valid_certificate_verified_by_codac(name, cert, policy):
     r = check_certificate(cert, policy, backend="codac", timeout=20)
     assert r.verdict == VERIFIED, [x.describe() for x in r.failures()]
+    assert not reach_failures(policy)[:3]  # the differential check
 
 
 def _agree(a, b) -> list[str]:
@@ -380,6 +396,7 @@ def test_wrong_policy_never_verified(name, scale):
 def test_perturbed_policy_verified(name, scale):
     r = verify(_theta(scale), backend="codac", timeout=20, rounds=4, samples=4000)
     assert r.verdict == VERIFIED, r.reason
+    assert not reach_failures(_theta(scale))[:3]  # the differential check
 
 
 def _hand_case(name, cert, policy, expected, backend, timeout):
@@ -388,6 +405,7 @@ def _hand_case(name, cert, policy, expected, backend, timeout):
     assert not _agree(ref.results, r.results), _agree(ref.results, r.results)
     if expected == VERIFIED:
         assert ref.verdict == VERIFIED, [x.describe() for x in ref.failures()]
+        assert not reach_failures(policy)[:3]  # the differential check
         if backend == "z3":
             assert r.verdict == VERIFIED, [x.describe() for x in r.failures()]
         else:
