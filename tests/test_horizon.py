@@ -20,10 +20,11 @@ from pathlib import Path
 import mpmath
 import numpy as np
 import pytest
+from differential import reach_failures
+from fpl_verify.solvers.query import CANDIDATE, UNSAT
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from differential import reach_failures
 from fpl_verify.basis import Basis, Policy
 from fpl_verify.certificate import (
     NOT_VERIFIED,
@@ -39,7 +40,6 @@ from fpl_verify.certificate import (
 from fpl_verify.expr import parse
 from fpl_verify.files import load_policy, problem_from_dict
 from fpl_verify.problem import Box
-from fpl_verify.solvers.query import CANDIDATE, UNSAT
 from fpl_verify.verifier import check_certificate, recheck, verify
 
 ROOT = Path(__file__).resolve().parents[1]

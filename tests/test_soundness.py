@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from differential import reach_failures
 from fpl_verify.solvers import available_backends
 from fpl_verify.solvers.query import CANDIDATE, UNSAT
 
@@ -43,8 +44,6 @@ from fpl_verify.certificate import (
 from fpl_verify.files import load_policy
 from fpl_verify.problem import Box
 from fpl_verify.verifier import check_certificate, solve_obligations, verify
-
-from differential import reach_failures
 
 ROOT = Path(__file__).resolve().parents[1]
 CERT = load_certificate(ROOT / "tests" / "data" / "duffing_28s.cert.json")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -41,13 +41,34 @@ ROOT = Path(__file__).resolve().parents[1]
 THETA = np.array([[0.0, -2.75, -2.75]])  # dyadic gains: short exact rationals for z3
 
 
+# The synthesis and file tests below run on duffing with T = 2000 s: with T = 10 s no quadratic
+# certificate of this policy's closed loop meets the horizon (test_duffing_at_its_own_horizon),
+# and these tests are about the obligations. Their certificates prove at most 1046 s.
+LONG_T = 2000.0
+
+
+@pytest.fixture(scope="module")
+def duffing_problem(duffing_problem):
+    return replace(duffing_problem, horizon=LONG_T)
+
+
+def test_duffing_at_its_own_horizon_is_not_verified_with_the_reason():
+    from fpl_verify.files import load_problem
+
+    r = verify(_duffing(load_problem(ROOT / "examples" / "duffing.json")), backend="codac",
+               timeout=30, rounds=2, samples=4000)
+    assert r.verdict != VERIFIED and "beyond the horizon T = 10 s" in r.reason, r.reason
+
+
 def _duffing(problem, theta=THETA) -> Policy:
     return Policy(problem, Basis.affine(problem), np.asarray(theta, float))
 
 
 def _files(tmp_path, policy) -> Path:
     """The problem and a policy file next to each other in tmp_path."""
-    shutil.copy(ROOT / "examples" / "duffing.json", tmp_path / "duffing.json")
+    d = json.loads((ROOT / "examples" / "duffing.json").read_text())
+    d["horizon"] = LONG_T
+    (tmp_path / "duffing.json").write_text(json.dumps(d))
     path = tmp_path / "duffing.policy.json"
     save_policy(policy, path, problem_ref=tmp_path / "duffing.json")
     return path
@@ -72,7 +93,7 @@ def test_duffing_policy_is_verified_with_a_meaningful_certificate(proved, duffin
     assert proved.verdict == VERIFIED, proved.reason
     c = proved.certificate
     assert all(r.status == UNSAT for r in c.results)
-    assert {r.kind for r in c.results} == {"start", "wall", "goal", "decrease"}
+    assert {r.kind for r in c.results} == {"start", "wall", "goal", "decrease", "time"}
     assert c.backend == "codac" and c.backend_version.startswith("codac")
     # what the certificate claims, checked by simulation: traces from I stay in S and
     # reach G; V never exceeds c_out along them

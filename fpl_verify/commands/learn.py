@@ -120,8 +120,11 @@ def run(args) -> int:
                                 dict(r.policy.provenance) | {"outcome": r.outcome}, learning)
         save_policy(policy, args.output, problem_ref=args.problem)
         summary["policy"] = args.output
-    verdict = {"SUCCESS": "SUCCESS: likely correct (the falsifier found no counterexample)",
-               "FAIL": "FAIL", "BUDGET": "STOPPED"}[r.outcome]
+    # what a SUCCESS established, said once: with the formal verifier the reason is its
+    # "VERIFIED by ...: ... within T ... (proves G within ... s, the horizon T is ... s)"
+    success = "SUCCESS" if args.verifier == "formal" else \
+        "SUCCESS: likely correct (the falsifier found no counterexample)"
+    verdict = {"SUCCESS": success, "FAIL": "FAIL", "BUDGET": "STOPPED"}[r.outcome]
     if r.outcome == SUCCESS and r.policy is not None:
         from ..verifier import settles_outside_goal
 
