@@ -443,9 +443,14 @@ def prepare(work: Path) -> dict[str, tuple[str, Path]]:
     car_pol = load_policy(ex / "car.policy.json")
     write_json_atomic(ex / "car_embedded.policy.json", policy_to_dict(car_pol))
     seeds["car_embedded.policy.json"] = ("policy", ex / "car_embedded.policy.json")
-    duffing = load_problem(ex / "duffing.json")
+    # the duffing copy gets T = 2000 s: no quadratic certificate of its LQR policy meets the
+    # shipped T = 10 s (VERIFIED bounds the time by T), and a seed certificate is needed
+    d = json.loads((ex / "duffing.json").read_text())
+    d["horizon"] = 2000
+    (ex / "duffing_long.json").write_text(json.dumps(d, indent=1))
+    duffing = load_problem(ex / "duffing_long.json")
     pol = lqr_policy(duffing)
-    save_policy(pol, ex / "duffing.policy.json", problem_ref=ex / "duffing.json")
+    save_policy(pol, ex / "duffing.policy.json", problem_ref=ex / "duffing_long.json")
     seeds["duffing.policy.json"] = ("policy", ex / "duffing.policy.json")
     cert = ex / "duffing.cert.json"
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):

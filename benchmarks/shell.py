@@ -51,8 +51,8 @@ def main() -> None:
     from fpl_verify.certificate import load_certificate
     from fpl_verify.files import load_policy
 
-    lines = [run("duffing (proofs/duffing.cert.json)",
-                 load_certificate(ROOT / "proofs" / "duffing.cert.json"),
+    lines = [run("duffing (tests/data/duffing_28s.cert.json)",
+                 load_certificate(ROOT / "tests" / "data" / "duffing_28s.cert.json"),
                  load_policy(ROOT / "proofs" / "duffing.policy.json")),
              run("double integrator", *T._dint()),
              run("triple integrator", *T._tint())]

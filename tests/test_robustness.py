@@ -416,7 +416,7 @@ def bound_certificate(seeds, tmp_path):
     """A copy of the duffing certificate with its policy and problem, in tmp_path."""
     name = _certificate_seed(seeds)
     src = seeds[name][1]
-    for f in ("duffing.json", "duffing.policy.json"):
+    for f in ("duffing.json", "duffing_long.json", "duffing.policy.json"):
         shutil.copy(src.parent / f, tmp_path / f)
     shutil.copy(src, tmp_path / "proof.json")
     return tmp_path / "proof.json"
