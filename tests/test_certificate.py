@@ -55,7 +55,8 @@ def test_obligation_list_and_names(duffing_problem, duffing_policy):
     assert sum(o.kind == "goal" for o in obls) == 2 * n
     assert [o.name for o in obls if o.kind == "decrease"] == [
         "decrease[u=lo]", "decrease[u=free]", "decrease[u=hi]"]
-    assert len(obls) == 2 + 1 + 2 * n + 2 * n + 3**m
+    assert len(obls) == 2 + 1 + 2 * n + 2 * n + 3**m + 1
+    assert obls[-1].kind == "time" and obls[-1].query is None  # the bound against T, exact
     # a wall face is a degenerate box at that bound
     face = next(o for o in obls if o.name == "wall[x2=hi]").query
     assert face.lower[1] == face.upper[1] == 2.9
