@@ -77,6 +77,7 @@ START_MARGIN = 1.001  # c_out: this factor above V's maximum over I
 BOX_MARGIN = 1.02  # B: the sublevel set's bounding box, enlarged by this factor
 DOMAIN_SHRINK = 0.97  # the SDP keeps {V <= 1} inside this fraction of X
 EPS_FRACTION = 0.5  # eps + rate (V - c_in): this fraction of the sampled decrease
+MARGIN_FRACTIONS = (EPS_FRACTION, 0.75, 0.9)  # larger ones when the bound misses T
 
 
 # --- the closed loop, numerically ---------------------------------------------------------
@@ -390,10 +391,16 @@ def _screen(policy: Policy, P: np.ndarray, center: np.ndarray, origin: str,
                          f"(max grad V . f = {worst:.4g} at x = {_fmt(Z[order[0]])})",
                          Z[order])
     Vz = np.einsum("bi,ij,bj->b", D, P, D)
-    eps, rate = fastest_margin(Vdot, Vz, c_in, c_out, proportional)
-    cert = Certificate.quadratic(problem.states, P, center, B, c_in, c_out, eps, origin, rate)
-    late = beyond_horizon(cert, problem)
-    return Screening(origin, None, late) if late else Screening(origin, cert)
+    # half of the sampled decrease in reserve; less when that bound misses T (the backend
+    # decides either way)
+    for fraction in MARGIN_FRACTIONS:
+        eps, rate = fastest_margin(Vdot, Vz, c_in, c_out, proportional, fraction)
+        cert = Certificate.quadratic(problem.states, P, center, B, c_in, c_out, eps, origin,
+                                     rate)
+        late = beyond_horizon(cert, problem)
+        if not late:
+            return Screening(origin, cert)
+    return Screening(origin, None, late)
 
 
 def beyond_horizon(cert: Certificate, problem: Problem) -> str:
@@ -409,15 +416,16 @@ def beyond_horizon(cert: Certificate, problem: Problem) -> str:
 
 
 def fastest_margin(Vdot: np.ndarray, V: np.ndarray, c_in: float, c_out: float,
-                   proportional: bool = True) -> tuple[float, float]:
+                   proportional: bool = True, fraction: float = EPS_FRACTION
+                   ) -> tuple[float, float]:
     """(eps, rate) of ``V' <= -eps - rate (V - c_in)`` with the smallest time bound the
-    annulus samples allow, keeping EPS_FRACTION of each sampled decrease in reserve
-    (``eps + rate (V_j - c_in) <= EPS_FRACTION (-V'_j)``). For a fixed rate the largest eps
+    annulus samples allow, asking ``fraction`` of each sampled decrease
+    (``eps + rate (V_j - c_in) <= fraction (-V'_j)``). For a fixed rate the largest eps
     is a minimum over the samples; the bound falls in both, so a search over the rate
     (0 and a log grid up to the largest feasible one) picks the pair. Both are rounded
     down to 3 digits (still feasible). ``proportional=False``: rate 0 (exact solvers pay
     dearly for the proportional part)."""
-    D = EPS_FRACTION * -np.asarray(Vdot, float)
+    D = fraction * -np.asarray(Vdot, float)
     above = np.maximum(np.asarray(V, float) - c_in, 0.0)
     gap = c_out - c_in
     eps0 = round_sig(float(D.min()), 3, "down")

@@ -254,3 +254,36 @@ def test_shipped_proofs_policy_passes_the_differential_check():
     assert policies
     for name in sorted(policies):
         assert not reach_failures(load_policy(ROOT / "proofs" / name))[:3], name
+
+
+# --- the synthesis searches for a bound within T --------------------------------------------------
+
+
+def test_synthesis_meets_T_when_it_can_and_says_why_not_otherwise():
+    """The double integrator's identity-Q Lyapunov V proves 13.35 s with half the sampled
+    decrease in reserve, 11.13 s with less: verify() keeps looking until the bound meets T,
+    and gives up with the bound and T when none does."""
+    _, policy = _dint(12.0)
+    r = verify(policy, backend="codac", timeout=30)
+    assert r.verdict == VERIFIED, r.reason
+    assert meets_horizon(r.certificate, 12.0) and r.certificate.reach_time <= 12.0
+    assert "the horizon T is 12 s" in r.summary()
+    assert not reach_failures(policy)[:3]  # the differential check of this VERIFIED
+    _, policy = _dint(10.0)
+    r = verify(policy, backend="codac", timeout=30)
+    assert r.verdict != VERIFIED and "beyond the horizon T = 10 s" in r.reason, r.reason
+
+
+def test_fastest_margin_prefers_the_rate_form_and_stays_below_the_samples():
+    from fpl_verify.verifier import fastest_margin
+
+    rng = np.random.default_rng(0)
+    V = rng.uniform(0.01, 1.0, 500)
+    Vdot = -(0.5 * V + 0.002)  # V' = -0.002 - 0.5 V
+    eps, rate = fastest_margin(Vdot, V, 0.01, 1.0, fraction=1.0)
+    assert rate > 0 and eps > 0
+    assert np.all(eps + rate * (V - 0.01) <= -Vdot)  # feasible on every sample
+    plain, zero = fastest_margin(Vdot, V, 0.01, 1.0, proportional=False, fraction=1.0)
+    assert zero == 0.0
+    with_rate = math.log1p(rate * 0.99 / eps) / rate
+    assert with_rate < 0.99 / plain  # the rate form gives the shorter bound here
