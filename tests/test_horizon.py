@@ -287,3 +287,30 @@ def test_fastest_margin_prefers_the_rate_form_and_stays_below_the_samples():
     assert zero == 0.0
     with_rate = math.log1p(rate * 0.99 / eps) / rate
     assert with_rate < 0.99 / plain  # the rate form gives the shorter bound here
+
+
+def test_learn_formal_success_says_once_what_was_established(monkeypatch, capsys, tmp_path):
+    import fpl_verify.loop as loop
+    from fpl_verify.cli import main
+
+    reason = ("VERIFIED by codac (delta 0.001): quadratic V (x): every trace from I reaches G "
+              "within T and never leaves X (proves G within 2.5 s, the horizon T is 10 s)")
+
+    class Result:
+        outcome, iterations, samples, seconds, policy = "SUCCESS", [], [], 1.0, None
+
+        def __init__(self, why):
+            self.reason = why
+
+        def totals(self):
+            return dict.fromkeys(("seconds_learner", "seconds_verifier", "seconds_witness"), 0.0)
+
+    for verifier, why, first in (("formal", reason, f"SUCCESS: {reason}"),
+                                 ("falsifier", "no counterexample in 10 runs",
+                                  "SUCCESS: likely correct (the falsifier found no "
+                                  "counterexample): no counterexample in 10 runs")):
+        monkeypatch.setattr(loop, "learn", lambda *a, why=why, **k: Result(why))
+        code = main(["learn", str(ROOT / "examples" / "duffing.json"), "-o",
+                     str(tmp_path / "p.json"), "--verifier", verifier, "--quiet"])
+        out = capsys.readouterr().out.splitlines()
+        assert code == 0 and out[0] == first, out
