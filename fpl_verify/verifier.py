@@ -1109,11 +1109,114 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
         if len(grown) == len(pool):
             break  # nothing new to learn from (unknown answers)
         pool = grown
+    # every candidate so far missed the horizon: look for the fastest-decreasing V instead
+    if proportional and any("beyond the horizon" in a.reason for a in attempts):
+        for it in range(FAST_ROUNDS):
+            if sent >= rounds + 2:
+                break
+            sol = sdp_fast_quadratic(policy, center, A_cl, pool)
+            if isinstance(sol, str):
+                attempts.append(Attempt(f"fast-sdp[{it}]", None, sol))
+                say(f"fast-sdp[{it}]: {sol}")
+                break
+            origin = f"fast-sdp(V' <= -{sol[1]:.3g} V on {len(pool)} points)"
+            scr = screen_quadratic(policy, sol[0], center, origin, rng, samples)
+            if scr.certificate is None:
+                say(f"{origin}: screened out: {scr.reason}")
+                attempts.append(Attempt(origin, None, scr.reason))
+                worst = _slowest(policy, sol[0], center, rng, samples)
+                if not len(worst):
+                    break
+                pool = np.vstack([pool, worst])
+                continue
+            last = check(scr.certificate)
+            sent += 1
+            attempts.append(Attempt(origin, last, "" if last.verdict == VERIFIED else
+                                    _failure_reason(last)))
+            if last.verdict == VERIFIED:
+                return finish(VERIFIED, last, "")
+            pool = np.vstack([_grow(pool, last), _slowest(policy, sol[0], center, rng, samples)])
     if last is None:
         reasons = "; ".join(f"{a.origin}: {a.reason}" for a in attempts[-3:])
         return finish(UNKNOWN_VERDICT, None, f"no quadratic certificate candidate survived "
                       f"sampling ({reasons})")
     return finish(last.verdict, last, _failure_reason(last))
+
+
+FAST_ROUNDS = 4  # counterexample rounds of the fastest-decrease SDP
+
+
+def _slowest(policy: Policy, P: np.ndarray, center: np.ndarray, rng: np.random.Generator,
+             count: int, keep: int = 40) -> np.ndarray:
+    """The annulus samples of V = (x-c)'P(x-c) where -V'/V is smallest (the fast SDP's
+    counterexamples), (k, n)."""
+    lv = quadratic_levels(policy.problem, tidy_matrix(P, 6), tidy_vector(center))
+    if isinstance(lv, str):
+        return np.zeros((0, policy.problem.n))
+    c_in, c_out, B = lv
+    Z = sample_annulus_quadratic(P, center, c_in, c_out, rng, count)
+    Z = Z[B.contains(Z)]
+    D = Z - center
+    ratio = -2 * np.einsum("bi,ij,bj->b", D, P, closed_loop_rhs(policy)(Z)) / \
+        np.einsum("bi,ij,bj->b", D, P, D)
+    return Z[np.argsort(ratio)[:keep]]
+
+
+def sdp_fast_quadratic(policy: Policy, center: np.ndarray, A_cl: np.ndarray,
+                       points: np.ndarray, steps: int = 12) -> tuple[np.ndarray, float] | str:
+    """The quadratic V with the largest lam such that ``V' <= -lam V`` at every sample
+    point and for the linearisation (``A_cl' P + P A_cl <= -lam P``), I's corners in
+    {V <= 1} and {V <= 1} inside X: for a fixed lam an SDP feasibility problem, so lam by
+    bisection. A large lam gives a short time bound (about ln(c_out / c_in) / lam)."""
+    import cvxpy as cp
+
+    problem = policy.problem
+    n = problem.n
+    I, X = problem.initial_set, problem.domain
+    r = DOMAIN_SHRINK * np.minimum(X.upper - center, center - X.lower)
+    if np.any(r <= 0):
+        return "the closed-loop equilibrium is on the boundary of X"
+    spread = np.maximum(np.maximum(I.upper - center, center - I.lower), 1e-6)
+    W = np.diag(1 / spread**2)
+    D = points - center
+    F = closed_loop_rhs(policy)(points) if len(points) else np.zeros((0, n))
+    Gm = np.einsum("bi,bj->bij", D, F)
+    Gm = 0.5 * (Gm + np.transpose(Gm, (0, 2, 1)))
+    H = np.einsum("bi,bj->bij", D, D)
+
+    def feasible(lam: float):
+        P = cp.Variable((n, n), symmetric=True)
+        cons = [P >> 1e-6 * W]
+        for c in I.corners() - center:
+            cons.append(cp.sum(cp.multiply(np.outer(c, c), P)) <= 1)
+        for i in range(n):
+            e = np.zeros((n, 1))
+            e[i] = 1
+            cons.append(cp.bmat([[np.array([[r[i] ** 2]]), e.T], [e, P]]) >> 0)
+        M = A_cl.T @ P + P @ A_cl
+        cons.append(0.5 * (M + M.T) << -lam * P)
+        if len(points):
+            flat = (2 * Gm + lam * H).reshape(len(points), -1)
+            cons.append(flat @ cp.vec(P, order="F") <= 0)
+        prob = cp.Problem(cp.Minimize(0), cons)
+        try:
+            prob.solve(solver="CLARABEL")
+        except Exception:  # noqa: BLE001 - a solver failure: treated as infeasible
+            return None
+        return P.value if prob.status == "optimal" and P.value is not None else None
+
+    lo, hi = 0.0, 2.0 * float(np.min(-np.linalg.eigvals(A_cl).real))
+    best = None
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        P = feasible(mid)
+        if P is None:
+            hi = mid
+        else:
+            lo, best = mid, P
+    if best is None:
+        return "no quadratic V decreases exponentially on the sample points inside X"
+    return 0.5 * (best + best.T), lo
 
 
 def synthesize_candidate(policy: Policy, *, V: sp.Expr | str | None = None,

@@ -261,17 +261,20 @@ def test_shipped_proofs_policy_passes_the_differential_check():
 
 def test_synthesis_meets_T_when_it_can_and_says_why_not_otherwise():
     """The double integrator's identity-Q Lyapunov V proves 13.35 s with half the sampled
-    decrease in reserve, 11.13 s with less: verify() keeps looking until the bound meets T,
-    and gives up with the bound and T when none does."""
-    _, policy = _dint(12.0)
+    decrease in reserve, 11.13 s with less (T = 12 s: that one); for T = 10 s only the
+    fastest-decrease SDP's V does (8.78 s); at T = 3 s nothing does (4.6 s at best), and
+    verify() says so with the bound and T."""
+    for T, origin in ((12.0, "lyapunov"), (10.0, "fast-sdp")):
+        _, policy = _dint(T)
+        r = verify(policy, backend="codac", timeout=30)
+        assert r.verdict == VERIFIED, r.reason
+        assert r.certificate.origin.startswith(origin), r.certificate.origin
+        assert meets_horizon(r.certificate, T) and r.certificate.reach_time <= T
+        assert f"the horizon T is {T:g} s" in r.summary()
+        assert not reach_failures(policy)[:3]  # the differential check of this VERIFIED
+    _, policy = _dint(3.0)
     r = verify(policy, backend="codac", timeout=30)
-    assert r.verdict == VERIFIED, r.reason
-    assert meets_horizon(r.certificate, 12.0) and r.certificate.reach_time <= 12.0
-    assert "the horizon T is 12 s" in r.summary()
-    assert not reach_failures(policy)[:3]  # the differential check of this VERIFIED
-    _, policy = _dint(10.0)
-    r = verify(policy, backend="codac", timeout=30)
-    assert r.verdict != VERIFIED and "beyond the horizon T = 10 s" in r.reason, r.reason
+    assert r.verdict != VERIFIED and "beyond the horizon T = 3 s" in r.reason, r.reason
 
 
 def test_fastest_margin_prefers_the_rate_form_and_stays_below_the_samples():
