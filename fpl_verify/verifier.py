@@ -17,7 +17,11 @@ Synthesis, in order (DESIGN.md section 3):
    ``V <= 1`` and the sublevel set ``{V <= 1}`` inside X is an LMI per axis
    (Schur complement of ``(P^-1)_ii <= r_i^2``). Sampled violations and the
    backend's candidate points are the counterexamples that grow the sample set;
-3. or a V the user gives (text in the file grammar).
+3. when every candidate's time bound misses the horizon T, a quadratic from the
+   fastest-decrease SDP (the largest lam with ``V' <= -lam V`` on the sample points and
+   for the linearisation, by bisection; the slowest annulus samples are its
+   counterexamples), since the bound is about ``ln(c_out / c_in) / lam``;
+4. or a V the user gives (text in the file grammar).
 
 Before any of this, traces from I are simulated (RK4, the corners of I first): a
 certificate's S must contain all of them inside X, so a trace that leaves X ends
