@@ -317,3 +317,34 @@ def test_learn_formal_success_says_once_what_was_established(monkeypatch, capsys
                      str(tmp_path / "p.json"), "--verifier", verifier, "--quiet"])
         out = capsys.readouterr().out.splitlines()
         assert code == 0 and out[0] == first, out
+
+
+@pytest.mark.slow
+def test_forged_reach_certificate_times_are_recomputed(tmp_path):
+    """A reach file's recorded times are never read: the re-check integrates every leaf
+    again against the T of the problem file (two re-checks of the shipped proof, ~25 s each)."""
+    from fpl_verify.files import problem_to_dict, sha256_file, sha256_json
+
+    path = _copy_proof(tmp_path, ROOT / "proofs" / "duffing.reach.json")
+    d = json.loads(path.read_text())
+    d["reach_time"] = 1
+    for leaf in d["leaves"]:
+        leaf["time"] = 0.1
+    path.write_text(json.dumps(d))
+    r = recheck(path)
+    assert r.verdict == VERIFIED, r.line()
+    assert r.line().endswith("proves G within 2.271 s, the horizon T is 10 s"), r.line()
+    # T = 2 s in the problem file (hashes updated): the leaves need 2.271 s
+    prob = tmp_path / "examples" / "duffing.json"
+    pd = json.loads(prob.read_text())
+    pd["horizon"] = 2
+    prob.write_text(json.dumps(pd))
+    pol = tmp_path / "proofs" / "duffing.policy.json"
+    p = json.loads(pol.read_text())
+    p["problem"]["sha256"] = sha256_file(prob)
+    pol.write_text(json.dumps(p))
+    d["policy"]["sha256"] = sha256_file(pol)
+    d["problem"]["sha256"] = sha256_json(problem_to_dict(load_policy(pol).problem))
+    path.write_text(json.dumps(d))
+    r = recheck(path)
+    assert r.verdict == NOT_VERIFIED and "horizon" in r.reason, r.line()
