@@ -224,9 +224,9 @@ def checks(conds: Sequence[Condition], variables: Sequence[sp.Symbol], lower, up
             sign = 0
             if not where:
                 if centre is None:
-                    from .certificate import exact_number
+                    from .expr import exact_value
 
-                    centre = {s: (exact_number(a) + exact_number(b)) / 2
+                    centre = {s: (exact_value(a) + exact_value(b)) / 2
                               for s, a, b in zip(variables, lower, upper)}
                 sign = _sign_at(g, centre)
             if sign > 0:

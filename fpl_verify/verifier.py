@@ -17,7 +17,11 @@ Synthesis, in order (DESIGN.md section 3):
    ``V <= 1`` and the sublevel set ``{V <= 1}`` inside X is an LMI per axis
    (Schur complement of ``(P^-1)_ii <= r_i^2``). Sampled violations and the
    backend's candidate points are the counterexamples that grow the sample set;
-3. or a V the user gives (text in the file grammar).
+3. when every candidate's time bound misses the horizon T, a quadratic from the
+   fastest-decrease SDP (the largest lam with ``V' <= -lam V`` on the sample points and
+   for the linearisation, by bisection; the slowest annulus samples are its
+   counterexamples), since the bound is about ``ln(c_out / c_in) / lam``;
+4. or a V the user gives (text in the file grammar).
 
 Before any of this, traces from I are simulated (RK4, the corners of I first): a
 certificate's S must contain all of them inside X, so a trace that leaves X ends
@@ -26,9 +30,10 @@ the search with that reason, and the traces' states seed the SDP.
 Levels for a quadratic V are closed forms: ``c_in = min_i g_i^2 / (P^-1)_ii``
 (the largest ellipsoid in G, shrunk), ``c_out = max`` of V over I's corners
 (exact: V is convex), B = the ellipsoid's bounding box ``x_c +- sqrt(c_out
-(P^-1)_ii)`` (enlarged slightly, refused if it leaves X); eps is half the
-smallest decrease found by sampling the annulus (and, for interval backends on
-up to 3 states, a proportional part ``rate`` for a logarithmic reach-time bound).
+(P^-1)_ii)`` (enlarged slightly, refused if it leaves X); eps (and, for interval
+backends on up to 3 states, a proportional part ``rate``) give the smallest time bound
+the sampled decrease in the annulus allows, half of it kept in reserve; a candidate
+whose bound exceeds the horizon T is dropped before any solver runs.
 Every number is kept short (P to 3 or 6 significant digits, levels to 4, B on a
 dyadic grid): z3 is many times slower on long rationals.
 
@@ -76,8 +81,8 @@ GOAL_SHRINK = 0.9  # c_in: this fraction of the largest level set inside G
 START_MARGIN = 1.001  # c_out: this factor above V's maximum over I
 BOX_MARGIN = 1.02  # B: the sublevel set's bounding box, enlarged by this factor
 DOMAIN_SHRINK = 0.97  # the SDP keeps {V <= 1} inside this fraction of X
-EPS_FRACTION = 0.5  # eps: this fraction of the smallest sampled decrease
-RATE_FRACTION = 0.5  # rate: this fraction of the largest the samples allow
+EPS_FRACTION = 0.5  # eps + rate (V - c_in): this fraction of the sampled decrease
+MARGIN_FRACTIONS = (EPS_FRACTION, 0.75, 0.9)  # larger ones when the bound misses T
 
 
 # --- the closed loop, numerically ---------------------------------------------------------
@@ -390,22 +395,57 @@ def _screen(policy: Policy, P: np.ndarray, center: np.ndarray, origin: str,
         return Screening(origin, None, f"V increases at sampled points of the annulus "
                          f"(max grad V . f = {worst:.4g} at x = {_fmt(Z[order[0]])})",
                          Z[order])
-    eps = round_sig(EPS_FRACTION * -worst, 3, "down")
     Vz = np.einsum("bi,ij,bj->b", D, P, D)
-    rate = margin_rate(Vdot, Vz, c_in, eps) if proportional else 0.0
-    cert = Certificate.quadratic(problem.states, P, center, B, c_in, c_out, eps, origin, rate)
-    return Screening(origin, cert)
+    # half of the sampled decrease in reserve; less when that bound misses T (the backend
+    # decides either way)
+    for fraction in MARGIN_FRACTIONS:
+        eps, rate = fastest_margin(Vdot, Vz, c_in, c_out, proportional, fraction)
+        cert = Certificate.quadratic(problem.states, P, center, B, c_in, c_out, eps, origin,
+                                     rate)
+        late = beyond_horizon(cert, problem)
+        if not late:
+            return Screening(origin, cert)
+    return Screening(origin, None, late)
 
 
-def margin_rate(Vdot: np.ndarray, V: np.ndarray, c_in: float, eps: float) -> float:
-    """The rate of the decrease condition ``V' <= -eps - rate (V - c_in)``: this fraction of
-    the largest one the annulus samples allow (rounded down; 0 if none)."""
-    above = V > c_in * (1 + 1e-6)
-    if not above.any():
-        return 0.0
-    ratios = (-Vdot[above] - eps) / (V[above] - c_in)
-    r = RATE_FRACTION * float(np.min(ratios))
-    return round_sig(r, 3, "down") if r > 0 and math.isfinite(r) else 0.0
+def beyond_horizon(cert: Certificate, problem: Problem) -> str:
+    """Why a candidate cannot prove "within T" (its bound exceeds the horizon), or ""."""
+    from .certificate import horizon_text, meets_horizon, reach_time_bound, seconds_text
+
+    if meets_horizon(cert, problem.horizon):
+        return ""
+    shown = seconds_text(reach_time_bound(cert)[1], problem.horizon)
+    return (f"the decrease the samples allow (eps {cert.eps:.3g}, rate {cert.rate:.3g}) "
+            f"proves G within {shown} s at best, beyond the horizon T = "
+            f"{horizon_text(problem.horizon)} s")
+
+
+def fastest_margin(Vdot: np.ndarray, V: np.ndarray, c_in: float, c_out: float,
+                   proportional: bool = True, fraction: float = EPS_FRACTION
+                   ) -> tuple[float, float]:
+    """(eps, rate) of ``V' <= -eps - rate (V - c_in)`` with the smallest time bound the
+    annulus samples allow, asking ``fraction`` of each sampled decrease
+    (``eps + rate (V_j - c_in) <= fraction (-V'_j)``). For a fixed rate the largest eps
+    is a minimum over the samples; the bound falls in both, so a search over the rate
+    (0 and a log grid up to the largest feasible one) picks the pair. Both are rounded
+    down to 3 digits (still feasible). ``proportional=False``: rate 0 (exact solvers pay
+    dearly for the proportional part)."""
+    D = fraction * -np.asarray(Vdot, float)
+    above = np.maximum(np.asarray(V, float) - c_in, 0.0)
+    gap = c_out - c_in
+    eps0 = round_sig(float(D.min()), 3, "down")
+    if not proportional or not eps0 > 0:
+        return eps0, 0.0
+    best = (gap / eps0, eps0, 0.0)
+    pos = above > 0
+    if pos.any():
+        top = float(np.min(D[pos] / above[pos]))
+        for r in np.geomspace(top * 1e-4, top, 120) if top > 0 and math.isfinite(top) else ():
+            r3 = round_sig(float(r), 3, "down")
+            eps = round_sig(float(np.min(D - r3 * above)), 3, "down")
+            if r3 > 0 and eps > 0 and math.log1p(r3 * gap / eps) / r3 < best[0]:
+                best = (math.log1p(r3 * gap / eps) / r3, eps, r3)
+    return best[1], best[2]
 
 
 def _fmt(x) -> str:
@@ -894,9 +934,8 @@ def user_certificate(policy: Policy, V: sp.Expr | str, *, rng: np.random.Generat
     if d.max() >= 0:
         return (f"V increases at sampled points of the annulus (max grad V . f = "
                 f"{d.max():.4g} at x = {_fmt(Z[np.argmax(d)])})")
-    eps = round_sig(EPS_FRACTION * float(-d.max()), 3, "down")
-    return Certificate(tuple(xs), V, B, c_in, c_out, eps, origin="user",
-                       rate=margin_rate(d, fV(Z), c_in, eps))
+    eps, rate = fastest_margin(d, fV(Z), c_in, c_out)
+    return Certificate(tuple(xs), V, B, c_in, c_out, eps, origin="user", rate=rate)
 
 
 def derivative_fn(policy: Policy, V: sp.Expr) -> Callable[[np.ndarray], np.ndarray]:
@@ -968,8 +1007,8 @@ class VerificationResult:
             c = self.certificate
             return (f"VERIFIED by {c.backend} (delta {c.delta:g}): {c.kind} V ({c.origin}), "
                     f"c_in {c.c_in:.4g} < c_out {c.c_out:.4g}, eps {c.eps:.3g}, rate "
-                    f"{c.rate:.3g}: every trace "
-                    f"from I reaches G within {c.reach_time:.4g} s; "
+                    f"{c.rate:.3g}: every trace from I reaches G within T and never "
+                    f"leaves X ({time_note(c)}); "
                     f"{len(c.results)} obligations in {c.seconds:.1f}s")
         return f"{self.verdict}: {self.reason}"
 
@@ -1128,11 +1167,114 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
         if len(grown) == len(pool):
             break  # nothing new to learn from (unknown answers)
         pool = grown
+    # every candidate so far missed the horizon: look for the fastest-decreasing V instead
+    if proportional and any("beyond the horizon" in a.reason for a in attempts):
+        for it in range(FAST_ROUNDS):
+            if sent >= rounds + 2:
+                break
+            sol = sdp_fast_quadratic(policy, center, A_cl, pool)
+            if isinstance(sol, str):
+                attempts.append(Attempt(f"fast-sdp[{it}]", None, sol))
+                say(f"fast-sdp[{it}]: {sol}")
+                break
+            origin = f"fast-sdp(V' <= -{sol[1]:.3g} V on {len(pool)} points)"
+            scr = screen_quadratic(policy, sol[0], center, origin, rng, samples)
+            if scr.certificate is None:
+                say(f"{origin}: screened out: {scr.reason}")
+                attempts.append(Attempt(origin, None, scr.reason))
+                worst = _slowest(policy, sol[0], center, rng, samples)
+                if not len(worst):
+                    break
+                pool = np.vstack([pool, worst])
+                continue
+            last = check(scr.certificate)
+            sent += 1
+            attempts.append(Attempt(origin, last, "" if last.verdict == VERIFIED else
+                                    _failure_reason(last)))
+            if last.verdict == VERIFIED:
+                return finish(VERIFIED, last, "")
+            pool = np.vstack([_grow(pool, last), _slowest(policy, sol[0], center, rng, samples)])
     if last is None:
         reasons = "; ".join(f"{a.origin}: {a.reason}" for a in attempts[-3:])
         return finish(UNKNOWN_VERDICT, None, f"no quadratic certificate candidate survived "
                       f"sampling ({reasons})")
     return finish(last.verdict, last, _failure_reason(last))
+
+
+FAST_ROUNDS = 4  # counterexample rounds of the fastest-decrease SDP
+
+
+def _slowest(policy: Policy, P: np.ndarray, center: np.ndarray, rng: np.random.Generator,
+             count: int, keep: int = 40) -> np.ndarray:
+    """The annulus samples of V = (x-c)'P(x-c) where -V'/V is smallest (the fast SDP's
+    counterexamples), (k, n)."""
+    lv = quadratic_levels(policy.problem, tidy_matrix(P, 6), tidy_vector(center))
+    if isinstance(lv, str):
+        return np.zeros((0, policy.problem.n))
+    c_in, c_out, B = lv
+    Z = sample_annulus_quadratic(P, center, c_in, c_out, rng, count)
+    Z = Z[B.contains(Z)]
+    D = Z - center
+    ratio = -2 * np.einsum("bi,ij,bj->b", D, P, closed_loop_rhs(policy)(Z)) / \
+        np.einsum("bi,ij,bj->b", D, P, D)
+    return Z[np.argsort(ratio)[:keep]]
+
+
+def sdp_fast_quadratic(policy: Policy, center: np.ndarray, A_cl: np.ndarray,
+                       points: np.ndarray, steps: int = 12) -> tuple[np.ndarray, float] | str:
+    """The quadratic V with the largest lam such that ``V' <= -lam V`` at every sample
+    point and for the linearisation (``A_cl' P + P A_cl <= -lam P``), I's corners in
+    {V <= 1} and {V <= 1} inside X: for a fixed lam an SDP feasibility problem, so lam by
+    bisection. A large lam gives a short time bound (about ln(c_out / c_in) / lam)."""
+    import cvxpy as cp
+
+    problem = policy.problem
+    n = problem.n
+    I, X = problem.initial_set, problem.domain
+    r = DOMAIN_SHRINK * np.minimum(X.upper - center, center - X.lower)
+    if np.any(r <= 0):
+        return "the closed-loop equilibrium is on the boundary of X"
+    spread = np.maximum(np.maximum(I.upper - center, center - I.lower), 1e-6)
+    W = np.diag(1 / spread**2)
+    D = points - center
+    F = closed_loop_rhs(policy)(points) if len(points) else np.zeros((0, n))
+    Gm = np.einsum("bi,bj->bij", D, F)
+    Gm = 0.5 * (Gm + np.transpose(Gm, (0, 2, 1)))
+    H = np.einsum("bi,bj->bij", D, D)
+
+    def feasible(lam: float):
+        P = cp.Variable((n, n), symmetric=True)
+        cons = [P >> 1e-6 * W]
+        for c in I.corners() - center:
+            cons.append(cp.sum(cp.multiply(np.outer(c, c), P)) <= 1)
+        for i in range(n):
+            e = np.zeros((n, 1))
+            e[i] = 1
+            cons.append(cp.bmat([[np.array([[r[i] ** 2]]), e.T], [e, P]]) >> 0)
+        M = A_cl.T @ P + P @ A_cl
+        cons.append(0.5 * (M + M.T) << -lam * P)
+        if len(points):
+            flat = (2 * Gm + lam * H).reshape(len(points), -1)
+            cons.append(flat @ cp.vec(P, order="F") <= 0)
+        prob = cp.Problem(cp.Minimize(0), cons)
+        try:
+            prob.solve(solver="CLARABEL")
+        except Exception:  # noqa: BLE001 - a solver failure: treated as infeasible
+            return None
+        return P.value if prob.status == "optimal" and P.value is not None else None
+
+    lo, hi = 0.0, 2.0 * float(np.min(-np.linalg.eigvals(A_cl).real))
+    best = None
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        P = feasible(mid)
+        if P is None:
+            hi = mid
+        else:
+            lo, best = mid, P
+    if best is None:
+        return "no quadratic V decreases exponentially on the sample points inside X"
+    return 0.5 * (best + best.T), lo
 
 
 def synthesize_candidate(policy: Policy, *, V: sp.Expr | str | None = None,
@@ -1298,9 +1440,11 @@ def recheck_reach(path: str | os.PathLike, *, workers: int | None = None,
     name = str(path)
     try:
         f = load_reach_certificate(path)
-        verdict, reason, _ = reach.recheck_cover(f.policy, f.data["cover"]["tree"], f.settings,
+        verdict, reason, t = reach.recheck_cover(f.policy, f.data["cover"]["tree"], f.settings,
                                                  f.order, workers=workers,
                                                  timeout=timeout or 600.0)
+        if verdict == VERIFIED:  # the recomputed time, never the file's reach_time
+            reason = reach.time_text(t, f.policy.problem.horizon)
     except BadInput as exc:
         return RecheckResult(name, "REFUSED", time.perf_counter() - t0, str(exc))
     except SolverFailure as exc:
@@ -1327,8 +1471,9 @@ def recheck(path: str | os.PathLike, *, backend: str | None = None, delta: float
         obls = policy_obligations(cert, policy)
     except BadInput as exc:
         return RecheckResult(name, "REFUSED", time.perf_counter() - t0, str(exc))
-    recorded = [r.name for r in cert.results]
-    now = [o.name for o in obls]
+    # (the time obligation is recomputed from the numbers and T, never read from the file)
+    recorded = [r.name for r in cert.results if r.kind != "time"]
+    now = [o.name for o in obls if o.kind != "time"]
     if recorded and recorded != now:
         missing = [k for k in now if k not in recorded]
         return RecheckResult(name, "REFUSED", time.perf_counter() - t0,
@@ -1345,8 +1490,14 @@ def recheck(path: str | os.PathLike, *, backend: str | None = None, delta: float
         return RecheckResult(name, "REFUSED", time.perf_counter() - t0, str(exc))
     except SolverFailure as exc:
         return RecheckResult(name, "SOLVER FAILURE", time.perf_counter() - t0, str(exc))
-    reason = "" if checked.verdict == VERIFIED else _failure_reason(checked)
+    reason = time_note(checked) if checked.verdict == VERIFIED else _failure_reason(checked)
     return RecheckResult(name, checked.verdict, time.perf_counter() - t0, reason, checked)
+
+
+def time_note(cert: Certificate) -> str:
+    """The time obligation's note of a checked certificate ("proves G within ... s, the
+    horizon T is ... s"), or ""."""
+    return next((r.reason for r in cert.results if r.kind == "time"), "")
 
 
 def _format_of(path: str | os.PathLike) -> str:
