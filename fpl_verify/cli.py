@@ -30,8 +30,42 @@ COMMANDS = [
 ]
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse, except that an option taking one value takes the next word even when it
+    starts with '-': ``--x0 -0.3,0`` and ``--lyapunov -x1+2*x2^2`` mean what they say
+    (plain argparse takes '-0.3,0' for an option and stops). A word starting with '--'
+    is still an option, and so is a short option of this parser ('-o', '-h')."""
+
+    def add_argument(self, *args, **kwargs):
+        action = super().add_argument(*args, **kwargs)
+        if action.option_strings and action.nargs is None:  # exactly one value
+            self.__dict__.setdefault("_one_value", set()).update(
+                o for o in action.option_strings if o.startswith("--"))
+        return action
+
+    def parse_known_args(self, args=None, namespace=None):
+        args = list(sys.argv[1:] if args is None else args)
+        one = getattr(self, "_one_value", set())
+        shorts = {o for o in self._option_string_actions if not o.startswith("--")}
+        out, i = [], 0
+        while i < len(args):
+            word = args[i]
+            if word == "--":
+                out += args[i:]
+                break
+            nxt = args[i + 1] if i + 1 < len(args) else None
+            if (word in one and nxt is not None and nxt.startswith("-") and nxt != "-"
+                    and not nxt.startswith("--") and nxt[:2] not in shorts):
+                out.append(f"{word}={nxt}")
+                i += 2
+                continue
+            out.append(word)
+            i += 1
+        return super().parse_known_args(out, namespace)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="fpl-verify",
         description="Learn simple feedback policies from an MPC demonstrator and prove them "
         "correct. Exit codes: 0 ok/verified, 1 counterexample, 2 inconclusive, "

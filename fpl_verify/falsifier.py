@@ -230,6 +230,13 @@ def _gradient_search(neg, z0: np.ndarray, budget: int, visited: list, to_x,
         value if math.isfinite(value) else math.nan
 
 
+def _search_note(out: SearchOutcome) -> str:
+    """The progress note of one search, in our words (scipy's message, e.g. "Optimization
+    terminated successfully.", stays in the outcome's status, out of the progress line)."""
+    cost = f"cost {out.cost:.4g}" if math.isfinite(out.cost) else "no cost"
+    return f"{cost}, {out.iterations} iterations"
+
+
 def adversarial_search(policy: Policy, starts: np.ndarray, iterations: int,
                        horizon: float | None = None):
     """Maximise the closed-loop cost over x0 in I from each start (S, n); yields SearchOutcome.
@@ -446,7 +453,7 @@ def falsify(policy: Policy, *, samples: int = 10**6, searches: int = 8, iteratio
             for out in adversarial_search(policy, starts, iterations, horizon):
                 searches_done += 1
                 iterations_used += out.iterations
-                sbar.update(1, out.status[:40])
+                sbar.update(1, _search_note(out))
                 # the iterates on the way, then the optimum: the first failing one is reported
                 Xs = np.vstack([out.iterates, out.optimum[None, :]])
                 r = run(Xs)

@@ -528,6 +528,19 @@ def _solve(An, bn, start, forced, full_rows, tol, max_iter):
 
 # ---------------------------------------------------------------- cvxpy reference
 
+INACCURATE = "Solution may be inaccurate"  # cvxpy's UserWarning for optimal_inaccurate
+
+
+def solve_quietly(prob, **options) -> None:
+    """``prob.solve(**options)`` without cvxpy's "Solution may be inaccurate" UserWarning
+    on stderr: the status (optimal_inaccurate) says it, and the caller reads the status
+    (an SDP's V is only a candidate: the backend proves it or not). Other warnings pass."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=INACCURATE, category=UserWarning)
+        prob.solve(**options)
+
 
 def mve_cvxpy(A, b, *, solver: str = "SCS", eps: float = 1e-9, max_iters: int = 200_000,
               verbose: bool = False) -> Ellipsoid:
@@ -566,7 +579,7 @@ def mve_cvxpy(A, b, *, solver: str = "SCS", eps: float = 1e-9, max_iters: int = 
     elif name == "CLARABEL":
         opts = {"tol_gap_abs": eps, "tol_gap_rel": eps, "tol_feas": eps}
     try:
-        prob.solve(solver=name, verbose=verbose, **opts)
+        solve_quietly(prob, solver=name, verbose=verbose, **opts)
     except cp.error.SolverError as exc:
         raise SolverFailure(f"MVE: cvxpy/{name} failed: {exc}") from None
     if prob.status not in ("optimal", "optimal_inaccurate") or B.value is None:

@@ -114,6 +114,24 @@ def refused_reason(f: Sequence[sp.Expr]) -> str | None:
     return None
 
 
+PIECEWISE = (sp.Min, sp.Max, sp.Abs, sp.sign, sp.Heaviside, sp.Piecewise)
+
+
+def piecewise_reason(policy) -> str | None:
+    """Why the integrator cannot take this model (None if it can): it splits the closed
+    loop only at the saturation of the inputs; abs, min or max of the dynamics or of
+    the policy's own terms would need pieces of their own."""
+    what = (("the dynamics", policy.problem.f), ("the policy", policy.raw_expressions()))
+    for where, exprs in what:
+        for e in exprs:
+            for node in sp.preorder_traversal(e):
+                if isinstance(node, PIECEWISE):
+                    name = {"Abs": "abs"}.get(type(node).__name__, type(node).__name__.lower())
+                    return (f"{name} in {where} is piecewise; the validated integrator takes "
+                            "only the inputs' saturation as pieces (use --method lyapunov)")
+    return None
+
+
 class ClosedLoop:
     """The closed loop in codac's terms, built once per process (codac objects do not
     cross process boundaries).
@@ -622,7 +640,7 @@ def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
 
     t0 = time.monotonic()
     pr = policy.problem
-    reason = refused_reason(policy.closed_loop())
+    reason = refused_reason(policy.closed_loop()) or piecewise_reason(policy)
     if reason is not None:
         return ReachResult(UNKNOWN, reason, None, settings, order, 0.0)
     workers = workers or min(4, os.cpu_count() or 1)
@@ -716,7 +734,7 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
     from .errors import SolverFailure
 
     pr = policy.problem
-    reason = refused_reason(policy.closed_loop())
+    reason = refused_reason(policy.closed_loop()) or piecewise_reason(policy)
     if reason is not None:
         return UNKNOWN, reason, 0.0
     boxes = leaves_of(tree, pr.initial_set.lo, pr.initial_set.hi)

@@ -474,7 +474,9 @@ def sdp_quadratic(policy: Policy, center: np.ndarray, A_cl: np.ndarray, points: 
     prob = cp.Problem(cp.Maximize(t), cons)
     for solver in ("CLARABEL", "SCS"):
         try:
-            prob.solve(solver=solver)
+            from .mve import solve_quietly
+
+            solve_quietly(prob, solver=solver)
         except Exception:  # noqa: BLE001 - a solver failure: try the next one
             continue
         if prob.status in ("optimal", "optimal_inaccurate") and P.value is not None:
@@ -488,6 +490,7 @@ def sdp_quadratic(policy: Policy, center: np.ndarray, A_cl: np.ndarray, points: 
                 f"inside X (best rate {float(t.value or 0):.3g})")
     Pv = 0.5 * (P.value + P.value.T)
     return Pv, float(t.value)
+
 
 
 # --- the FPU rounding mode ---------------------------------------------------------------------

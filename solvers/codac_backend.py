@@ -40,6 +40,7 @@ import queue
 import time
 from functools import reduce
 
+from fpl_verify.errors import SolverFailure
 from fpl_verify.expr import fold
 
 from .base import Backend, enclose, exact_exponent, finite_box, powers_ok, sqrt_depth
@@ -307,6 +308,11 @@ class CodacBackend(Backend):
             c = _codac()
         except Exception as exc:  # ImportError or a broken binary
             return False, f"codac does not import: {exc}"
+        try:
+            with upward():  # codac's intervals are only sound while rounding upward
+                pass
+        except SolverFailure as exc:
+            return False, str(exc)
         version = getattr(getattr(c, "version", None), "__version__", None)
         return True, f"codac {version or getattr(c, '__version__', '?')}"
 

@@ -20,6 +20,8 @@ import sys
 from contextlib import contextmanager
 from fractions import Fraction
 
+from fpl_verify.errors import SolverFailure
+
 _LIBM = None
 _UPWARD: int | None = None
 # FE_UPWARD in glibc's <fenv.h>: x86/x86-64, arm/aarch64, powerpc/mips/s390, riscv
@@ -75,12 +77,34 @@ def upward_mode() -> int | None:
     return _UPWARD
 
 
+class RoundingUnavailable(SolverFailure):
+    """The FPU cannot be switched to round-upward here: interval arithmetic would be unsound."""
+
+
+def _require_upward() -> tuple[int, int]:
+    """(the current mode, FE_UPWARD), or RoundingUnavailable naming what is missing."""
+    if _libm() is None:
+        raise RoundingUnavailable("cannot reach libm's fesetround to round upward: the "
+                                  "interval arithmetic would be unsound, so it does not run")
+    mode = upward_mode()
+    if mode is None:
+        raise RoundingUnavailable("no FE_UPWARD rounding mode found on this platform: the "
+                                  "interval arithmetic would be unsound, so it does not run")
+    return int(_libm().fegetround()), mode
+
+
 @contextmanager
 def upward():
-    """Round upward inside the block (as codac needs), the caller's mode restored after."""
-    before = get_mode()
-    set_mode(upward_mode())
+    """Round upward inside the block (as codac needs), the caller's mode restored after.
+
+    Raises :class:`RoundingUnavailable` (a solver failure) when the mode cannot be set,
+    or did not take effect: never a silent round-to-nearest interval computation."""
+    before, mode = _require_upward()
+    set_mode(mode)
     try:
+        if not _rounds_up():
+            raise RoundingUnavailable("fesetround(FE_UPWARD) did not make the FPU round "
+                                      "upward: the interval arithmetic would be unsound")
         yield
     finally:
         set_mode(before)

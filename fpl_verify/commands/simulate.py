@@ -13,8 +13,8 @@ HELP = ("simulate the saturated closed loop of a policy from one initial state (
 def configure(p) -> None:
     p.add_argument("policy", help="a policy JSON file")
     p.add_argument("--x0", required=True, metavar="A,B,...",
-                   help="initial state, comma separated, in working coordinates; write "
-                   "--x0=-1,2,... when the first entry is negative")
+                   help="initial state, comma separated, in working coordinates "
+                   "(--x0 -1,2 and --x0=-1,2 both work)")
     p.add_argument("--horizon", type=float, default=None, metavar="T",
                    help="seconds to simulate (default: the problem's horizon)")
     p.add_argument("--step", type=float, default=None, metavar="H",
