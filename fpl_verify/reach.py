@@ -614,6 +614,39 @@ def _worker_cover(lo, hi, goal, domain, horizon, settings, max_leaves, deadline)
     return cover, why
 
 
+WORKER_GRACE = 15.0  # seconds past the budget before a worker counts as stuck
+
+
+def _cover_parts(policy, order, args, workers, deadline, t0, progress) -> list:
+    """Every part's (cover, why) from ``workers`` processes, in the order of ``args``.
+
+    Every wait honours the budget (``deadline``, time.time(), plus WORKER_GRACE): a
+    worker that dies (multiprocessing.Pool would drop its task and wait forever) or
+    does not answer in time is a SolverFailure, and the workers are killed at the end."""
+    from .errors import SolverFailure
+    from .solvers.workers import WorkerError, WorkerLost, Workers, WorkerTimeout
+
+    results: dict[int, tuple] = {}
+    try:
+        with Workers(min(workers, len(args)), _worker_init, (policy, order),
+                     what="reach worker") as pool:
+            while len(results) < len(args):
+                while pool.idle and len(results) + pool.busy < len(args):
+                    k = len(results) + pool.busy
+                    pool.submit(_worker_cover, args[k], tag=k)
+                k, res = pool.wait(max(1.0, deadline - time.time()) + WORKER_GRACE)
+                results[k] = res
+                if progress:
+                    progress(f"reach: part {len(results)}/{len(args)} done, "
+                             f"{time.monotonic() - t0:.1f} s")
+    except WorkerTimeout:
+        raise SolverFailure("a reach worker process did not answer within the budget "
+                            f"(+{WORKER_GRACE:g} s); it was killed") from None
+    except (WorkerLost, WorkerError) as exc:
+        raise SolverFailure(f"the reach search failed: {exc}") from None
+    return [results[k] for k in range(len(args))]
+
+
 @dataclass(frozen=True)
 class ReachResult:
     """VERIFIED when every leaf's flowpipe reached G; else why not (with the box)."""
@@ -635,7 +668,6 @@ def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
           max_leaves: int = 4096, max_seconds: float = 600.0, workers: int | None = None,
           progress: Callable[[str], None] | None = None) -> ReachResult:
     """Search a cover of I whose every leaf's flowpipe reaches G (see the module doc)."""
-    import multiprocessing
     import os
 
     t0 = time.monotonic()
@@ -657,15 +689,7 @@ def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
             if progress:
                 progress(f"reach: part {k + 1}/{len(args)} done, {time.monotonic() - t0:.1f} s")
     else:
-        ctx = multiprocessing.get_context("fork" if "fork" in
-                                          multiprocessing.get_all_start_methods() else "spawn")
-        with ctx.Pool(workers, initializer=_worker_init, initargs=(policy, order)) as pool:
-            pending = [pool.apply_async(_worker_cover, a) for a in args]
-            for k, job in enumerate(pending):
-                results.append(job.get())
-                if progress:
-                    progress(f"reach: part {k + 1}/{len(args)} done, "
-                             f"{time.monotonic() - t0:.1f} s")
+        results = _cover_parts(policy, order, args, workers, deadline, t0, progress)
     tree: list = []
     leaves: list[Flowpipe] = []
     it = iter(results)
@@ -728,7 +752,6 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
                   workers: int | None = None, timeout: float = 600.0) -> tuple[str, str, float]:
     """Integrate every leaf of a recorded cover again: (verdict, reason, reach time).
     Raises SolverFailure when ``timeout`` seconds pass first (no verdict)."""
-    import multiprocessing
     import os
 
     from .errors import SolverFailure
@@ -751,16 +774,27 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
                 raise late
             pipes.append(_recheck_leaf(*a))
     else:
-        ctx = multiprocessing.get_context("fork" if "fork" in
-                                          multiprocessing.get_all_start_methods() else "spawn")
-        with ctx.Pool(workers, initializer=_worker_init, initargs=(policy, order)) as pool:
-            job = pool.map_async(_recheck_leaf_packed, args,
-                                 chunksize=max(1, len(args) // (8 * workers)))
-            try:
-                pipes = job.get(timeout=max(0.01, deadline - time.monotonic()))
-            except multiprocessing.TimeoutError:
-                pool.terminate()
-                raise late from None
+        from .solvers.workers import WorkerError, WorkerLost, Workers, WorkerTimeout
+
+        # chunks of leaves; every wait bounded by the deadline (a dead worker is a
+        # solver failure at once, not a wait for the whole timeout)
+        size = max(1, len(args) // (8 * workers))
+        chunks = [args[i:i + size] for i in range(0, len(args), size)]
+        done: dict[int, list] = {}
+        try:
+            with Workers(workers, _worker_init, (policy, order),
+                         what="reach worker") as pool:
+                while len(done) < len(chunks):
+                    while pool.idle and len(done) + pool.busy < len(chunks):
+                        k = len(done) + pool.busy
+                        pool.submit(_recheck_leaves, (chunks[k],), tag=k)
+                    k, out = pool.wait(max(0.01, deadline - time.monotonic()))
+                    done[k] = out
+        except WorkerTimeout:
+            raise late from None
+        except (WorkerLost, WorkerError) as exc:
+            raise SolverFailure(f"the reach re-check failed: {exc}") from None
+        pipes = [p for k in range(len(chunks)) for p in done[k]]
     bad = [p for p in pipes if not p.reached]
     if bad:
         p = bad[0]
@@ -770,5 +804,5 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
     return VERIFIED, "", max(p.time for p in pipes)
 
 
-def _recheck_leaf_packed(a):
-    return _recheck_leaf(*a)
+def _recheck_leaves(chunk):
+    return [_recheck_leaf(*a) for a in chunk]

@@ -44,7 +44,6 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -541,8 +540,8 @@ def _solve_one(backend_name: str, query: Query, delta: float, timeout: float) ->
         from .solvers.rounding import get_mode, set_mode
 
         before = get_mode()
-        try:
-            be = get_backend("codac", processes=1)
+        try:  # the worker process is the isolation: no child of its own
+            be = get_backend("codac", processes=1, isolate=False)
         finally:
             set_mode(before)
     else:
@@ -622,6 +621,8 @@ def _work_split(backend: str, obls: Sequence[Obligation], workers: int | None,
     return max(1, int(workers)), max(1, int(split))
 
 
+WORKER_GRACE = 15.0  # seconds past a query's timeout before its worker counts as stuck
+
 INTERVAL_BACKENDS = ("codac", "dreal")  # they take a decrease query over the level shell
 
 
@@ -683,30 +684,43 @@ def solve_obligations(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND
 
     answers: dict[int, list[tuple[Query, Answer]]] = {}
 
-    def record(k: int, q: Query, a: Answer) -> None:
+    def report(k: int, a: Answer) -> None:
         if _crashed(a, backend):
             raise SolverFailure(f"{obls[k].name}: {a.reason}")
-        answers.setdefault(k, []).append((q, a))
         if progress:
             progress(f"{obls[k].name}: {a.status} ({a.seconds:.2f}s)")
 
-    if workers > 1 and len(jobs) > 1:
-        import multiprocessing as mp
+    def record(k: int, q: Query, a: Answer) -> None:
+        report(k, a)
+        answers.setdefault(k, []).append((q, a))
 
-        ctx = mp.get_context("fork") if hasattr(os, "fork") else None
+    if workers > 1 and len(jobs) > 1:
+        from .solvers.workers import WorkerLost, Workers, WorkerTimeout
+
+        # longest first: decrease queries before the cheap ones
+        order = sorted(range(len(jobs)), key=lambda j: obls[jobs[j][0]].kind != "decrease")
+        got: dict[int, Answer] = {}
+        # Every wait is bounded (a worker that dies or stops is a solver failure, never a
+        # hang), and the workers are killed with their own children at the end. Not
+        # daemonic: a cvc5 or dReal worker runs its solver in a killable child.
         try:
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-                # longest first: decrease queries before the cheap ones
-                order = sorted(range(len(jobs)), key=lambda j: obls[jobs[j][0]].kind != "decrease")
-                futures = [(jobs[j], pool.submit(_solve_one, backend, jobs[j][1], delta,
-                                                 timeout)) for j in order]
-                for (k, q), fut in futures:
-                    record(k, q, fut.result())
-        except SolverFailure:
-            raise
-        except Exception as exc:  # a worker died: not a verdict
-            raise SolverFailure(f"a {backend} worker process failed: "
-                                f"{type(exc).__name__}: {exc}") from None
+            with Workers(min(workers, len(jobs)), daemon=False, own_group=True,
+                         what=f"{backend} worker") as pool:
+                while len(got) < len(order):
+                    while pool.idle and len(got) + pool.busy < len(order):
+                        j = order[len(got) + pool.busy]
+                        pool.submit(_solve_one, (backend, jobs[j][1], delta, timeout), tag=j)
+                    j, a = pool.wait(timeout + WORKER_GRACE)
+                    got[j] = a
+                    report(jobs[j][0], a)  # progress (or a crash) as they come
+        except WorkerTimeout:
+            raise SolverFailure(f"a {backend} worker process did not answer within "
+                                f"{timeout:g} s + {WORKER_GRACE:g} s; it was killed") from None
+        except (WorkerLost, RuntimeError) as exc:  # a worker died: not a verdict
+            raise SolverFailure(f"a {backend} worker process failed: {exc}") from None
+        for j in order:  # in a fixed order, whatever the order of arrival
+            k, q = jobs[j]
+            answers.setdefault(k, []).append((q, got[j]))
     else:
         for k, q in jobs:
             record(k, q, solve_guarded(be, q, delta=delta, timeout=timeout))

@@ -36,9 +36,10 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-import queue
 import time
 from functools import reduce
+
+import sympy as sp
 
 from fpl_verify.errors import SolverFailure
 from fpl_verify.expr import fold
@@ -46,6 +47,7 @@ from fpl_verify.expr import fold
 from .base import Backend, enclose, exact_exponent, finite_box, powers_ok, sqrt_depth
 from .query import CANDIDATE, UNKNOWN, UNSAT, Answer, Query
 from .rounding import import_codac, upward
+from .workers import Workers, WorkerTimeout, call_isolated
 
 # A box crossing process boundaries: ((lo, hi) per variable, depth).
 WireBox = tuple[tuple[tuple[float, float], ...], int]
@@ -88,9 +90,13 @@ class Compiled:
                 continue  # otherwise it cannot remove any box
             g = c.AnalyticFunction([X], e)
             self.functions.append((k, g, allowed))
-            if forms in ("both", "natural"):
+            # codac 2.1.2's natural-form contractor segfaults on every expression with a
+            # log (even where its argument is positive): such a constraint gets the
+            # centred form only (dropping a contractor is sound: it only prunes less)
+            natural = forms in ("both", "natural") and natural_form_safe(con.expr)
+            if natural:
                 self.contractors.append(c.CtcInverse(g, allowed, False))
-            if forms in ("both", "centred"):
+            if forms in ("both", "centred") or not natural:
                 self.contractors.append(c.CtcInverse(g, allowed, True))
         bounds = []
         for a, b in zip(query.lower, query.upper):
@@ -123,6 +129,11 @@ class Compiled:
                 if y.is_empty() or not _strictly_holds(y, self.relations[k]):
                     return False
         return True
+
+
+def natural_form_safe(expr) -> bool:
+    """False where codac's natural-form contractor crashes: any expression with a log."""
+    return not expr.has(sp.log)
 
 
 def codac_ops(c) -> dict:
@@ -263,9 +274,13 @@ def _worker_run(boxes, delta, stop_at, wanted, patience):
     return search(_WORKER, boxes, delta, stop_at, wanted, patience)
 
 
-def _pool_context():
-    methods = multiprocessing.get_all_start_methods()
-    return multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+def _solve_isolated(options: dict, query: Query, delta: float, timeout: float) -> Answer:
+    """The search, in the isolated child process (see :meth:`CodacBackend._solve`)."""
+    return CodacBackend(**options, isolate=False)._solve(query, delta, timeout)
+
+
+ISOLATION_GRACE = 10.0  # seconds past the timeout before the isolated child is killed
+WORKER_GRACE = 5.0  # seconds past the deadline before a pool worker counts as stuck
 
 
 class CodacBackend(Backend):
@@ -276,7 +291,10 @@ class CodacBackend(Backend):
     candidates whose midpoint is a certified real solution, which are returned first),
     ``forms`` ('both', 'natural' or 'centred' contractors),
     ``parallel_after`` (seconds of sequential search before the pool starts),
-    ``slice_seconds`` (length of one pool task)."""
+    ``slice_seconds`` (length of one pool task), ``isolate`` (run the search in a
+    persistent child process, :func:`.workers.call_isolated`: codac crashes in native
+    code on some queries -- its natural-form contractor on any log segfaulted, codac
+    2.1.2 -- and a crash must be a solver failure, not the end of the toolkit)."""
 
     name = "codac"
     sound = True
@@ -290,6 +308,7 @@ class CodacBackend(Backend):
         forms: str = "both",
         parallel_after: float = 0.5,
         slice_seconds: float = 0.5,
+        isolate: bool = True,
     ):
         if forms not in ("both", "natural", "centred"):
             raise ValueError("forms must be 'both', 'natural' or 'centred'")
@@ -301,6 +320,12 @@ class CodacBackend(Backend):
         self.forms = forms
         self.parallel_after = float(parallel_after)
         self.slice_seconds = float(slice_seconds)
+        self.isolate = bool(isolate)
+
+    def _options(self) -> dict:
+        return {"processes": self.processes, "max_candidates": self.max_candidates,
+                "patience": self.patience, "forms": self.forms,
+                "parallel_after": self.parallel_after, "slice_seconds": self.slice_seconds}
 
     @classmethod
     def available(cls) -> tuple[bool, str]:
@@ -322,6 +347,17 @@ class CodacBackend(Backend):
         return powers_ok(query) or finite_box(query)
 
     def _solve(self, query: Query, delta: float, timeout: float) -> Answer:
+        if self.isolate and not multiprocessing.current_process().daemon:
+            try:
+                return call_isolated(_solve_isolated, (self._options(), query, delta, timeout),
+                                     timeout + ISOLATION_GRACE, what="codac")
+            except WorkerTimeout:
+                return Answer(UNKNOWN, self.name, reason=f"timeout after {timeout:g} s (the "
+                              "codac process did not answer; it was killed)")
+        return self._search(query, delta, timeout)
+
+    def _search(self, query: Query, delta: float, timeout: float) -> Answer:
+        """The search in this process."""
         start = time.monotonic()
         deadline = start + timeout
         compiled = Compiled(query, self.forms)
@@ -360,8 +396,11 @@ class CodacBackend(Backend):
                           reason=f"delta-sat box of width <= {delta:g}", stats=stats,
                           candidates=tuple((p, b) for p, b, _ in rest))
         if work or incomplete:
+            stuck = ("; a worker process did not answer and was killed"
+                     if stats.get("stuck_workers") else "")
             return Answer(UNKNOWN, self.name, reason=f"timeout after {timeout:g} s "
-                          f"({stats['boxes']} boxes explored, {len(work)} open)", stats=stats)
+                          f"({stats['boxes']} boxes explored, {len(work)} open{stuck})",
+                          stats=stats)
         return Answer(UNSAT, self.name, reason="every box was contracted away", stats=stats)
 
     def _parallel(self, query, compiled, work, delta, deadline, stats, have):
@@ -375,14 +414,13 @@ class CodacBackend(Backend):
             return result["open"], result["candidates"], False
         procs = self.processes
         stats["processes"] = procs
-        done: queue.Queue = queue.Queue()
         found = []
-        in_flight = 0
-        pool = _pool_context().Pool(procs, initializer=_worker_init,
-                                    initargs=(query, self.forms))
-        try:
+        # Every wait is bounded: a worker that dies is a WorkerLost (a solver failure),
+        # one that does not answer by the deadline (stopped, stuck in native code) ends
+        # the search as a timeout; close() SIGKILLs them all, a stopped one included.
+        with Workers(procs, _worker_init, (query, self.forms), what="codac worker") as pool:
             while True:
-                while work and in_flight < procs:
+                while work and pool.idle:
                     # every procs-th box (DFS stacks hold small boxes first, big ones
                     # last: interleave them); the rest waits for the next free worker.
                     # A task returns what it did not finish within its slice.
@@ -391,28 +429,22 @@ class CodacBackend(Backend):
                     stop = min(deadline, time.monotonic() + self.slice_seconds)
                     got = have + found
                     need = max(1, wanted - sum(c[2] for c in got))
-                    pool.apply_async(_worker_run, (chunk, delta, stop, need,
-                                                   max(0, wanted + patience - len(got) - need)),
-                                     callback=done.put, error_callback=done.put)
-                    in_flight += 1
-                if in_flight == 0:
+                    pool.submit(_worker_run, (chunk, delta, stop, need,
+                                              max(0, wanted + patience - len(got) - need)))
+                if pool.busy == 0:
                     break
                 try:
-                    res = done.get(timeout=max(1.0, deadline - time.monotonic() + 5.0))
-                except queue.Empty:
-                    raise RuntimeError("a codac worker process did not answer") from None
-                in_flight -= 1
-                if isinstance(res, BaseException):
-                    raise RuntimeError(f"a codac worker failed: {res!r}") from res
+                    _, res = pool.wait(max(1.0, deadline - time.monotonic() + WORKER_GRACE))
+                except WorkerTimeout:
+                    stats["stuck_workers"] = pool.busy
+                    return work, found, True
                 _merge(stats, res)
                 found += res["candidates"]
                 work = res["open"] + work
                 if _enough(have + found, wanted, patience) or time.monotonic() >= deadline:
                     break
-        finally:
-            pool.terminate()
-            pool.join()
-        return work, found, in_flight > 0
+            abandoned = pool.busy > 0
+        return work, found, abandoned
 
 
 def _enough(candidates, wanted: int, patience: int) -> bool:
