@@ -39,8 +39,7 @@ class Parser(argparse.ArgumentParser):
     def add_argument(self, *args, **kwargs):
         action = super().add_argument(*args, **kwargs)
         if action.option_strings and action.nargs is None:  # exactly one value
-            self.__dict__.setdefault("_one_value", set()).update(
-                o for o in action.option_strings if o.startswith("--"))
+            self.__dict__.setdefault("_one_value", set()).update(action.option_strings)
         return action
 
     def parse_known_args(self, args=None, namespace=None):
@@ -56,7 +55,8 @@ class Parser(argparse.ArgumentParser):
             nxt = args[i + 1] if i + 1 < len(args) else None
             if (word in one and nxt is not None and nxt.startswith("-") and nxt != "-"
                     and not nxt.startswith("--") and nxt[:2] not in shorts):
-                out.append(f"{word}={nxt}")
+                # '--opt=value', '-ovalue': argparse takes either as that option's value
+                out.append(f"{word}={nxt}" if word.startswith("--") else word + nxt)
                 i += 2
                 continue
             out.append(word)
