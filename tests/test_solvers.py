@@ -301,8 +301,10 @@ def test_rounding_mode_is_upward_inside_codac_and_restored_after(monkeypatch):
         with upward():
             third = codac_module.Interval(1.0) / codac_module.Interval(3.0)
         assert Fraction(third.lb()) < Fraction(1, 3) < Fraction(third.ub())
-        assert codac().solve(POLYNOMIAL["disk misses line"][0]).status == UNSAT
+        # in this process (the probe is here; by default the search runs in a child)
+        assert codac(isolate=False).solve(POLYNOMIAL["disk misses line"][0]).status == UNSAT
         assert seen and set(seen) == {upward_mode()}
+        assert codac().solve(POLYNOMIAL["disk misses line"][0]).status == UNSAT  # isolated
         assert get_mode() == nearest  # the caller's mode, restored
     finally:
         set_mode(caller)
@@ -405,15 +407,20 @@ def test_constant_constraints():
 
 
 def test_backend_exception_becomes_unknown(monkeypatch):
-    from fpl_verify.solvers import codac_backend
+    from fpl_verify.solvers import codac_backend, workers
 
     def broken(*args, **kwargs):
         raise RuntimeError("codac said something odd")
 
     monkeypatch.setattr(codac_backend, "Compiled", broken)
-    a = codac().solve(POLYNOMIAL["cubic none"][0])
-    assert a.status == UNKNOWN and a.reason.startswith("codac failed:")
-    assert "something odd" in a.reason
+    workers.shutdown_isolated()  # the next isolated child is forked with the patch
+    try:
+        for a in (codac(isolate=False).solve(POLYNOMIAL["cubic none"][0]),
+                  codac().solve(POLYNOMIAL["cubic none"][0])):
+            assert a.status == UNKNOWN and a.reason.startswith("codac failed:")
+            assert "something odd" in a.reason
+    finally:
+        workers.shutdown_isolated()
 
 
 def test_codac_refuses_unbounded_box():
