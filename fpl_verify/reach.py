@@ -667,7 +667,10 @@ class ReachResult:
 def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
           max_leaves: int = 4096, max_seconds: float = 600.0, workers: int | None = None,
           progress: Callable[[str], None] | None = None) -> ReachResult:
-    """Search a cover of I whose every leaf's flowpipe reaches G (see the module doc)."""
+    """Search a cover of I whose every leaf's flowpipe reaches G (see the module doc).
+    The integration runs in worker processes (one with ``workers=1``): a crash in codac
+    is a SolverFailure, not the end of the caller."""
+    import multiprocessing
     import os
 
     t0 = time.monotonic()
@@ -682,7 +685,7 @@ def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
     args = [(lo, hi, pr.goal_set, pr.domain, float(pr.horizon), settings, per_part, deadline)
             for lo, hi in parts]
     results = []
-    if workers == 1:
+    if multiprocessing.current_process().daemon:  # may not start processes: here
         _worker_init(policy, order)
         for k, a in enumerate(args):
             results.append(_worker_cover(*a))
@@ -752,6 +755,7 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
                   workers: int | None = None, timeout: float = 600.0) -> tuple[str, str, float]:
     """Integrate every leaf of a recorded cover again: (verdict, reason, reach time).
     Raises SolverFailure when ``timeout`` seconds pass first (no verdict)."""
+    import multiprocessing
     import os
 
     from .errors import SolverFailure
@@ -767,7 +771,7 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
     late = SolverFailure(f"the reach re-check ran out of time ({timeout:g} s, "
                          f"{len(args)} leaves); give more with --timeout")
     pipes = []
-    if workers <= 1:
+    if multiprocessing.current_process().daemon:  # may not start processes: here
         _worker_init(policy, order)
         for a in args:
             if time.monotonic() > deadline:

@@ -242,16 +242,17 @@ def test_a_stopped_verifier_worker_is_a_solver_failure(bounded, monkeypatch, duf
     assert r.verdict == "SOLVER FAILURE" and "SIGKILL" in r.reason, r.line()
 
 
-@pytest.mark.parametrize("hook", ["kill", "stop"])
+@pytest.mark.parametrize("hook, n", [("kill", "2"), ("stop", "2"), ("kill", "1")])
 def test_a_lost_reach_worker_is_exit_4_in_one_line(bounded, monkeypatch, duffing_files, capsys,
-                                                    hook):
-    """multiprocessing.Pool dropped the dead worker's task and waited forever."""
+                                                    hook, n):
+    """multiprocessing.Pool dropped the dead worker's task and waited forever (and with
+    one worker, a crash in the integrator took the CLI down)."""
     monkeypatch.setattr(reach, "_worker_cover", _kill_self if hook == "kill" else _stop_self)
     monkeypatch.setattr(reach, "WORKER_GRACE", 0.5)
     policy = duffing_files / "duffing.policy.json"
     capsys.readouterr()
     code = cli.main(["check", str(policy), "--method", "reach", "--samples", "0",
-                     "--searches", "0", "--workers", "2", "--reach-seconds", "2", "--quiet"])
+                     "--searches", "0", "--workers", n, "--reach-seconds", "2", "--quiet"])
     cap = capsys.readouterr()
     assert code == 4, (cap.out, cap.err)
     assert len(cap.err.strip().splitlines()) == 1 and "reach" in cap.err, cap.err
@@ -263,8 +264,9 @@ def test_a_lost_reach_recheck_worker_is_a_solver_failure(bounded, monkeypatch, d
     from fpl_verify.verifier import recheck
 
     monkeypatch.setattr(reach, "_recheck_leaves", _kill_self)
-    r = recheck(duffing_files / "duffing.reach.json", workers=2, timeout=600)
-    assert r.verdict == "SOLVER FAILURE" and "SIGKILL" in r.reason, r.line()
+    for n in (2, 1):
+        r = recheck(duffing_files / "duffing.reach.json", workers=n, timeout=600)
+        assert r.verdict == "SOLVER FAILURE" and "SIGKILL" in r.reason, r.line()
 
 
 def test_workers_report_death_timeout_and_errors(bounded):
