@@ -528,17 +528,21 @@ def _solve(An, bn, start, forced, full_rows, tol, max_iter):
 
 # ---------------------------------------------------------------- cvxpy reference
 
-INACCURATE = "Solution may be inaccurate"  # cvxpy's UserWarning for optimal_inaccurate
+# cvxpy's UserWarnings that only repeat the status (optimal_inaccurate,
+# infeasible_or_unbounded), as regular expressions matched at the message's start
+STATUS_WARNINGS = ("Solution may be inaccurate", r"\s*The problem is either infeasible or "
+                   "unbounded")
 
 
 def solve_quietly(prob, **options) -> None:
-    """``prob.solve(**options)`` without cvxpy's "Solution may be inaccurate" UserWarning
-    on stderr: the status (optimal_inaccurate) says it, and the caller reads the status
-    (an SDP's V is only a candidate: the backend proves it or not). Other warnings pass."""
+    """``prob.solve(**options)`` without the UserWarnings of STATUS_WARNINGS on stderr:
+    the status says the same, and every caller reads it (an SDP's V is only a
+    candidate: the backend proves it or not). Every other warning passes."""
     import warnings
 
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=INACCURATE, category=UserWarning)
+        for message in STATUS_WARNINGS:
+            warnings.filterwarnings("ignore", message=message, category=UserWarning)
         prob.solve(**options)
 
 

@@ -397,19 +397,25 @@ def test_check_output_has_no_library_chatter(duffing_files):
         assert chatter not in r.stderr, r.stderr
 
 
-def test_solve_quietly_hides_only_the_inaccurate_solution_warning():
+def test_solve_quietly_hides_only_the_status_warnings():
+    """cvxpy warns "Solution may be inaccurate" (a UserWarning) on an optimal_inaccurate
+    SDP, as the verifier's SCS fallback can give; the status says it already."""
+    import cvxpy as cp
+
     from fpl_verify.mve import solve_quietly
 
-    class Prob:
-        def __init__(self, message):
-            self.message = message
+    P, t = cp.Variable((3, 3), PSD=True), cp.Variable()
+    A = np.array([[-1.0, 2.0, 0.0], [0.0, -1.0, 1.0], [0.0, 0.0, -2.0]])
+    prob = cp.Problem(cp.Maximize(t), [A.T @ P + P @ A << -t * np.eye(3), cp.trace(P) <= 1])
 
+    class Other:
         def solve(self, **options):
-            warnings.warn(self.message, UserWarning, stacklevel=1)
+            warnings.warn("something else", UserWarning, stacklevel=1)
 
     with warnings.catch_warnings(record=True) as seen:
         warnings.simplefilter("always")
-        solve_quietly(Prob("Solution may be inaccurate. Try another solver."))
-        assert not seen
-        solve_quietly(Prob("something else"))
+        solve_quietly(prob, solver="SCS", max_iters=3)
+        assert prob.status == "optimal_inaccurate"  # the case the warning is about
+        assert not seen, [str(w.message) for w in seen]
+        solve_quietly(Other())
         assert [str(w.message) for w in seen] == ["something else"]
