@@ -528,6 +528,23 @@ def _solve(An, bn, start, forced, full_rows, tol, max_iter):
 
 # ---------------------------------------------------------------- cvxpy reference
 
+# cvxpy's UserWarnings that only repeat the status (optimal_inaccurate,
+# infeasible_or_unbounded), as regular expressions matched at the message's start
+STATUS_WARNINGS = ("Solution may be inaccurate", r"\s*The problem is either infeasible or "
+                   "unbounded")
+
+
+def solve_quietly(prob, **options) -> None:
+    """``prob.solve(**options)`` without the UserWarnings of STATUS_WARNINGS on stderr:
+    the status says the same, and every caller reads it (an SDP's V is only a
+    candidate: the backend proves it or not). Every other warning passes."""
+    import warnings
+
+    with warnings.catch_warnings():
+        for message in STATUS_WARNINGS:
+            warnings.filterwarnings("ignore", message=message, category=UserWarning)
+        prob.solve(**options)
+
 
 def mve_cvxpy(A, b, *, solver: str = "SCS", eps: float = 1e-9, max_iters: int = 200_000,
               verbose: bool = False) -> Ellipsoid:
@@ -566,7 +583,7 @@ def mve_cvxpy(A, b, *, solver: str = "SCS", eps: float = 1e-9, max_iters: int = 
     elif name == "CLARABEL":
         opts = {"tol_gap_abs": eps, "tol_gap_rel": eps, "tol_feas": eps}
     try:
-        prob.solve(solver=name, verbose=verbose, **opts)
+        solve_quietly(prob, solver=name, verbose=verbose, **opts)
     except cp.error.SolverError as exc:
         raise SolverFailure(f"MVE: cvxpy/{name} failed: {exc}") from None
     if prob.status not in ("optimal", "optimal_inaccurate") or B.value is None:

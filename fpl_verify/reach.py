@@ -140,6 +140,24 @@ def divisors_reason(policy, timeout: float = 60.0) -> str | None:
     return None
 
 
+PIECEWISE = (sp.Min, sp.Max, sp.Abs, sp.sign, sp.Heaviside, sp.Piecewise)
+
+
+def piecewise_reason(policy) -> str | None:
+    """Why the integrator cannot take this model (None if it can): it splits the closed
+    loop only at the saturation of the inputs; abs, min or max of the dynamics or of
+    the policy's own terms would need pieces of their own."""
+    what = (("the dynamics", policy.problem.f), ("the policy", policy.raw_expressions()))
+    for where, exprs in what:
+        for e in exprs:
+            for node in sp.preorder_traversal(e):
+                if isinstance(node, PIECEWISE):
+                    name = {"Abs": "abs"}.get(type(node).__name__, type(node).__name__.lower())
+                    return (f"{name} in {where} is piecewise; the validated integrator takes "
+                            "only the inputs' saturation as pieces (use --method lyapunov)")
+    return None
+
+
 class ClosedLoop:
     """The closed loop in codac's terms, built once per process (codac objects do not
     cross process boundaries).
@@ -623,6 +641,39 @@ def _worker_cover(lo, hi, goal, domain, horizon, settings, max_leaves, deadline)
     return cover, why
 
 
+WORKER_GRACE = 15.0  # seconds past the budget before a worker counts as stuck
+
+
+def _cover_parts(policy, order, args, workers, deadline, t0, progress) -> list:
+    """Every part's (cover, why) from ``workers`` processes, in the order of ``args``.
+
+    Every wait honours the budget (``deadline``, time.time(), plus WORKER_GRACE): a
+    worker that dies (multiprocessing.Pool would drop its task and wait forever) or
+    does not answer in time is a SolverFailure, and the workers are killed at the end."""
+    from .errors import SolverFailure
+    from .solvers.workers import WorkerError, WorkerLost, Workers, WorkerTimeout
+
+    results: dict[int, tuple] = {}
+    try:
+        with Workers(min(workers, len(args)), _worker_init, (policy, order),
+                     what="reach worker") as pool:
+            while len(results) < len(args):
+                while pool.idle and len(results) + pool.busy < len(args):
+                    k = len(results) + pool.busy
+                    pool.submit(_worker_cover, args[k], tag=k)
+                k, res = pool.wait(max(1.0, deadline - time.time()) + WORKER_GRACE)
+                results[k] = res
+                if progress:
+                    progress(f"reach: part {len(results)}/{len(args)} done, "
+                             f"{time.monotonic() - t0:.1f} s")
+    except WorkerTimeout:
+        raise SolverFailure("a reach worker process did not answer within the budget "
+                            f"(+{WORKER_GRACE:g} s); it was killed") from None
+    except (WorkerLost, WorkerError) as exc:
+        raise SolverFailure(f"the reach search failed: {exc}") from None
+    return [results[k] for k in range(len(args))]
+
+
 @dataclass(frozen=True)
 class ReachResult:
     """VERIFIED when every leaf's flowpipe reached G; else why not (with the box)."""
@@ -655,7 +706,9 @@ def time_text(reach_time: float, horizon: float) -> str:
 def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
           max_leaves: int = 4096, max_seconds: float = 600.0, workers: int | None = None,
           progress: Callable[[str], None] | None = None) -> ReachResult:
-    """Search a cover of I whose every leaf's flowpipe reaches G (see the module doc)."""
+    """Search a cover of I whose every leaf's flowpipe reaches G (see the module doc).
+    The integration runs in worker processes (one with ``workers=1``): a crash in codac
+    is a SolverFailure, not the end of the caller."""
     import multiprocessing
     import os
 
@@ -663,7 +716,8 @@ def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
     pr = policy.problem
     from .definedness import policy_expressions
 
-    reason = refused_reason(policy_expressions(policy)) or divisors_reason(policy)
+    reason = (refused_reason(policy_expressions(policy)) or piecewise_reason(policy)
+              or divisors_reason(policy))
     if reason is not None:
         return ReachResult(UNKNOWN, reason, None, settings, order, time.monotonic() - t0)
     workers = workers or min(4, os.cpu_count() or 1)
@@ -673,22 +727,14 @@ def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
     args = [(lo, hi, pr.goal_set, pr.domain, float(pr.horizon), settings, per_part, deadline)
             for lo, hi in parts]
     results = []
-    if workers == 1:
+    if multiprocessing.current_process().daemon:  # may not start processes: here
         _worker_init(policy, order)
         for k, a in enumerate(args):
             results.append(_worker_cover(*a))
             if progress:
                 progress(f"reach: part {k + 1}/{len(args)} done, {time.monotonic() - t0:.1f} s")
     else:
-        ctx = multiprocessing.get_context("fork" if "fork" in
-                                          multiprocessing.get_all_start_methods() else "spawn")
-        with ctx.Pool(workers, initializer=_worker_init, initargs=(policy, order)) as pool:
-            pending = [pool.apply_async(_worker_cover, a) for a in args]
-            for k, job in enumerate(pending):
-                results.append(job.get())
-                if progress:
-                    progress(f"reach: part {k + 1}/{len(args)} done, "
-                             f"{time.monotonic() - t0:.1f} s")
+        results = _cover_parts(policy, order, args, workers, deadline, t0, progress)
     tree: list = []
     leaves: list[Flowpipe] = []
     it = iter(results)
@@ -764,7 +810,8 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
     pr = policy.problem
     from .definedness import policy_expressions
 
-    reason = refused_reason(policy_expressions(policy)) or divisors_reason(policy)
+    reason = (refused_reason(policy_expressions(policy)) or piecewise_reason(policy)
+              or divisors_reason(policy))
     if reason is not None:
         return UNKNOWN, reason, 0.0
     boxes = leaves_of(tree, pr.initial_set.lo, pr.initial_set.hi)
@@ -774,23 +821,34 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
     late = SolverFailure(f"the reach re-check ran out of time ({timeout:g} s, "
                          f"{len(args)} leaves); give more with --timeout")
     pipes = []
-    if workers <= 1:
+    if multiprocessing.current_process().daemon:  # may not start processes: here
         _worker_init(policy, order)
         for a in args:
             if time.monotonic() > deadline:
                 raise late
             pipes.append(_recheck_leaf(*a))
     else:
-        ctx = multiprocessing.get_context("fork" if "fork" in
-                                          multiprocessing.get_all_start_methods() else "spawn")
-        with ctx.Pool(workers, initializer=_worker_init, initargs=(policy, order)) as pool:
-            job = pool.map_async(_recheck_leaf_packed, args,
-                                 chunksize=max(1, len(args) // (8 * workers)))
-            try:
-                pipes = job.get(timeout=max(0.01, deadline - time.monotonic()))
-            except multiprocessing.TimeoutError:
-                pool.terminate()
-                raise late from None
+        from .solvers.workers import WorkerError, WorkerLost, Workers, WorkerTimeout
+
+        # chunks of leaves; every wait bounded by the deadline (a dead worker is a
+        # solver failure at once, not a wait for the whole timeout)
+        size = max(1, len(args) // (8 * workers))
+        chunks = [args[i:i + size] for i in range(0, len(args), size)]
+        done: dict[int, list] = {}
+        try:
+            with Workers(workers, _worker_init, (policy, order),
+                         what="reach worker") as pool:
+                while len(done) < len(chunks):
+                    while pool.idle and len(done) + pool.busy < len(chunks):
+                        k = len(done) + pool.busy
+                        pool.submit(_recheck_leaves, (chunks[k],), tag=k)
+                    k, out = pool.wait(max(0.01, deadline - time.monotonic()))
+                    done[k] = out
+        except WorkerTimeout:
+            raise late from None
+        except (WorkerLost, WorkerError) as exc:
+            raise SolverFailure(f"the reach re-check failed: {exc}") from None
+        pipes = [p for k in range(len(chunks)) for p in done[k]]
     # integrate() stops at the horizon; a leaf past it is never proved (checked again here:
     # the times the file records are never read, only these recomputed ones)
     bad = [p for p in pipes if not p.reached or not p.time <= float(pr.horizon)]
@@ -802,5 +860,5 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
     return VERIFIED, "", max(p.time for p in pipes)
 
 
-def _recheck_leaf_packed(a):
-    return _recheck_leaf(*a)
+def _recheck_leaves(chunk):
+    return [_recheck_leaf(*a) for a in chunk]

@@ -49,7 +49,6 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -515,7 +514,9 @@ def sdp_quadratic(policy: Policy, center: np.ndarray, A_cl: np.ndarray, points: 
     prob = cp.Problem(cp.Maximize(t), cons)
     for solver in ("CLARABEL", "SCS"):
         try:
-            prob.solve(solver=solver)
+            from .mve import solve_quietly
+
+            solve_quietly(prob, solver=solver)
         except Exception:  # noqa: BLE001 - a solver failure: try the next one
             continue
         if prob.status in ("optimal", "optimal_inaccurate") and P.value is not None:
@@ -529,6 +530,7 @@ def sdp_quadratic(policy: Policy, center: np.ndarray, A_cl: np.ndarray, points: 
                 f"inside X (best rate {float(t.value or 0):.3g})")
     Pv = 0.5 * (P.value + P.value.T)
     return Pv, float(t.value)
+
 
 
 # --- the FPU rounding mode ---------------------------------------------------------------------
@@ -579,8 +581,8 @@ def _solve_one(backend_name: str, query: Query, delta: float, timeout: float) ->
         from .solvers.rounding import get_mode, set_mode
 
         before = get_mode()
-        try:
-            be = get_backend("codac", processes=1)
+        try:  # the worker process is the isolation: no child of its own
+            be = get_backend("codac", processes=1, isolate=False)
         finally:
             set_mode(before)
     else:
@@ -659,6 +661,8 @@ def _work_split(backend: str, obls: Sequence[Obligation], workers: int | None,
         split = 4 * workers if workers > 1 else 1
     return max(1, int(workers)), max(1, int(split))
 
+
+WORKER_GRACE = 15.0  # seconds past a query's timeout before its worker counts as stuck
 
 INTERVAL_BACKENDS = ("codac", "dreal")  # they take a decrease query over the level shell
 
@@ -771,30 +775,43 @@ def _solve_batch(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND, *,
 
     answers: dict[int, list[tuple[Query, Answer]]] = {}
 
-    def record(k: int, q: Query, a: Answer) -> None:
+    def report(k: int, a: Answer) -> None:
         if _crashed(a, backend):
             raise SolverFailure(f"{obls[k].name}: {a.reason}")
-        answers.setdefault(k, []).append((q, a))
         if progress:
             progress(f"{obls[k].name}: {a.status} ({a.seconds:.2f}s)")
 
-    if workers > 1 and len(jobs) > 1:
-        import multiprocessing as mp
+    def record(k: int, q: Query, a: Answer) -> None:
+        report(k, a)
+        answers.setdefault(k, []).append((q, a))
 
-        ctx = mp.get_context("fork") if hasattr(os, "fork") else None
+    if workers > 1 and len(jobs) > 1:
+        from .solvers.workers import WorkerLost, Workers, WorkerTimeout
+
+        # longest first: decrease queries before the cheap ones
+        order = sorted(range(len(jobs)), key=lambda j: obls[jobs[j][0]].kind != "decrease")
+        got: dict[int, Answer] = {}
+        # Every wait is bounded (a worker that dies or stops is a solver failure, never a
+        # hang), and the workers are killed with their own children at the end. Not
+        # daemonic: a cvc5 or dReal worker runs its solver in a killable child.
         try:
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-                # longest first: decrease queries before the cheap ones
-                order = sorted(range(len(jobs)), key=lambda j: obls[jobs[j][0]].kind != "decrease")
-                futures = [(jobs[j], pool.submit(_solve_one, backend, jobs[j][1], delta,
-                                                 timeout)) for j in order]
-                for (k, q), fut in futures:
-                    record(k, q, fut.result())
-        except SolverFailure:
-            raise
-        except Exception as exc:  # a worker died: not a verdict
-            raise SolverFailure(f"a {backend} worker process failed: "
-                                f"{type(exc).__name__}: {exc}") from None
+            with Workers(min(workers, len(jobs)), daemon=False, own_group=True,
+                         what=f"{backend} worker") as pool:
+                while len(got) < len(order):
+                    while pool.idle and len(got) + pool.busy < len(order):
+                        j = order[len(got) + pool.busy]
+                        pool.submit(_solve_one, (backend, jobs[j][1], delta, timeout), tag=j)
+                    j, a = pool.wait(timeout + WORKER_GRACE)
+                    got[j] = a
+                    report(jobs[j][0], a)  # progress (or a crash) as they come
+        except WorkerTimeout:
+            raise SolverFailure(f"a {backend} worker process did not answer within "
+                                f"{timeout:g} s + {WORKER_GRACE:g} s; it was killed") from None
+        except (WorkerLost, RuntimeError) as exc:  # a worker died: not a verdict
+            raise SolverFailure(f"a {backend} worker process failed: {exc}") from None
+        for j in order:  # in a fixed order, whatever the order of arrival
+            k, q = jobs[j]
+            answers.setdefault(k, []).append((q, got[j]))
     else:
         for k, q in jobs:
             record(k, q, solve_guarded(be, q, delta=delta, timeout=timeout))
