@@ -17,7 +17,18 @@ Outcomes are counted per command, exit code and mutation kind. A case is a
 * a case runs longer than ``--timeout`` seconds (a hang),
 * the marker file that the injection strings try to create exists,
 * recheck says VERIFIED but sampling finds a point that violates an obligation
-  (a cheap cross-check; the soundness corpus is tests/, not this benchmark).
+  (a cheap cross-check; the soundness corpus is tests/, not this benchmark),
+* a VERIFIED (recheck, or ``check`` run as the prover alone on a hostile duffing policy)
+  whose closed loop an independent scipy simulation (``fpl_verify.crosscheck``) shows
+  not reaching G within T inside X: a **wrong VERIFIED**,
+* a real subprocess (``validate``, and ``recheck`` of certificate cases) killed by a signal.
+
+A share of the cases (``--hostile``) is mutated by the soundness classes instead of
+structurally: ``near`` (numbers within 1e-7..1e-16 of simple ones, coordinate changes
+added), ``edge`` (constants at the double range's edge), ``partial`` (partly defined
+terms in dynamics, basis and V), ``shadow`` (a declared name renamed consistently to one
+our generators use internally), ``slow`` (a shorter horizon, slowed dynamics, a smaller
+eps or a forged reach time).
 
 Certificate seeds are also *rebound* (a quarter of their cases): the policy they
 prove is mutated and the certificate's hashes updated, so that ``recheck`` re-proves
@@ -112,6 +123,25 @@ RETYPES = [None, True, False, 0, -1, 1.5, "", "x", "1", [], {}, [1, 2], {"a": 1}
 DEEP = "@@deep@@"  # placeholder of a deeply nested value
 MUTATION_KINDS = ("delete", "retype", "number", "expression", "injection", "array", "nest",
                   "rename", "extra", "truncate", "flip", "bytes", "stack")
+# Mutations aimed at a wrong VERIFIED rather than a crash (the five classes of the soundness
+# issue): files that load, about a system other than the one a careless prover would verify.
+HOSTILE_KINDS = ("near", "edge", "partial", "shadow", "slow")
+
+# numbers within 1e-7..1e-16 of "simple" ones, which a number recogniser would snap
+NEAR_SIMPLE = [10.0000001, 0.33333333, 0.3333333333333333, 2.718281828459045, 3.14159265358979,
+               0.14285714285714285, 1.4142135623730951, 0.9999999999, 1.0000000001, 1e-9,
+               -1e-12, 0.1 + 0.2, 6.000000001, 0.17699999999999999]
+# constants at and past the edge of the double range, as expression text
+EDGE_TEXT = ["1e300*1e300", "1e300*1e300*1e300", "1e-300*1e-300", "(1e300)^2", "1e300^64",
+             "1e300*(1e300 - 1e300 + 1)", "exp(800)", "exp(1e3)*0", "1e-300/1e300",
+             "2^1000*2^1000"]
+EDGE_NUMBERS = [1.7976931348623157e308, -1.7976931348623157e308, 1e308, 5e-324, 2.2250738585072014e-308,
+                1e-320, 8.98846567431158e307]
+# names a generator, printer or integrator of ours might use internally
+SHADOW_NAMES = ["e", "E", "_lambda0", "_lambda1", "z0", "z1", "s", "lambda", "X", "U", "np",
+                "math", "numba", "out", "h", "k", "i", "n", "t", "I", "N", "S", "Q", "O", "x",
+                "u", "_x0", "x0", "u0", "Min", "Max", "Abs", "Dummy", "_Dummy_1", "prange",
+                "self", "None", "nan", "oo", "zoo", "beta", "gamma", "Lambda", "Integer"]
 
 
 # --- choosers ---------------------------------------------------------------------------------
@@ -336,6 +366,136 @@ def _mutate_doc(doc, ch, marker, kind: str):
     raise ValueError(f"unknown mutation kind {kind!r}")
 
 
+def _expression_paths(doc):
+    """String nodes that hold expressions the proof rests on: dynamics, basis terms, V."""
+    out = []
+    for p, v in _nodes(doc):
+        if not isinstance(v, str) or not p:
+            continue
+        if "dynamics" in p or "terms" in p or (p[-1] == "text" and "V" in p):
+            out.append(p)
+    return out
+
+
+def _problem_of(doc):
+    """The problem dict of a problem file, or of a policy that embeds one."""
+    if isinstance(doc, dict) and isinstance(doc.get("problem"), dict):
+        return doc["problem"]
+    return doc if isinstance(doc, dict) and "dynamics" in doc else None
+
+
+def _rename_everywhere(doc, old: str, new: str):
+    """Rename a declared name consistently: declaration lists, dict keys, and whole words
+    of every string (a consistent rename must not change the system)."""
+    import re
+
+    word = re.compile(rf"(?<![A-Za-z0-9_]){re.escape(old)}(?![A-Za-z0-9_])")
+
+    def walk(v):
+        if isinstance(v, str):
+            return word.sub(new, v)
+        if isinstance(v, list):
+            return [walk(x) for x in v]
+        if isinstance(v, dict):
+            return {(new if k == old else k): walk(x) for k, x in v.items()}
+        return v
+
+    return walk(doc)
+
+
+def _hostile_doc(doc, ch, kind: str):
+    """One mutation of a soundness class (see HOSTILE_KINDS); returns the new document."""
+    prob = _problem_of(doc)
+    names = _declared_names(doc)
+    if kind == "near":
+        if prob is not None and ch.chance(0.6):
+            n = len(prob.get("states", [])) or 1
+            m = len(prob.get("inputs", [])) or 1
+            coords = prob.get("coordinates")
+            if not isinstance(coords, dict):
+                coords = {"state_shift": [0] * n, "state_scale": [1] * n,
+                          "input_shift": [0] * m}
+                prob["coordinates"] = coords
+            key = ch.choice(["state_shift", "state_scale", "input_shift"])
+            arr = coords.get(key)
+            if isinstance(arr, list) and arr:
+                i = ch.integer(0, len(arr) - 1)
+                old = arr[i] if isinstance(arr[i], (int, float)) else 1.0
+                arr[i] = ch.choice(NEAR_SIMPLE + [old * (1 + ch.choice([1e-8, -1e-9, 1e-12]))
+                                                  or ch.choice(NEAR_SIMPLE)])
+            return doc
+        paths = _number_paths(doc)
+        if paths:
+            path = ch.choice(paths)
+            old = _get(doc, path)
+            return _set(doc, path, ch.choice([old * (1 + 1e-9), old + 1e-12, old * (1 - 1e-8)]
+                                             + NEAR_SIMPLE))
+        return doc
+    if kind == "edge":
+        paths = _expression_paths(doc)
+        if paths and ch.chance(0.7):
+            path = ch.choice(paths)
+            old = _get(doc, path)
+            c = ch.choice(EDGE_TEXT)
+            x = ch.choice(names)
+            value = ch.choice([f"({old}) + {c}*{x}", f"({old})*({c})", f"({old}) - ({c})",
+                               f"({old}) + 0*{c}*{x}", f"({old})*(1 + {c}*{x}^2)"])
+            return _set(doc, path, value)
+        paths = _number_paths(doc)
+        if paths:
+            return _set(doc, ch.choice(paths), ch.choice(EDGE_NUMBERS))
+        return doc
+    if kind == "partial":
+        paths = _expression_paths(doc)
+        if not paths:
+            return doc
+        path = ch.choice(paths)
+        old = _get(doc, path)
+        x = ch.choice(names)
+        c = ch.choice(["0", "0.5", "-0.3", "1", "0.05"])
+        bad = ch.choice([f"sqrt({x} - {c})", f"log({x} - {c})", f"1/({x} - {c})",
+                         f"({x} - {c})^(1/2)", f"tan(2*{x})", f"log(abs({x}))",
+                         f"sqrt(-{x}^2)", f"1/sin({x})", f"({x} - {c})^(-1)", f"log(cos(3*{x}))"])
+        value = ch.choice([f"({old}) + 0*{bad}", f"({old}) + {bad}", f"({old})*(1 + 0*{bad})",
+                           f"({old}) + 1e-9*{bad}"])
+        return _set(doc, path, value)
+    if kind == "shadow":
+        target = doc if prob is None else doc
+        declared = [s for s in names if isinstance(s, str)]
+        if not declared:
+            return doc
+        old = ch.choice(declared)
+        new = ch.choice(SHADOW_NAMES)
+        if new in declared:
+            return doc
+        return _rename_everywhere(target, old, new)
+    if kind == "slow":
+        if prob is not None and ch.chance(0.5):
+            if ch.chance(0.5) and isinstance(prob.get("horizon"), (int, float)):
+                prob["horizon"] = prob["horizon"] * ch.choice([0.5, 0.2, 0.1, 0.01])
+            elif isinstance(prob.get("dynamics"), dict):
+                k = ch.choice(list(prob["dynamics"]))
+                prob["dynamics"][k] = f"{ch.choice(['0.01', '0.1', '0.3'])}*({prob['dynamics'][k]})"
+            return doc
+        if isinstance(doc, dict) and isinstance(doc.get("eps"), (int, float)):
+            field = ch.choice(["eps", "c_out", "reach_time", "rate"])
+            if field == "eps":
+                doc["eps"] = doc["eps"] * ch.choice([0.5, 0.1, 0.01])
+            elif field == "c_out" and isinstance(doc.get("c_out"), (int, float)):
+                doc["c_out"] = doc["c_out"] * ch.choice([1.5, 3, 10])
+            elif field == "rate":
+                doc["rate"] = 0.0
+            else:
+                doc["reach_time"] = ch.choice([0.001, 1.0, 5.0])
+            return doc
+        if isinstance(doc, dict) and isinstance(doc.get("theta"), list):
+            f = ch.choice([0.01, 0.05, 0.2])
+            doc["theta"] = [[v * f if isinstance(v, (int, float)) else v for v in row]
+                            if isinstance(row, list) else row for row in doc["theta"]]
+        return doc
+    raise ValueError(f"unknown hostile kind {kind!r}")
+
+
 def _mutate_text(text: str, ch, kind: str) -> bytes:
     raw = text.encode()
     if kind == "truncate":
@@ -368,6 +528,11 @@ def mutate(text: str, ch, marker, kind: str | None = None) -> tuple[str, bytes]:
         return kind, _mutate_text(text, ch, kind)
     structural = MUTATION_KINDS[:9]
     doc = json.loads(text)
+    if kind in HOSTILE_KINDS:
+        doc = _hostile_doc(doc, ch, kind)
+        if ch.chance(0.2):  # two classes at once
+            doc = _hostile_doc(doc, ch, ch.choice(HOSTILE_KINDS))
+        return kind, json.dumps(doc, indent=1).encode()
     if kind == "stack":
         for _ in range(ch.integer(2, 4)):
             doc = _mutate_doc(doc, ch, marker, ch.choice(structural))
@@ -447,6 +612,9 @@ def prepare(work: Path) -> dict[str, tuple[str, Path]]:
     pol = lqr_policy(duffing)
     save_policy(pol, ex / "duffing.policy.json", problem_ref=ex / "duffing.json")
     seeds["duffing.policy.json"] = ("policy", ex / "duffing.policy.json")
+    # the same policy with its problem inside: hostile problem mutations reach `check`
+    write_json_atomic(ex / "duffing_embedded.policy.json", policy_to_dict(pol))
+    seeds["duffing_embedded.policy.json"] = ("policy", ex / "duffing_embedded.policy.json")
     cert = ex / "duffing.cert.json"
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
         code = cli.main(["check", str(ex / "duffing.policy.json"), "--samples", "0",
@@ -523,14 +691,37 @@ def problems_of(command: str, r: dict) -> list[str]:
         bad.append(f"validate exit {code}")
     if command in ("recheck", "check") and code not in (0, 1, 3, 4):
         bad.append(f"{command} exit {code}")
+    if command == "prove" and code not in (0, 1, 2, 3, 4):
+        bad.append(f"check exit {code}")
     return bad
 
 
+def independent_check(path: Path, random_states: int = 64) -> str | None:
+    """For a VERIFIED: simulate the closed loop the file describes with scipy
+    (fpl_verify.crosscheck: the user's physical dynamics, the raw coordinate numbers,
+    placeholder names) from the corners of I and random states; why it fails, or None."""
+    from fpl_verify.crosscheck import crosscheck
+    from fpl_verify.files import load_policy
+    from fpl_verify.verifier import load_bound
+
+    try:
+        doc = json.loads(path.read_text())
+        if isinstance(doc, dict) and str(doc.get("format", "")).startswith("fpl-verify/policy"):
+            policy = load_policy(path)
+        else:
+            policy = load_bound(path)[1]
+    except Exception as exc:  # noqa: BLE001 - it was VERIFIED, so it must load
+        return f"a VERIFIED file does not load: {type(exc).__name__}: {exc}"
+    result = crosscheck(policy, random_states=random_states, seed=0)
+    return None if result.ok else result.summary()
+
+
 def run_case(kind: str, path: Path, timeout: float, falsify_args: list[str] | None,
-             integrate: bool = True) -> list[dict]:
+             integrate: bool = True, prove: bool = False) -> list[dict]:
     """Every command a mutated file of ``kind`` goes through; one record per command
     (``falsify_args`` None: no falsify; ``integrate`` False: a valid reach certificate
-    is not re-integrated)."""
+    is not re-integrated; ``prove``: a policy also goes through ``check`` without the
+    falsifier, and a VERIFIED through :func:`independent_check`)."""
     records = []
     r = run_cli(["validate", str(path)], timeout)
     records.append({"command": "validate", **r, "problems": problems_of("validate", r)})
@@ -545,6 +736,16 @@ def run_case(kind: str, path: Path, timeout: float, falsify_args: list[str] | No
             p.append(f"validated policy exits {r2['code']} in falsify: "
                      + r2["err"].strip()[:300])
         records.append({"command": "falsify", **r2, "problems": p})
+    if kind == "policy" and r["code"] == 0 and prove:
+        # the prover alone (no falsifier): a VERIFIED must survive an independent simulation
+        r4 = run_cli(["check", str(path), "--samples", "0", "--searches", "0", "--quiet",
+                      "--timeout", "10", "--rounds", "2"], 3 * timeout)
+        p = problems_of("prove", r4)
+        if r4["code"] == 0:
+            why = independent_check(path)
+            if why:
+                p.append(f"wrong VERIFIED: {why}")
+        records.append({"command": "prove", **r4, "problems": p})
     if kind == "certificate":
         for command, argv in (("recheck", ["recheck", str(path)]),
                               ("check", ["check", "--certificate", str(path)])):
@@ -557,6 +758,9 @@ def run_case(kind: str, path: Path, timeout: float, falsify_args: list[str] | No
                     why = f"spot check failed: {type(exc).__name__}: {exc}"
                 if why:
                     p.append(f"VERIFIED but {why}")
+                why = independent_check(path)
+                if why:
+                    p.append(f"wrong VERIFIED: {why}")
             records.append({"command": command, **r3, "problems": p})
     return records
 
@@ -597,21 +801,23 @@ def spot_check(cert_path: Path, samples: int = 20000) -> str | None:
     return None
 
 
-def run_subprocess(path: Path, timeout: float) -> dict:
+def run_subprocess(path: Path, timeout: float, command: str = "validate") -> dict:
+    """``python -m fpl_verify COMMAND FILE`` in a real process: a signal (a crash of a
+    native solver) shows here as a negative return code instead of killing the fuzzer."""
     env = dict(os.environ, FPL_VERIFY_DEBUG="0")
     t0 = time.perf_counter()
     try:
-        p = subprocess.run([sys.executable, "-m", "fpl_verify", "validate", str(path)],
+        p = subprocess.run([sys.executable, "-m", "fpl_verify", command, str(path)],
                            capture_output=True, text=True, timeout=timeout + 30, env=env,
                            cwd=ROOT)
         r = {"code": p.returncode, "out": p.stdout, "err": p.stderr, "escaped": ""}
     except subprocess.TimeoutExpired:
         r = {"code": "hang", "out": "", "err": "", "escaped": ""}
     r["seconds"] = time.perf_counter() - t0
-    bad = problems_of("validate", r)
+    bad = problems_of(command, r)
     if isinstance(r["code"], int) and r["code"] < 0:
         bad.append(f"killed by signal {-r['code']}")
-    return {"command": "validate (subprocess)", **r, "problems": bad}
+    return {"command": f"{command} (subprocess)", **r, "problems": bad}
 
 
 # --- the benchmark ----------------------------------------------------------------------------
@@ -627,6 +833,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--falsify-limit", type=int, default=5000,
                     help="at most this many validated policies through falsify (default 5000; "
                          "a changed plant recompiles the simulator, ~3 s)")
+    ap.add_argument("--hostile", type=float, default=0.4,
+                    help="fraction of cases mutated by a soundness class (near, edge, partial, "
+                         "shadow, slow) instead of a structural mutation (default 0.4)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "fuzz.md"))
     ap.add_argument("--keep", action="store_true", help="keep the work directory")
     args = ap.parse_args(argv)
@@ -653,24 +862,31 @@ def main(argv: list[str] | None = None) -> int:
     for i in range(args.cases):
         name = ch.choice(names)
         kind_of_file, seed_path = seeds[name]
+        hostile = ch.chance(args.hostile)
         if kind_of_file == "certificate" and ch.chance(0.25):
             mkind, data = rebind(seed_path, ch, marker)
         else:
-            mkind, data = mutate(texts[name], ch, marker)
+            mkind, data = mutate(texts[name], ch, marker,
+                                 ch.choice(HOSTILE_KINDS) if hostile else None)
         case = seed_path.with_name(f"case.{seed_path.name}")
         case.write_bytes(data)
         files += 1
         fa = falsify_args if falsified < args.falsify_limit else None
+        # the prover runs on hostile policies of the fast plant (duffing: about a second)
+        prove = hostile and name.startswith("duffing")
         records = run_case(kind_of_file, case, args.timeout, fa,
-                           integrate=kind_of_file != "reach certificate" or ch.chance(0.05))
+                           integrate=kind_of_file != "reach certificate" or ch.chance(0.05),
+                           prove=prove)
         falsified += sum(r["command"] == "falsify" for r in records)
         if sub_every and i % sub_every == 0:
             records.append(run_subprocess(case, args.timeout))
+            if kind_of_file == "certificate":
+                records.append(run_subprocess(case, args.timeout, "recheck"))
         for r in records:
             counts[(r["command"], r["code"])] += 1
             seconds[r["command"]] += r.get("seconds", 0.0)
-            if r["command"] == "recheck":
-                recheck_kind[mkind][r["code"]] += 1
+            if r["command"] in ("recheck", "prove"):
+                recheck_kind[(r["command"], mkind)][r["code"]] += 1
             if r["command"] == "validate":
                 by_kind[mkind][r["code"]] += 1
                 by_seed[name][r["code"]] += 1
@@ -694,10 +910,13 @@ def main(argv: list[str] | None = None) -> int:
     tracebacks = sum(any(p == "traceback" or p.startswith("exception escaped")
                          for p in f["problems"]) for f in failures)
     hangs = sum("hang" in f["problems"] for f in failures)
+    wrong = sum(any(p.startswith("wrong VERIFIED") for p in f["problems"]) for f in failures)
+    signals = sum(any(p.startswith("killed by signal") for p in f["problems"]) for f in failures)
     write_report(Path(args.out), args, files, counts, by_kind, by_seed, recheck_kind, failures,
-                 seconds, total, tracebacks, hangs, names, seeds)
+                 seconds, total, (tracebacks, hangs, wrong, signals), names, seeds)
     print(f"{files} files, {sum(counts.values())} command runs, {len(failures)} failures "
-          f"({tracebacks} tracebacks, {hangs} hangs) in {total:.0f}s; report: {args.out}")
+          f"({tracebacks} tracebacks, {hangs} hangs, {wrong} wrong VERIFIED, {signals} signals) "
+          f"in {total:.0f}s; report: {args.out}")
     for f in failures[:30]:
         print(f"  case {f['case']} {f['seed']} {f['mutation']} {f['command']} -> {f['code']}: "
               f"{'; '.join(f['problems'])} [{f['file']}]")
@@ -709,12 +928,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def write_report(out: Path, args, files, counts, by_kind, by_seed, recheck_kind, failures,
-                 seconds, total, tracebacks, hangs, names, seeds) -> None:
+                 seconds, total, tallies, names, seeds) -> None:
+    tracebacks, hangs, wrong, signals = tallies
     cmd = (f".venv/bin/python benchmarks/fuzz_files.py --cases {args.cases} --seed {args.seed} "
            f"--subprocess {args.subprocess} --timeout {args.timeout:g} "
-           f"--falsify-limit {args.falsify_limit}")
+           f"--falsify-limit {args.falsify_limit} --hostile {args.hostile:g}")
     codes = sorted({c for _, c in counts}, key=str)
-    commands = ["validate", "falsify", "recheck", "check", "validate (subprocess)"]
+    commands = ["validate", "falsify", "prove", "recheck", "check", "validate (subprocess)",
+                "recheck (subprocess)"]
     lines = [
         "# Fuzzing the file loaders through the CLI",
         "",
@@ -725,7 +946,9 @@ def write_report(out: Path, args, files, counts, by_kind, by_seed, recheck_kind,
         "",
         f"**{files} mutated files**, {sum(counts.values())} command runs, "
         f"**{len(failures)} failures**: {tracebacks} tracebacks, {hangs} hangs "
-        f"(a hang: a command over {args.timeout:g} s).",
+        f"(a hang: a command over {args.timeout:g} s), **{wrong} wrong VERIFIED** (a VERIFIED "
+        f"whose closed loop an independent scipy simulation shows failing), {signals} signals "
+        "(a process killed by a signal).",
         "",
         "Seed files (mutated versions are written next to them): "
         + ", ".join(f"`{n}` ({seeds[n][0]})" for n in names) + ".",
@@ -749,7 +972,7 @@ def write_report(out: Path, args, files, counts, by_kind, by_seed, recheck_kind,
               "## validate outcomes per mutation kind", "",
               "| mutation | files | accepted (exit 0) | refused (exit 3) | other |",
               "|---|---|---|---|---|"]
-    for k in MUTATION_KINDS + ("rebind",):
+    for k in MUTATION_KINDS + HOSTILE_KINDS + ("rebind",):
         c = by_kind.get(k, Counter())
         n = sum(c.values())
         if n:
@@ -762,16 +985,21 @@ def write_report(out: Path, args, files, counts, by_kind, by_seed, recheck_kind,
         t = sum(c.values())
         lines.append(f"| `{n}` | {t} | {c.get(0, 0)} | {c.get(3, 0)} | "
                      f"{t - c.get(0, 0) - c.get(3, 0)} |")
-    lines += ["", "## recheck outcomes per mutation kind (certificate files)", "",
-              "| mutation | files | VERIFIED (0) | NOT VERIFIED (1) | refused (3) | "
-              "solver failure or UNKNOWN (4) |", "|---|---|---|---|---|---|"]
-    for k in MUTATION_KINDS + ("rebind",):
-        c = recheck_kind.get(k, Counter())
-        if sum(c.values()):
-            lines.append(f"| {k} | {sum(c.values())} | {c.get(0, 0)} | {c.get(1, 0)} | "
-                         f"{c.get(3, 0)} | {c.get(4, 0)} |")
+    lines += ["", "## recheck and prove outcomes per mutation kind", "",
+              "`recheck`: certificate files. `prove`: hostile duffing policies through `check "
+              "--samples 0 --searches 0` (the prover alone).", "",
+              "| command | mutation | files | VERIFIED (0) | NOT VERIFIED (1) | inconclusive (2) "
+              "| refused (3) | solver failure (4) |", "|---|---|---|---|---|---|---|---|"]
+    for command in ("recheck", "prove"):
+        for k in MUTATION_KINDS + HOSTILE_KINDS + ("rebind",):
+            c = recheck_kind.get((command, k), Counter())
+            if sum(c.values()):
+                lines.append(f"| {command} | {k} | {sum(c.values())} | {c.get(0, 0)} | "
+                             f"{c.get(1, 0)} | {c.get(2, 0)} | {c.get(3, 0)} | {c.get(4, 0)} |")
     lines += ["", "Every recheck VERIFIED was also spot-checked by sampling the four obligations "
-              "in floating point (20000 points of B, 2000 of I and its corners).",
+              "in floating point (20000 points of B, 2000 of I and its corners), and every "
+              "VERIFIED (recheck or prove) by an independent scipy simulation of the closed loop "
+              "(`fpl_verify.crosscheck`: the corners of I and 64 random states).",
               "", "## Failures", ""]
     if not failures:
         lines.append("None.")
