@@ -41,6 +41,7 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -521,8 +522,9 @@ def saturation_pieces(policy) -> list[Piece]:
 def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr] | Sequence[Piece],
                 system: Sequence[sp.Expr] = ()) -> list[Obligation]:
     """Every query of the obligations, in the order defined, start, wall, goal, decrease,
-    then the time bound against T (:func:`time_obligation`). All must be unsat. ``f`` is the closed loop (sympy, over the states), or its
-    :func:`saturation_pieces` (one decrease query per piece); ``system`` the expressions
+    then the time bound against T (:func:`time_obligation`). All must be unsat. ``f`` is
+    the closed loop (sympy, over the states), or its :func:`saturation_pieces` (one
+    decrease query per piece); ``system`` the expressions
     the closed loop rests on (:func:`fpl_verify.definedness.policy_expressions`; by
     default ``f`` itself). The definedness obligations come first: V, grad V and
     ``system`` defined on B, then the partial subterms of each query that are not
