@@ -26,6 +26,8 @@ COMMANDS = [
     "check",
     "recheck",
     "export_smt2",
+    "export_c",
+    "drive",
     "plot",
 ]
 
