@@ -213,6 +213,7 @@ class Run:
     goal_lo: np.ndarray
     goal_hi: np.ndarray
     saturated: np.ndarray = field(default=None)  # (steps, 2) bool: input at a bound
+    slip: np.ndarray = field(default=None)  # rear-axle side-slip angle, rad
 
     @property
     def entered_at(self) -> float | None:
@@ -446,6 +447,16 @@ class Vehicle:
         left, right = (p.getJointState(body, h, physicsClientId=c)[0] for h in self.hinges)
         return pos[0], pos[1], yaw, speed, self.bicycle_b(left, right)
 
+    def _slip(self) -> float:
+        """The rear axle's side-slip angle atan(lateral / forward velocity), rad; the
+        kinematic bicycle model assumes it is 0 (the tyres roll without sliding)."""
+        p, c, body = self.p, self.cid, self.body
+        orn = p.getBasePositionAndOrientation(body, physicsClientId=c)[1]
+        vx, vy, _ = p.getBaseVelocity(body, physicsClientId=c)[0]
+        yaw = p.getEulerFromQuaternion(orn)[2]
+        return math.atan2(-vx * math.sin(yaw) + vy * math.cos(yaw),
+                          vx * math.cos(yaw) + vy * math.sin(yaw))
+
     def _measured(self, rng: np.random.Generator):
         p, c, body, s = self.p, self.cid, self.body, self.s
         x, y, yaw, speed, _ = self._true()
@@ -474,12 +485,13 @@ class Vehicle:
         times = np.arange(steps + 1) * s.period
         true, meas = np.empty((steps + 1, 4)), np.empty((steps + 1, 4))
         inputs, cmds = np.empty((steps + 1, 2)), np.empty((steps + 1, 2))
-        path = np.empty((steps + 1, 2))
+        path, slip = np.empty((steps + 1, 2)), np.empty(steps + 1)
         for k in range(steps + 1):
             tx, ty, tyaw, tspeed, tb = self._true()
             yl, al, _ = road.frame(tx, ty, tyaw)
             true[k] = (yl, tspeed - m.v0, al, tb)
             path[k] = (tx, ty)
+            slip[k] = self._slip()
             mx, my, myaw, mspeed, mb = self._measured(rng)
             yl, al, _ = road.frame(mx, my, myaw)
             meas[k] = (yl, mspeed - m.v0, al, mb)
@@ -496,7 +508,7 @@ class Vehicle:
                 self.p.stepSimulation(physicsClientId=self.cid)
         sat = (inputs <= lo_u + 1e-12) | (inputs >= hi_u - 1e-12)
         return Run(np.array([y0, v0_rel, a0, b0]), times, true, meas, inputs, cmds, path,
-                   np.array(m.goal_lo), np.array(m.goal_hi), sat)
+                   np.array(m.goal_lo), np.array(m.goal_hi), sat, slip)
 
 
 def initial_states(model: CarModel, count: int, rng: np.random.Generator,

@@ -88,6 +88,9 @@ def run(args) -> int:
             "final_state": [float(v) for v in r.states[-1]],
             "last_3s": r.tail(3.0),
             "saturated_fraction": [float(v) for v in r.saturated.mean(axis=0)],
+            "max_slip_deg": float(np.degrees(np.max(np.abs(r.slip)))),
+            "seconds_slip_over_2deg": float(np.sum(np.abs(r.slip) > math.radians(2))
+                                            * settings.period),
             "bicycle": {"ok": b_kept is not None, "entered_at": b_in, "kept_from": b_kept,
                         "max_abs_y": float(np.max(np.abs(b.states[:, 0]))),
                         "final_state": [float(v) for v in b.states[-1]]},
@@ -145,16 +148,19 @@ def _print(s: dict) -> None:
           f"{s['settings']['mass']:g} kg), control every {s['settings']['period']:g} s, "
           f"GPS noise {s['settings']['gps_sigma']:g} m; goal judged on the true state")
     print(f"{'run':>3}  {'x0 [y v a b]':<28} {'vehicle: G from':>15} {'max|y|':>7}   "
-          f"{'bicycle: G from':>15} {'max|y|':>7}  final vehicle state")
+          f"{'bicycle: G from':>15} {'max|y|':>7} {'slip':>5}  final vehicle state")
     for k, r in enumerate(s["per_run"]):
         b = r["bicycle"]
         print(f"{k:>3}  {_fmt(r['x0']):<28} {_t(r['kept_from']):>15} {r['max_abs_y']:7.3f}   "
-              f"{_t(b['kept_from']):>15} {b['max_abs_y']:7.3f}  {_fmt(r['final_state'])}")
+              f"{_t(b['kept_from']):>15} {b['max_abs_y']:7.3f} {r['max_slip_deg']:4.0f}d  "
+              f"{_fmt(r['final_state'])}")
     print(f"vehicle: {s['kept_goal']}/{s['runs']} runs enter G and stay "
           f"({100 * s['fraction']:.0f}%); bicycle model: {s['bicycle_kept_goal']}/{s['runs']}")
     if s["bicycle_equilibrium"] is not None and s["road"]["radius"]:
         print(f"on this road the bicycle model settles at {_fmt(s['bicycle_equilibrium'])} "
               "(the affine policy has no curvature feed-forward)")
+    print("slip: the car's largest side-slip angle at the rear axle (the bicycle model "
+          "assumes 0)")
     if s["initial_b_clipped"]:
         print(f"note: {s['initial_b_clipped']} initial steering value(s) clipped to "
               f"|b| <= {veh['b_limit']:.3g} (the hinge limit)")
@@ -189,6 +195,21 @@ def _plot(runs, bikes, road, model, path: str, summary: dict) -> None:
                    f"(bicycle model: {summary['bicycle_kept_goal']}/{summary['runs']})",
                    fontsize=10)
     ax_y.grid(alpha=0.3)
+    # an inset: the last 40 % of the runs, at the scale of G
+    t_half = round(0.6 * float(runs[0].times[-1]), 1)
+    ins = ax_y.inset_axes([0.42, 0.06, 0.55, 0.36])
+    ins.axhspan(model.goal_lo[0], model.goal_hi[0], color="tab:green", alpha=0.25)
+    for r, b, c in zip(runs, bikes, colors):
+        k, kb = r.times >= t_half, b.times >= t_half
+        ins.plot(r.times[k], r.states[k, 0], color=c, lw=0.9)
+        ins.plot(b.times[kb], b.states[kb, 0], color=c, lw=0.7, ls="--")
+    span = min(1.0, max(0.3, 1.3 * max(float(np.max(np.abs(r.states[r.times >= t_half, 0])))
+                                       for r in runs)))
+    ins.set_ylim(-span, span)
+    ins.tick_params(labelsize=7)
+    ins.set_title(f"t >= {t_half:g} s", fontsize=7)
+    ins.grid(alpha=0.3)
+    ax_y.set_ylim(top=max(ax_y.get_ylim()[1], 1.0))
     # the centre line as far as the cars went (the arc length of the furthest path)
     travelled = max(float(np.sum(np.hypot(*np.diff(r.path, axis=0).T))) for r in runs) + 5
     length = travelled if road.kind == "straight" else min(travelled,
