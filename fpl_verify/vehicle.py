@@ -190,6 +190,10 @@ class DriveSettings:
                 raise BadInput(f"{name} must be a number >= 0, got {v}")
         if not (isinstance(self.physics_hz, int) and 60 <= self.physics_hz <= 10_000):
             raise BadInput(f"physics_hz must be an integer in [60, 10000], got {self.physics_hz}")
+        ratio = self.period * self.physics_hz
+        if not (ratio >= 1 - 1e-9 and abs(ratio - round(ratio)) < 1e-6):
+            raise BadInput(f"the control period {self.period} s must be a whole number of "
+                           f"physics steps (1/{self.physics_hz} s)")
         if self.duration / self.period > 10**6:
             raise BadInput("duration / period is too many control steps (at most 10^6)")
 

@@ -56,6 +56,15 @@ def test_not_a_car_policy_is_bad_input(examples_dir, tmp_path, capsys):
     assert len(err) == 2 and "not the bicycle car model" in err[0] and "2 inputs" in err[1]
 
 
+def test_bad_settings_are_refused(examples_dir, capsys):
+    pol = str(examples_dir / "car.learned.policy.json")
+    for extra in (["--period", "0.001"], ["--period", "0.051"], ["--duration", "-1"],
+                  ["--gps-noise", "nan"], ["--runs", "0"], ["--road", "curve", "--radius", "0"]):
+        assert main(["drive", pol, *extra]) == 3, extra
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 6 and all(e.startswith("fpl-verify drive:") for e in err)
+
+
 def test_missing_pybullet_is_one_line_exit_3(examples_dir, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "pybullet", None)  # import pybullet raises ImportError
     assert main(["drive", str(examples_dir / "car.learned.policy.json"), "--runs", "1"]) == 3
