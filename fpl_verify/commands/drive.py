@@ -89,10 +89,16 @@ def run(args) -> int:
             "last_3s": r.tail(3.0),
             "saturated_fraction": [float(v) for v in r.saturated.mean(axis=0)],
             "max_slip_deg": float(np.degrees(np.max(np.abs(r.slip)))),
+            "max_lateral_accel": float(np.max(
+                (model.v0 + r.states[:, 1]) ** 2 * np.abs(r.commands[:, 1]) / model.wheelbase)),
             "seconds_slip_over_2deg": float(np.sum(np.abs(r.slip) > math.radians(2))
                                             * settings.period),
             "bicycle": {"ok": b_kept is not None, "entered_at": b_in, "kept_from": b_kept,
                         "max_abs_y": float(np.max(np.abs(b.states[:, 0]))),
+                        # what the model asks of the tyres: (v0 + v)^2 |b| / L, m/s^2
+                        "max_lateral_accel": float(np.max(
+                            (model.v0 + b.states[:, 1]) ** 2 * np.abs(b.states[:, 3])
+                            / model.wheelbase)),
                         "final_state": [float(v) for v in b.states[-1]]},
             "largest_gap_y": float(np.max(np.abs(
                 r.states[:, 0] - np.interp(r.times, b.times, b.states[:, 0])))),
