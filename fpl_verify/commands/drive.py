@@ -38,6 +38,8 @@ def configure(p) -> None:
                    help="control period (default 0.05 s; physics at 240 Hz)")
     p.add_argument("--gps-noise", type=float, default=0.05, metavar="METRES",
                    help="standard deviation of the GPS position per axis (default 0.05 m)")
+    p.add_argument("--friction", type=float, default=1.0, metavar="MU",
+                   help="tyre-road friction coefficient (default 1, dry asphalt)")
     p.add_argument("--plot", default=None, metavar="OUT.png",
                    help="draw the lateral deviation over time and the top view of the paths")
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
@@ -65,7 +67,7 @@ def run(args) -> int:
     model = car_model(policy)
     road = Road(args.road, args.radius if args.road == "curve" else math.inf)
     settings = DriveSettings(period=args.period, duration=args.duration,
-                             gps_sigma=args.gps_noise)
+                             gps_sigma=args.gps_noise, friction=args.friction)
     started = time.perf_counter()
     rng = np.random.default_rng(args.seed)
     with Vehicle(model, settings) as car:
