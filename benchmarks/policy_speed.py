@@ -169,13 +169,13 @@ def main() -> None:
         "",
         "| system | K per input | MPC ipopt (ms) | MPC auto (ms) | policy numpy (us) | "
         "policy numba (us) | policy C via ctypes (us) | policy C loop (ns) | "
-        "ipopt / C loop | ipopt / numpy |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "ipopt / C loop | auto / C loop | ipopt / numpy |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, K, mi, ma, _fails, tn, tb, tc, tl in rows:
         lines.append(f"| {name} | {K} | {mi:.2f} | {ma:.2f} | {tn * 1e6:.1f} | {tb * 1e6:.2f} | "
                      f"{tc * 1e6:.2f} | {tl * 1e9:.0f} | {mi * 1e-3 / tl:.3g} | "
-                     f"{mi * 1e-3 / tn:.3g} |")
+                     f"{ma * 1e-3 / tl:.3g} | {mi * 1e-3 / tn:.3g} |")
     lines += ["", "MPC solve failures (timed, fall back inside): "
               + ", ".join(f"{r[0]} {r[4]}" for r in rows), ""]
     Path(args.output).write_text("\n".join(lines))
