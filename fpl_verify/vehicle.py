@@ -23,9 +23,11 @@ scaled to a full-size car. Each control period the controller
    car can do;
 4. applies them through the engine's motors: velocity control on all four
    wheels (each at the speed that rolls it without slip about the turning
-   centre, an electronic differential; with only the rear wheels driven the
-   scaled racecar cannot hold 10 m/s), position control on the two steering
+   centre, an electronic differential), position control on the two steering
    hinges (Ackermann angles for the commanded b).
+
+Bullet's default velocity damping (0.04 per link and step) is switched off:
+with it the car stalls at 9.5 m/s under full wheel torque.
 
 The goal band is judged on the simulator's true state, not the noisy
 measurement. :func:`bicycle_run` integrates the bicycle model on the same road
