@@ -6,6 +6,7 @@ import ctypes
 import re
 import shutil
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from fpl_verify.export_c import CPrinter, NotPrintable, c_double, c_source, head
 from fpl_verify.files import load_policy, problem_from_dict
 
 CC = shutil.which("gcc") or shutil.which("cc")
+ROOT_EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 needs_cc = pytest.mark.skipif(CC is None, reason="no C compiler (gcc or cc) on PATH")
 
 
@@ -157,5 +159,8 @@ def test_cli_bad_input(tmp_path, capsys):
     bad.write_text("{")
     assert main(["export-c", str(bad), "-o", str(tmp_path / "p.c")]) == 3
     assert main(["export-c", str(tmp_path / "missing.json"), "-o", str(tmp_path / "p.c")]) == 3
+    car = str(ROOT_EXAMPLES / "car.learned.policy.json")
+    assert main(["export-c", car, "-o", str(tmp_path / "no" / "such" / "p.c")]) == 3
+    assert main(["export-c", car, "-o", str(tmp_path / "p.h")]) == 3  # header = output
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 2 and all(line.startswith("fpl-verify export-c:") for line in err)
+    assert len(err) == 4 and all(line.startswith("fpl-verify export-c:") for line in err)
