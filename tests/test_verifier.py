@@ -52,10 +52,20 @@ def duffing_problem(duffing_problem):
     return replace(duffing_problem, horizon=LONG_T)
 
 
-def test_duffing_at_its_own_horizon_is_not_verified_with_the_reason():
+def test_duffing_at_its_own_horizon():
+    """T = 10 s: this module's policy is VERIFIED within it (by the fastest-decrease SDP's V),
+    the shipped proofs/ policy is not (15.7 s at best), with the reason."""
+    from differential import reach_failures
+
+    from fpl_verify.certificate import meets_horizon
     from fpl_verify.files import load_problem
 
-    r = verify(_duffing(load_problem(ROOT / "examples" / "duffing.json")), backend="codac",
+    policy = _duffing(load_problem(ROOT / "examples" / "duffing.json"))
+    r = verify(policy, backend="codac", timeout=30, rounds=2, samples=4000)
+    assert r.verdict == VERIFIED and meets_horizon(r.certificate, 10.0), r.reason
+    assert "the horizon T is 10 s" in r.summary()
+    assert not reach_failures(policy)[:3]  # the differential check of this VERIFIED
+    r = verify(load_policy(ROOT / "proofs" / "duffing.policy.json"), backend="codac",
                timeout=30, rounds=2, samples=4000)
     assert r.verdict != VERIFIED and "beyond the horizon T = 10 s" in r.reason, r.reason
 
