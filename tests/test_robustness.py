@@ -214,8 +214,10 @@ def test_literals_across_magnitudes(text, negative):
         e = parse(text, SYMS)
     except BadInput:
         v = float(text)
-        assert math.isinf(v) or not (1e-300 <= abs(v) <= 1e300) or v == 0 and \
-            any(c in "123456789" for c in text.lower().partition("e")[0]), text
+        mantissa, _, exponent = text.lower().lstrip("-").partition("e")
+        textual = abs(int(exponent)) > 300 or len(mantissa) > 40  # the grammar's text limits
+        assert textual or math.isinf(v) or not (1e-300 <= abs(v) <= 1e300) or v == 0 and \
+            any(c in "123456789" for c in mantissa), text
         return
     v = float(text)
     assert e == exact_value(v), text

@@ -185,13 +185,15 @@ RIGHT_POLICIES = [
 WRONG_SMT = [c for c in WRONG if c[3] in SMT_KINDS]
 
 # --- short numbers: every obligation, decrease included, for z3 (and cvc5) -------------------
-# A hand-made certificate with short decimals and dyadic gains (as in tests/test_verifier.py),
-# on which z3 decides the decrease queries in about a second.
+# A hand-made certificate with short dyadic numbers (as in tests/test_verifier.py), on which
+# z3 decides the decrease queries in seconds. Short in binary: a number means its double
+# exactly, and a decimal such as 0.6 is a 53-bit fraction over 2^53, on which z3's nlsat
+# took over 30 s per decrease query instead of 1-5 s (0.59375 = 19/32 is short).
 HAND_THETA = (0.0, -2.75, -2.75)
-HAND_V = "0.6*x1^2 + 0.25*x1*x2 + 0.15*x2^2"
+HAND_V = "0.59375*x1^2 + 0.25*x1*x2 + 0.15625*x2^2"
 
 
-def _hand(box=((-1.5, -3.0), (1.5, 3.0)), c_in=0.004, c_out=1.05, eps=0.001) -> Certificate:
+def _hand(box=((-1.5, -3.0), (1.5, 3.0)), c_in=2**-8, c_out=67 / 64, eps=2**-10) -> Certificate:
     from fpl_verify.expr import parse
 
     states = POLICY.problem.states
@@ -205,12 +207,12 @@ def _hand_policy(scale=(1, 1, 1)):
 
 HAND = [  # (id, certificate, policy, expected: VERIFIED or the failing kind)
     ("valid", _hand(), _hand_policy(), VERIFIED),
-    ("valid eps/2", _hand(eps=0.0005), _hand_policy(), VERIFIED),
-    ("eps too large", _hand(eps=0.05), _hand_policy(), "decrease"),
+    ("valid eps/2", _hand(eps=2**-11), _hand_policy(), VERIFIED),
+    ("eps too large", _hand(eps=3 / 64), _hand_policy(), "decrease"),
     ("flip k1", _hand(), _hand_policy((1, -1, 1)), "decrease"),
     ("flip k2", _hand(), _hand_policy((1, 1, -1)), "decrease"),
     ("c_out too small", _hand(c_out=0.5), _hand_policy(), "start"),
-    ("c_in too large", _hand(c_in=0.1), _hand_policy(), "goal"),
+    ("c_in too large", _hand(c_in=3 / 32), _hand_policy(), "goal"),
     ("B shrunk", _hand(box=((-1.0, -2.0), (1.0, 2.0))), _hand_policy(), "wall"),
 ]
 
@@ -232,7 +234,7 @@ DINT = _double_integrator()
 DINT_P = np.array([[1.5, 0.5], [0.5, 0.5]])  # A_cl' P + P A_cl = -1 for u = -x1 - 2 x2
 
 
-def _dint(theta=(0.0, -1.0, -2.0), c_in=0.012, c_out=3.01, eps=0.005):
+def _dint(theta=(0.0, -1.0, -2.0), c_in=3 / 256, c_out=193 / 64, eps=5 / 1024):
     from fpl_verify.basis import Basis, Policy
 
     # V's maximum over I is 3 (at the corners +-(1, 1)); {V <= 3.01} fits in B; the largest
@@ -244,12 +246,12 @@ def _dint(theta=(0.0, -1.0, -2.0), c_in=0.012, c_out=3.01, eps=0.005):
 
 HAND += [
     ("dint valid", *_dint(), VERIFIED),
-    ("dint valid eps/5", *_dint(eps=0.001), VERIFIED),
-    ("dint eps too large", *_dint(eps=0.05), "decrease"),
+    ("dint valid eps/5", *_dint(eps=2**-10), VERIFIED),
+    ("dint eps too large", *_dint(eps=3 / 64), "decrease"),
     ("dint flip k1", *_dint(theta=(0.0, 1.0, -2.0)), "decrease"),
     ("dint flip k2", *_dint(theta=(0.0, -1.0, 2.0)), "decrease"),
     ("dint c_out too small", *_dint(c_out=2.0), "start"),
-    ("dint c_in too large", *_dint(c_in=0.1), "goal"),
+    ("dint c_in too large", *_dint(c_in=3 / 32), "goal"),
 ]
 
 
@@ -276,7 +278,7 @@ TINT = _triple_integrator()
 TINT_P = np.array([[37 / 16, 31 / 16, 1 / 2], [31 / 16, 13 / 4, 13 / 16], [1 / 2, 13 / 16, 7 / 16]])
 
 
-def _tint(theta=(0.0, -1.0, -3.0, -3.0), c_in=0.009, c_out=12.6, eps=0.0009, x3=7.4):
+def _tint(theta=(0.0, -1.0, -3.0, -3.0), c_in=9 / 1024, c_out=403 / 32, eps=7 / 8192, x3=7.4):
     from fpl_verify.basis import Basis, Policy
 
     # V's maximum over I is 12.5 (corners); {V <= 12.6} spans +-3.31, +-3.31, +-7.35; the
@@ -289,14 +291,14 @@ def _tint(theta=(0.0, -1.0, -3.0, -3.0), c_in=0.009, c_out=12.6, eps=0.0009, x3=
 
 HAND += [
     ("tint valid", *_tint(), VERIFIED),
-    ("tint valid eps/3", *_tint(eps=0.0003), VERIFIED),
-    ("tint eps too large", *_tint(eps=0.05), "decrease"),
+    ("tint valid eps/3", *_tint(eps=5 / 16384), VERIFIED),
+    ("tint eps too large", *_tint(eps=3 / 64), "decrease"),
     ("tint flip k1", *_tint(theta=(0.0, 1.0, -3.0, -3.0)), "decrease"),
     ("tint flip k2", *_tint(theta=(0.0, -1.0, 3.0, -3.0)), "decrease"),
     ("tint flip k3", *_tint(theta=(0.0, -1.0, -3.0, 3.0)), "decrease"),
-    ("tint gains x0.01", *_tint(theta=(0.0, -0.01, -0.03, -0.03)), "decrease"),
+    ("tint gains x0.01", *_tint(theta=(0.0, -1 / 128, -3 / 128, -3 / 128)), "decrease"),
     ("tint c_out too small", *_tint(c_out=10.0), "start"),
-    ("tint c_in too large", *_tint(c_in=0.05), "goal"),
+    ("tint c_in too large", *_tint(c_in=3 / 64), "goal"),
     ("tint B shrunk", *_tint(x3=7.0), "wall"),
 ]
 HAND_CVC5 = [c for c in HAND if c[0] in ("valid", "eps too large", "dint valid",

@@ -59,10 +59,11 @@ def proved(duffing_problem):
     return verify(_duffing(duffing_problem), backend="codac", timeout=60)
 
 
-def _hand_certificate(problem, eps=0.001, c_out=1.05) -> Certificate:
-    """A certificate with short numbers, tight nowhere (so every backend can decide it)."""
-    V = parse("0.6*x1^2 + 0.25*x1*x2 + 0.15*x2^2", {s.name: s for s in problem.states})
-    return Certificate(problem.states, V, Box((-1.5, -3.0), (1.5, 3.0)), 0.004, c_out, eps)
+def _hand_certificate(problem, eps=2**-10, c_out=67 / 64) -> Certificate:
+    """A certificate with short numbers, tight nowhere (so every backend can decide it).
+    Short in binary (numbers mean their doubles exactly): 0.59375 = 19/32, not 0.6."""
+    V = parse("0.59375*x1^2 + 0.25*x1*x2 + 0.15625*x2^2", {s.name: s for s in problem.states})
+    return Certificate(problem.states, V, Box((-1.5, -3.0), (1.5, 3.0)), 2**-8, c_out, eps)
 
 
 # --- synthesis and proofs --------------------------------------------------------------------
@@ -233,7 +234,7 @@ def _answers(cert, policy, backend, timeout):
 @pytest.mark.slow
 def test_codac_and_z3_agree_on_every_duffing_obligation(duffing_problem):
     policy = _duffing(duffing_problem)
-    for eps in (0.001, 0.05):  # a valid certificate and one whose decrease fails
+    for eps in (2**-10, 3 / 64):  # a valid certificate and one whose decrease fails
         cert = _hand_certificate(duffing_problem, eps=eps)
         a = _answers(cert, policy, "codac", 30)
         b = _answers(cert, policy, "z3", 30)
