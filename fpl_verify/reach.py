@@ -175,8 +175,14 @@ class ClosedLoop:
         index = {s: i for i, s in enumerate(variables)}
         ops = codac_ops(c)
         comps = []
+        from .errors import SolverFailure
+        from .solvers.base import OutOfDoubleRange
+
         for e in exprs:
-            v = fold(e, lambda s: X[index[s]], ops["number"], ops)
+            try:
+                v = fold(e, lambda s: X[index[s]], ops["number"], ops)
+            except OutOfDoubleRange as exc:  # no interval encloses it: no verdict
+                raise SolverFailure(f"reach: in the closed loop, {exc}") from None
             if isinstance(v, c.Interval):  # a constant component
                 v = v + 0.0 * X[0]
             comps.append(v)
