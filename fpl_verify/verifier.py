@@ -254,24 +254,19 @@ def simulate_tube(policy: Policy, rng: np.random.Generator, traces: int = 400,
 
 
 def round_sig(x: float, digits: int, direction: str = "near") -> float:
-    """x to ``digits`` significant decimal digits, rounded down, up or to nearest."""
-    import decimal
-
+    """x to about ``digits`` significant decimal digits, rounded down, up or to nearest, as
+    a short *binary* number: ``ceil(3.33 digits) + 1`` significant bits. A certificate's
+    numbers enter the proof as their exact doubles (the number rule), and a dyadic with a
+    short mantissa is a short exact rational (0.408072 as a double is p/2^54 with a
+    16-digit p: z3 slows down badly on such fractions; 0.40807247... = 427901/2^20 is
+    quick)."""
     if x == 0 or not math.isfinite(x):
         return float(x)
-    d = decimal.Decimal(x)  # exact
-    exp = d.adjusted() - digits + 1
-    mode = {"down": decimal.ROUND_FLOOR, "up": decimal.ROUND_CEILING}.get(
-        direction, decimal.ROUND_HALF_EVEN)
-    q = d.quantize(decimal.Decimal(1).scaleb(exp), rounding=mode,
-                   context=decimal.Context(prec=digits + 5, Emin=-9999, Emax=9999))
-    out = float(q)
-    # guard the direction against the decimal-to-binary conversion
-    if direction == "down" and out > x:
-        out = math.nextafter(out, -math.inf)
-    if direction == "up" and out < x:
-        out = math.nextafter(out, math.inf)
-    return out
+    bits = math.ceil(3.33 * digits) + 1
+    m, e = math.frexp(x)  # x = m 2^e, 0.5 <= |m| < 1: exact
+    scaled = math.ldexp(m, bits)  # exact
+    k = {"down": math.floor, "up": math.ceil}.get(direction, round)(scaled)
+    return math.ldexp(float(k), e - bits)  # exact: k has at most bits + 1 bits
 
 
 def tidy_matrix(P: np.ndarray, digits: int = 6) -> np.ndarray:

@@ -311,9 +311,13 @@ def test_round_sig_rounds_in_the_asked_direction(x, digits):
     down, up, near = (round_sig(x, digits, d) for d in ("down", "up", "near"))
     assert down <= x <= up
     assert abs(near - x) <= abs(x) * 10.0 ** (1 - digits)
-    from decimal import Decimal
+    from fractions import Fraction
 
-    assert len(Decimal(repr(near)).normalize().as_tuple().digits) <= digits  # short text
+    bits = int(3.33 * digits) + 2
+    for v in (down, up, near):  # a short exact rational: at most `bits` significant bits
+        q = Fraction(v)
+        odd = q.numerator // (q.numerator & -q.numerator)
+        assert abs(odd).bit_length() <= bits and q.denominator & (q.denominator - 1) == 0
 
 
 def test_formal_loop_verifier(duffing_problem):
