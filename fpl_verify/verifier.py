@@ -848,11 +848,19 @@ def user_certificate(policy: Policy, V: sp.Expr | str, *, rng: np.random.Generat
             pass
     from .certificate import _lambdified
 
-    fV = _lambdified(V, xs)
+    raw_fV = _lambdified(V, xs)
+
+    def fV(Z):  # nan where V is undefined (numpy's warnings silenced; checked below)
+        with np.errstate(all="ignore"):
+            return raw_fV(Z)
+
     I, G, X = problem.initial_set, problem.goal_set, problem.domain
     # c_out: V's maximum over I (corners, samples, then a local search from the best).
     S = np.vstack([I.corners() if problem.n <= 12 else I.sample(rng, 4096), I.sample(rng, samples)])
     vals = fV(S)
+    if not np.all(np.isfinite(vals)):
+        return (f"V is undefined (or not finite) at x = {_fmt(S[~np.isfinite(vals)][0])} in I: "
+                "a certificate's V must be defined on all of B")
     best = S[np.argsort(-vals)[:5]]
     top = float(vals.max())
     for x0 in best:
@@ -874,6 +882,10 @@ def user_certificate(policy: Policy, V: sp.Expr | str, *, rng: np.random.Generat
             P_[:, i] = g
             faces.append(P_)
     out = B.sample(rng, samples)
+    undefined = ~np.isfinite(fV(out))
+    if undefined.any():  # the definedness obligations would refute it; say so plainly
+        return (f"V is undefined (or not finite) at x = {_fmt(out[undefined][0])}, in the box "
+                "B it needs: a certificate's V must be defined on all of B")
     out = out[~G.contains(out)]
     cand = np.vstack(faces + [out])
     low = float(fV(cand).min())
@@ -956,7 +968,10 @@ class VerificationResult:
     def abstract_states(self) -> np.ndarray:
         """The counterexample points, then the hints, as states (k, n) for the learning
         loop (abstract: no trace needs to pass there)."""
-        pts = [np.asarray(r.point, float) for r in self.counterexamples()]
+        # not the definedness ones: a point where the closed loop or V is undefined is no
+        # state to demonstrate from (the policy's features may be undefined there)
+        pts = [np.asarray(r.point, float) for r in self.counterexamples()
+               if r.kind != DEFINED]
         if self.hints is not None:
             pts += list(np.asarray(self.hints, float))
         return np.array(pts, float) if pts else np.zeros((0, 0))
