@@ -112,9 +112,12 @@ def condition_of(x: sp.Expr) -> Condition | None:
         return Condition(x, POSITIVE, base)
     if x in (sp.I, sp.zoo, sp.nan, sp.oo, -sp.oo) or isinstance(x, sp.AccumBounds):
         return Condition(x, REFUSED, x)
-    if isinstance(x, (sp.Function, sp.Piecewise)) and not isinstance(x, TOTAL_FUNCTIONS):
+    if not isinstance(x, _KNOWN):  # sign, Heaviside, Derivative, ...: refused
         return Condition(x, REFUSED, x)
     return None
+
+
+_KNOWN = (sp.Symbol, sp.Number, sp.NumberSymbol, sp.Add, sp.Mul, *TOTAL_FUNCTIONS)
 
 
 def conditions(exprs: Iterable[sp.Expr]) -> list[Condition]:

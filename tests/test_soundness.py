@@ -725,8 +725,9 @@ PARTIAL = ["sqrt({g})", "log({g})", "0.01/({g})", "0.01*({g})^(1/2)", "0.01*({g}
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(form=st.sampled_from(PARTIAL), where=st.sampled_from(["V", "f", "basis"]),
-       a=st.floats(-2, 2).filter(lambda v: abs(v) > 0.1),
-       b=st.floats(-2, 2), t=st.floats(0.1, 0.9), s=st.floats(0.1, 0.9))
+       a=st.floats(-2, 2).filter(lambda v: abs(v) > 0.1).map(lambda v: round(v, 4)),
+       b=st.floats(-2, 2).map(lambda v: round(v, 4)), t=st.floats(0.1, 0.9),
+       s=st.floats(0.1, 0.9))
 def test_generated_partial_never_verified(form, where, a, b, t, s):
     """g = a (x1 - p1) + b (x2 - p2) vanishes at a point p inside B, so every form above is
     undefined on part of B: never VERIFIED."""
@@ -744,3 +745,26 @@ def test_generated_partial_never_verified(form, where, a, b, t, s):
     r = check_certificate(cert, policy, backend="codac", timeout=10)
     assert r.verdict != VERIFIED, f"SOUNDNESS BUG: {where} with {term} VERIFIED"
     assert _defined_failures(r.results)
+
+
+def test_definedness_conditions():
+    """The conditions of each partial operation, inner before outer, and refusals."""
+    import sympy as sp
+
+    from fpl_verify import definedness as D
+
+    x, y = sp.symbols("x y", real=True)
+
+    def kinds(e):
+        return [(c.need, c.arg) for c in D.conditions([e])]
+
+    assert kinds(sp.log(sp.log(x))) == [(D.POSITIVE, x), (D.POSITIVE, sp.log(x))]
+    assert kinds(sp.sqrt(x + 1)) == [(D.NONNEGATIVE, x + 1)]
+    assert kinds((x + 1) ** sp.Rational(-1, 2)) == [(D.POSITIVE, x + 1)]
+    assert kinds(1 / (2 * x * (y - 1) ** 2)) == [(D.NONZERO, x), (D.NONZERO, y - 1)]
+    assert kinds(sp.tan(x)) == [(D.NONZERO, sp.cos(x))]
+    assert kinds(x ** y) == [(D.POSITIVE, x)]
+    assert kinds(sp.sin(x) * sp.exp(y) + sp.Abs(x) + sp.Max(x, y) + x**3 + 2**x) == []
+    assert kinds(sp.sign(x)) == [(D.REFUSED, sp.sign(x))]
+    assert kinds(sp.Derivative(sp.Function("h")(x), x))[0][0] == D.REFUSED
+    assert kinds(sp.log(x) / x) == [(D.POSITIVE, x)]  # x != 0 follows from x > 0
