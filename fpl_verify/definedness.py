@@ -35,7 +35,10 @@ Order: inner conditions come before outer ones (``log(log(x))``: ``x > 0`` first
 ``log(x) > 0``), so that when a condition is asked, every partial subterm inside it is
 already proven defined on the set (the verifier asks them in order and stops at the first
 that is not unsat, before any other obligation: a certificate that is undefined on part
-of B is refused before a backend meets its undefined points).
+of B is refused before a backend meets its undefined points). All of them must be unsat
+for VERIFIED, so the verdict does not rest on the order: every partial subterm is then
+defined on all of B, and every query was evaluated faithfully. ``g > 0`` subsumes
+``g != 0`` and ``g >= 0`` (one condition, where g is first needed).
 
 Beyond B, :func:`query_conditions` checks the queries themselves: the expressions a
 backend evaluates (V on a face of B, the decrease in a saturation piece, the same over
@@ -133,8 +136,7 @@ def conditions(exprs: Iterable[sp.Expr]) -> list[Condition]:
             if expanded:
                 node = condition_of(x)
                 for c in () if node is None else _split(node):
-                    if c.key not in keys and not (
-                            c.need in (NONZERO, NONNEGATIVE) and (POSITIVE, c.arg) in keys):
+                    if c.key not in keys:
                         keys.add(c.key)
                         out.append(c)
                 continue
@@ -143,7 +145,17 @@ def conditions(exprs: Iterable[sp.Expr]) -> list[Condition]:
             done.add(x)
             stack.append((x, True))
             stack.extend((a, False) for a in reversed(x.args))
-    return out
+    # g > 0 implies g != 0 and g >= 0: one condition, at the first place g is needed
+    strong = {c.arg: c for c in out if c.need == POSITIVE}
+    merged, placed = [], set()
+    for c in out:
+        if c.arg in strong and c.need in (POSITIVE, NONZERO, NONNEGATIVE):
+            if c.arg not in placed:
+                placed.add(c.arg)
+                merged.append(strong[c.arg])
+        else:
+            merged.append(c)
+    return merged
 
 
 def _split(c: Condition) -> list[Condition]:
