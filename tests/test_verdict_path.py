@@ -145,14 +145,12 @@ def test_recheck_of_a_v_with_log_of_a_negative_number_ends_in_one_line(duffing_f
     assert "Traceback" not in r.stderr
 
 
-def test_the_isolated_child_is_reused_then_replaced_after_a_crash(bounded, fresh_child,
-                                                                  monkeypatch):
+def test_the_isolated_child_is_reused_across_queries(bounded, fresh_child):
     be = codac_backend.CodacBackend(processes=1)
     be.solve(_log_query("<=", -1.0), timeout=30)
     first = workers._ISOLATED[os.getpid()].pids()
     be.solve(_log_query("<=", 0.5), timeout=30)
     assert workers._ISOLATED[os.getpid()].pids() == first  # no process start per query
-    assert rounding.get_mode() == rounding.get_mode()
 
 
 def _stop_self(*args):
