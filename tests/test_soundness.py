@@ -27,7 +27,7 @@ undefined on part of B (14 in V, 6 in the dynamics, 5 in the policy's basis) are
 VERIFIED by codac, nor the divisions among them by z3, nor 4 of them by cvc5, nor by
 verify() (4, and 3 user V), nor by the reach method (11); recheck says NOT VERIFIED on 8
 certificate files of the kind that claim every obligation proved, and REFUSED on 3
-hand-edited copies of proofs/duffing.cert.json; hypothesis generates more. Without the
+hand-edited copies of the duffing certificate; hypothesis generates more. Without the
 definedness obligations codac VERIFIED 5 of these and cvc5 1.
 """
 
@@ -645,7 +645,7 @@ def test_recheck_refuses_undefined_certificate_file(tmp_path, name, cert, policy
 
 @pytest.mark.parametrize("extra", ["sqrt(x1*x2 - 5)", "0.01*log(x1 + 1)", "0.001/(x1 - 0.3)"])
 def test_recheck_refuses_hand_edited_shipped_file(tmp_path, extra):
-    """proofs/duffing.cert.json with V edited by hand (its recorded obligations kept, as a
+    """The duffing certificate (tests/data/duffing_28s.cert.json) with V edited by hand (its recorded obligations kept, as a
     forger would): refused before any backend runs (the definedness obligations are
     missing), and with them added: NOT VERIFIED."""
     import json
@@ -658,17 +658,15 @@ def test_recheck_refuses_hand_edited_shipped_file(tmp_path, extra):
     (tmp_path / "examples").mkdir()
     shutil.copy(ROOT / "proofs" / "duffing.policy.json", tmp_path / "proofs")
     shutil.copy(ROOT / "examples" / "duffing.json", tmp_path / "examples")
-    d = json.loads((ROOT / "proofs" / "duffing.cert.json").read_text())
+    d = json.loads((ROOT / "tests" / "data" / "duffing_28s.cert.json").read_text())
     d["V"] = {"kind": "polynomial", "text": to_text(_v(extra).V), "origin": "hand-edited"}
     path = tmp_path / "proofs" / "edited.cert.json"
     path.write_text(json.dumps(d))
     r = recheck(path, timeout=10)
     assert r.verdict == "REFUSED" and "defined on B" in r.reason, r.line()
     assert r.exit_code == 3
-    names = [o.name for o in policy_obligations(_v(extra), POLICY)]
-    d["obligations"] = [{"kind": n.split(" ")[0] if n.startswith("defined") else "start",
-                         "name": n, "answer": "unsat", "backend": "codac", "seconds": 0.0}
-                        for n in names]
+    d["obligations"] = [{"kind": o.kind, "name": o.name, "answer": "unsat", "backend": "codac",
+                         "seconds": 0.0} for o in policy_obligations(_v(extra), POLICY)]
     path.write_text(json.dumps(d))
     r = recheck(path, timeout=10)
     assert r.verdict == "NOT VERIFIED", r.line()

@@ -75,8 +75,9 @@ def duffing_files(tmp_path):
 
 
 def _log_certificate(proofs: Path, text: str) -> Path:
-    d = json.loads((proofs / "duffing.cert.json").read_text())
+    d = json.loads((proofs / "duffing_pd.cert.json").read_text())
     d["V"] = {"kind": "polynomial", "text": text, "origin": "user"}
+    d["obligations"] = []  # recheck derives them (with the definedness ones) from V
     out = proofs / "log.cert.json"
     out.write_text(json.dumps(d))
     return out
@@ -124,8 +125,8 @@ def test_a_codac_segfault_in_recheck_and_check_is_exit_4(bounded, fresh_child, m
         assert code == 4, (argv, cap.out, cap.err)
         assert "SOLVER FAILURE" in cap.out and "SIGSEGV" in cap.out, cap.out
         assert len(cap.out.strip().splitlines()) == 1
-    policy = duffing_files / "duffing.policy.json"
-    shipped = json.loads((duffing_files / "duffing.cert.json").read_text())["V"]["text"]
+    policy = duffing_files / "duffing_pd.policy.json"
+    shipped = json.loads((duffing_files / "duffing_pd.cert.json").read_text())["V"]["text"]
     code = cli.main(["check", str(policy), "--samples", "0", "--searches", "0", "--quiet",
                      "--lyapunov", f"{shipped} + log(x1 + 10)/1000000000"])  # passes sampling
     cap = capsys.readouterr()
@@ -140,8 +141,10 @@ def test_recheck_of_a_v_with_log_of_a_negative_number_ends_in_one_line(duffing_f
     r = subprocess.run([sys.executable, "-m", "fpl_verify", "recheck", str(cert)],
                        capture_output=True, text=True, timeout=300,
                        env=dict(os.environ, FPL_VERIFY_DEBUG="0"))
-    assert r.returncode in (3, 4), (r.returncode, r.stdout, r.stderr)
-    assert len(r.stdout.strip().splitlines()) == 1 and "VERIFIED" not in r.stdout
+    # log(x1 - 10) is undefined on all of B: the definedness obligation, asked first, fails
+    assert r.returncode == 1, (r.returncode, r.stdout, r.stderr)
+    assert len(r.stdout.strip().splitlines()) == 1 and "NOT VERIFIED" in r.stdout
+    assert "defined on B: x1 - 10 > 0" in r.stdout
     assert "Traceback" not in r.stderr
 
 
@@ -233,10 +236,10 @@ def test_a_stopped_verifier_worker_is_a_solver_failure(bounded, monkeypatch, duf
 
     monkeypatch.setattr(verifier, "_solve_one", _stop_self)
     monkeypatch.setattr(verifier, "WORKER_GRACE", 0.5)
-    r = verifier.recheck(duffing_files / "duffing.cert.json", workers=2, timeout=1)
+    r = verifier.recheck(duffing_files / "duffing_pd.cert.json", workers=2, timeout=1)
     assert r.verdict == "SOLVER FAILURE" and "did not answer" in r.reason, r.line()
     monkeypatch.setattr(verifier, "_solve_one", _kill_self)
-    r = verifier.recheck(duffing_files / "duffing.cert.json", workers=2, timeout=60)
+    r = verifier.recheck(duffing_files / "duffing_pd.cert.json", workers=2, timeout=60)
     assert r.verdict == "SOLVER FAILURE" and "SIGKILL" in r.reason, r.line()
 
 
@@ -247,7 +250,7 @@ def test_a_lost_reach_worker_is_exit_4_in_one_line(bounded, monkeypatch, duffing
     one worker, a crash in the integrator took the CLI down)."""
     monkeypatch.setattr(reach, "_worker_cover", _kill_self if hook == "kill" else _stop_self)
     monkeypatch.setattr(reach, "WORKER_GRACE", 0.5)
-    policy = duffing_files / "duffing.policy.json"
+    policy = duffing_files / "duffing_pd.policy.json"
     capsys.readouterr()
     code = cli.main(["check", str(policy), "--method", "reach", "--samples", "0",
                      "--searches", "0", "--workers", n, "--reach-seconds", "2", "--quiet"])
@@ -346,10 +349,10 @@ def test_without_upward_rounding_codac_does_not_run(bounded, fresh_child, monkey
     a = codac_backend.CodacBackend(processes=1).solve(_log_query("<=", -1.0), timeout=30)
     assert a.status == UNKNOWN and "libm" in a.reason, a  # never an unsat
     capsys.readouterr()
-    assert cli.main(["recheck", str(duffing_files / "duffing.cert.json")]) == 4
+    assert cli.main(["recheck", str(duffing_files / "duffing_pd.cert.json")]) == 4
     out = capsys.readouterr().out
     assert "SOLVER FAILURE" in out and "libm" in out and len(out.strip().splitlines()) == 1
-    policy = duffing_files / "duffing.policy.json"
+    policy = duffing_files / "duffing_pd.policy.json"
     assert cli.main(["check", str(policy), "--method", "reach", "--samples", "0",
                      "--searches", "0", "--workers", "1", "--quiet"]) == 4
     err = capsys.readouterr().err
@@ -386,7 +389,7 @@ def test_check_output_has_no_library_chatter(duffing_files):
     progress line, and cvxpy's UserWarning in make demo."""
     env = dict(os.environ, PYTHONWARNINGS="default")
     r = subprocess.run([sys.executable, "-m", "fpl_verify", "check",
-                        str(duffing_files / "duffing.policy.json"), "--samples", "200",
+                        str(duffing_files / "duffing_pd.policy.json"), "--samples", "200",
                         "--searches", "1", "--iterations", "20"],
                        capture_output=True, text=True, timeout=600, env=env)
     assert r.returncode in (0, 2), (r.stdout, r.stderr)
