@@ -99,11 +99,13 @@ def initial_states(policy, random_states: int, seed: int, max_corners: int = 256
 
 
 def crosscheck(policy, *, random_states: int = 1000, seed: int = 0, rtol: float = 1e-10,
-               atol: float = 1e-12, states: np.ndarray | None = None) -> CrossCheck:
-    """Simulate from the corners of I and ``random_states`` uniform states of I."""
+               atol: float = 1e-12, states: np.ndarray | None = None,
+               horizon: float | None = None) -> CrossCheck:
+    """Simulate from the corners of I and ``random_states`` uniform states of I (or from
+    ``states``) over the problem's horizon T (or ``horizon``)."""
     problem = policy.problem
     f = closed_loop(policy)
-    T = float(problem.horizon)
+    T = float(problem.horizon if horizon is None else horizon)
     X0 = initial_states(policy, random_states, seed) if states is None else np.atleast_2d(states)
     G, X = problem.goal_set, problem.domain
     g_lo, g_hi = np.array(G.lo, float), np.array(G.hi, float)

@@ -645,9 +645,9 @@ def test_recheck_refuses_undefined_certificate_file(tmp_path, name, cert, policy
 
 @pytest.mark.parametrize("extra", ["sqrt(x1*x2 - 5)", "0.01*log(x1 + 1)", "0.001/(x1 - 0.3)"])
 def test_recheck_refuses_hand_edited_shipped_file(tmp_path, extra):
-    """The duffing certificate (tests/data/duffing_28s.cert.json) with V edited by hand (its recorded obligations kept, as a
-    forger would): refused before any backend runs (the definedness obligations are
-    missing), and with them added: NOT VERIFIED."""
+    """The duffing certificate (tests/data/duffing_28s.cert.json) with V edited by hand (its
+    recorded obligations kept, as a forger would): refused before any backend runs (the
+    definedness obligations are missing), and with them added: NOT VERIFIED."""
     import json
     import shutil
 
