@@ -144,3 +144,14 @@ def crosscheck(policy, *, random_states: int = 1000, seed: int = 0, rtol: float 
             else:
                 worst = max(worst, float(grid[hit[0]]))
     return CrossCheck(len(X0), tuple(failures), worst)
+
+
+CONTRADICTED = "CONTRADICTED"  # a VERIFIED that the simulation contradicts: a prover bug
+
+
+def confirm(policy, random_states: int, seed: int = 0) -> CrossCheck | None:
+    """The confirmation of a VERIFIED (None when ``random_states`` < 0: skipped)."""
+    if random_states < 0:
+        return None
+    return crosscheck(policy, random_states=random_states, seed=seed)
+

@@ -1371,6 +1371,13 @@ class RecheckResult:
         return text + (f": {self.reason}" if self.reason else "")
 
 
+def certified_policy(path: str | os.PathLike) -> Policy:
+    """The policy a certificate file (Lyapunov or reach) proves, hashes checked."""
+    if _format_of(path).startswith("fpl-verify/reach-certificate/"):
+        return load_reach_certificate(path).policy
+    return load_bound(path)[1]
+
+
 def load_bound(path: str | os.PathLike) -> tuple[Certificate, Policy]:
     """A certificate and the policy it proves, with the hashes checked.
 

@@ -74,3 +74,57 @@ def test_user_names_never_reach_the_generated_code():
     Z = np.linspace(-1, 1, 7)[:, None]
     assert np.array_equal(plain(Z), shadow(Z))
     assert np.allclose(plain(Z), -Z)
+
+
+# --- a VERIFIED is confirmed by simulation in check and recheck ------------------------------
+
+
+def _slow_policy_file(tmp_path) -> Path:
+    from fpl_verify.files import save_policy
+
+    path = tmp_path / "slow.policy.json"
+    save_policy(one_state(0.1, 10.0), path)  # reaches G after 23 s, T = 10 s
+    return path
+
+
+def test_check_never_prints_a_verified_that_simulation_contradicts(tmp_path, monkeypatch,
+                                                                   capsys):
+    """A prover bug (here: verify() made to say VERIFIED for a loop slower than T) is an
+    internal error, exit 4, and no certificate is written."""
+    from fpl_verify import cli, verifier
+    from fpl_verify.verifier import VerificationResult
+
+    policy_path = _slow_policy_file(tmp_path)
+
+    def lying_verify(policy, **kw):
+        return VerificationResult("VERIFIED", None, "a buggy prover", ())
+
+    monkeypatch.setattr(verifier, "verify", lying_verify)
+    cert = tmp_path / "out.cert.json"
+    code = cli.main(["check", str(policy_path), "--samples", "0", "--searches", "0",
+                     "--quiet", "--confirm", "10", "--certificate", str(cert)])
+    out = capsys.readouterr().out
+    assert code == 4
+    assert out.startswith("INTERNAL ERROR") and "not in G at T" in out, out
+    assert len(out.strip().splitlines()) == 1
+    assert not cert.exists()
+
+
+def test_recheck_reports_a_contradicted_proof(tmp_path, monkeypatch, capsys):
+    from fpl_verify import cli, verifier
+    from fpl_verify.verifier import RecheckResult
+
+    policy_path = _slow_policy_file(tmp_path)
+    shipped = ROOT / "proofs" / "duffing_pd.cert.json"
+    monkeypatch.setattr(verifier, "recheck",
+                        lambda path, **kw: RecheckResult(str(path), "VERIFIED", 0.1, ""))
+    from fpl_verify.files import load_policy
+
+    monkeypatch.setattr(verifier, "certified_policy", lambda path: load_policy(policy_path))
+    assert cli.main(["recheck", str(shipped), "--confirm", "5"]) == 4
+    out = capsys.readouterr().out
+    assert "CONTRADICTED" in out and "not in G at T" in out, out
+    monkeypatch.undo()
+    assert cli.main(["recheck", str(shipped), "--confirm", "5"]) == 0
+    out = capsys.readouterr().out
+    assert "VERIFIED" in out and "confirmed by simulation: 9 traces" in out, out

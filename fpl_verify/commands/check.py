@@ -45,6 +45,10 @@ def configure(p) -> None:
                    help="most boxes in the reach cover of I (default 4096)")
     p.add_argument("--workers", type=int, default=None,
                    help="processes for the reach method (default: the cores, at most 4)")
+    p.add_argument("--confirm", type=int, default=200, metavar="N",
+                   help="after a VERIFIED, simulate the closed loop independently (scipy, "
+                        "tight tolerances) from the corners of I and N random states; a "
+                        "contradiction is an internal error, exit 4 (default 200; -1 skips)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -67,6 +71,8 @@ def _check_args(args) -> None:
         raise BadInput(f"--reach-step must be in (0, 10], got {args.reach_step}")
     if args.reach_boxes < 1 or (args.workers is not None and args.workers < 1):
         raise BadInput("--reach-boxes and --workers must be at least 1")
+    if args.confirm < -1:
+        raise BadInput("--confirm must be -1 (skip) or a number of random states")
     if args.samples < 0 or args.searches < 0 or args.iterations < 0 or args.seed < 0:
         raise BadInput("--samples, --searches, --iterations and --seed must be non-negative")
 
@@ -80,7 +86,7 @@ def run(args) -> int:
             raise BadInput("give a POLICY file, or --certificate FILE to re-check a proof")
         from .recheck import report
 
-        return report([args.certificate], json_out=args.json)
+        return report([args.certificate], json_out=args.json, confirm=args.confirm)
 
     from pathlib import Path
 
@@ -118,6 +124,8 @@ def run(args) -> int:
     r = verify(policy, backend=args.backend, delta=args.delta, timeout=args.timeout,
                V=args.lyapunov, rounds=args.rounds, seed=args.seed, log=say)
     out["formal"] = r.to_json()
+    if r.verdict == VERIFIED and _contradicted(args, policy, out, say):
+        return _report_contradiction(args, out)
     if r.verdict == VERIFIED:
         code, verdict = EXIT_OK, VERIFIED
         if args.certificate:
@@ -163,6 +171,8 @@ def _reach(args, policy, out: dict, falsified, say) -> int:
                     "proved_fraction": r.proved_fraction,
                     "boxes": len(r.cover.leaves) if r.cover else None,
                     "reach_time": r.reach_time}
+    if r.verdict == reach.VERIFIED and _contradicted(args, policy, out, say):
+        return _report_contradiction(args, out)
     if r.verdict == reach.VERIFIED:
         code, verdict = EXIT_OK, "VERIFIED"
         text = (f"VERIFIED: every trace from I reaches G within T without leaving X "
@@ -186,6 +196,35 @@ def _reach(args, policy, out: dict, falsified, say) -> int:
     else:
         print(text)
     return code
+
+
+def _contradicted(args, policy, out: dict, say) -> bool:
+    """Confirm a VERIFIED the boring way (fpl_verify.crosscheck); True if contradicted."""
+    from ..crosscheck import confirm
+
+    if args.confirm >= 0:
+        say(f"confirming by simulation: the corners of I and {args.confirm} random states")
+    result = confirm(policy, args.confirm, seed=args.seed)
+    if result is None:
+        return False
+    out["confirmation"] = result.summary()
+    if result.ok:
+        say(f"confirmed: {result.summary()}")
+    return not result.ok
+
+
+def _report_contradiction(args, out: dict) -> int:
+    from ..crosscheck import CONTRADICTED
+    from ..errors import EXIT_SOLVER_ERROR
+
+    text = out["confirmation"]
+    out.update(verdict=CONTRADICTED, reason=text)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print("INTERNAL ERROR: the prover said VERIFIED, but an independent simulation "
+              f"contradicts it ({text}); no certificate was written")
+    return EXIT_SOLVER_ERROR
 
 
 def _timeouts(result) -> list[str]:

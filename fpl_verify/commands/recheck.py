@@ -15,11 +15,18 @@ def configure(p) -> None:
     p.add_argument("--timeout", type=float, default=None,
                    help="seconds per query of a Lyapunov certificate (default: the "
                         "certificate's), or in total for a reach certificate (default 600)")
+    p.add_argument("--confirm", type=int, default=64, metavar="N",
+                   help="after a VERIFIED, simulate the closed loop independently from the "
+                        "corners of I and N random states; a contradiction is exit 4 "
+                        "(default 64; -1 skips)")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
 
 
-def report(targets, *, backend=None, timeout=None, json_out: bool = False) -> int:
-    """Re-check every certificate among ``targets``; the worst exit code."""
+def report(targets, *, backend=None, timeout=None, json_out: bool = False,
+           confirm: int = 64) -> int:
+    """Re-check every certificate among ``targets``; the worst exit code. A VERIFIED is
+    confirmed by an independent simulation (``confirm`` random states besides I's
+    corners; -1 skips): a contradiction is reported as CONTRADICTED, exit 4."""
     from ..errors import BadInput
     from ..verifier import certificate_files, recheck
 
@@ -29,6 +36,8 @@ def report(targets, *, backend=None, timeout=None, json_out: bool = False) -> in
     worst = 0
     for f in files:
         r = recheck(f, backend=backend, timeout=timeout)
+        if r.verdict == "VERIFIED" and confirm >= 0:
+            r = _confirmed(r, f, confirm)
         worst = max(worst, r.exit_code)
         if json_out:
             print(json.dumps({"certificate": str(f), "verdict": r.verdict,
@@ -38,5 +47,30 @@ def report(targets, *, backend=None, timeout=None, json_out: bool = False) -> in
     return worst
 
 
+def _confirmed(r, path, states: int):
+    """The recheck result, with the simulation's confirmation (or contradiction) added."""
+    import time
+    from dataclasses import replace
+
+    from ..crosscheck import CONTRADICTED, crosscheck
+    from ..verifier import certified_policy
+
+    t0 = time.perf_counter()
+    result = crosscheck(certified_policy(path), random_states=states)
+    seconds = r.seconds + time.perf_counter() - t0
+    if result.ok:
+        return replace(r, seconds=seconds, reason=f"{r.reason}; confirmed by simulation: "
+                       f"{result.traces} traces" if r.reason else
+                       f"confirmed by simulation: {result.traces} traces")
+    return replace(r, verdict=CONTRADICTED, seconds=seconds,
+                   reason="the proof re-checks, but an independent simulation contradicts it "
+                          f"({result.summary()}): a bug in fpl-verify")
+
+
 def run(args) -> int:
-    return report(args.targets, backend=args.backend, timeout=args.timeout, json_out=args.json)
+    if args.confirm < -1:
+        from ..errors import BadInput
+
+        raise BadInput("--confirm must be -1 (skip) or a number of random states")
+    return report(args.targets, backend=args.backend, timeout=args.timeout, json_out=args.json,
+                  confirm=args.confirm)
