@@ -26,8 +26,9 @@ import sympy as sp
 from scipy.integrate import solve_ivp
 
 BATCH = 32  # traces per stacked ODE
-GRID = 4000  # dense-output points per horizon at which G and X are tested
-
+FIRST_SEGMENT = 0.5  # seconds; each next segment is as long as all before it (finished
+# traces drop out between segments, so a batch stops soon after its last trace reaches G)
+GRID = 400  # dense-output points per segment at which G and X are tested
 
 @dataclass(frozen=True)
 class CrossCheck:
@@ -69,17 +70,20 @@ def closed_loop(policy) -> Callable[[np.ndarray], np.ndarray]:
     scale = np.array(c.state_scale, float) if c else np.ones(n)
     ushift = np.array(c.input_shift, float) if c else np.zeros(m)
 
-    def column(v, N):
-        return np.broadcast_to(np.asarray(v, float), (N,))
+    K = len(policy.basis.monomials)
 
     def f(Z: np.ndarray) -> np.ndarray:
         Z = np.atleast_2d(Z)
         N = Z.shape[0]
-        Phi = np.stack([column(v, N) for v in phi(tuple(Z.T))], axis=1)
+        Phi = np.empty((N, K))
+        for i, v in enumerate(phi(tuple(Z.T))):
+            Phi[:, i] = v  # a constant monomial broadcasts
         W = np.clip(Phi @ theta.T, lo, hi)  # sat_U(pi(z)), working inputs
         X = shift + Z / scale
         U = ushift + W
-        dX = np.stack([column(v, N) for v in F(tuple(X.T), tuple(U.T))], axis=1)
+        dX = np.empty((N, n))
+        for i, v in enumerate(F(tuple(X.T), tuple(U.T))):
+            dX[:, i] = v
         return scale * dX
 
     return f
@@ -111,36 +115,48 @@ def crosscheck(policy, *, random_states: int = 1000, seed: int = 0, rtol: float 
     g_lo, g_hi = np.array(G.lo, float), np.array(G.hi, float)
     x_lo, x_hi = np.array(X.lo, float), np.array(X.hi, float)
     slack = 1e-9 * np.maximum(1.0, g_hi - g_lo)  # float rounding on G's faces
-    grid = np.linspace(0.0, T, GRID + 1)
     failures: list[tuple[tuple[float, ...], str]] = []
     worst = 0.0
     for start in range(0, len(X0), BATCH):
         chunk = X0[start:start + BATCH]
-        N, n = chunk.shape
-        scale = math.sqrt(N * n)
+        alive = list(range(len(chunk)))  # traces that have neither reached G nor left X
+        y = chunk.copy()
+        t = 0.0
+        while alive and t < T:
+            t1 = min(T, max(FIRST_SEGMENT, 2 * t))
+            N, n = y.shape
+            scale = math.sqrt(N * n)
 
-        def rhs(t, y, N=N, n=n):
-            return f(y.reshape(N, n)).ravel()
+            def rhs(_t, v, N=N, n=n):
+                return f(v.reshape(N, n)).ravel()
 
-        sol = solve_ivp(rhs, (0.0, T), chunk.ravel(), method="DOP853", rtol=rtol / scale,
-                        atol=atol / scale, dense_output=True)
-        if sol.status < 0:
-            failures += [(tuple(map(float, x0)), f"solve_ivp failed: {sol.message}")
-                         for x0 in chunk]
-            continue
-        Y = sol.sol(grid).T.reshape(len(grid), N, n)  # (time, trace, state)
-        inside_g = np.all((Y >= g_lo - slack) & (Y <= g_hi + slack), axis=2)
-        outside_x = np.any((Y < x_lo) | (Y > x_hi) | ~np.isfinite(Y), axis=2)
-        for k in range(N):
-            hit = np.flatnonzero(inside_g[:, k])
-            left = np.flatnonzero(outside_x[:, k])
-            if len(left) and (not len(hit) or left[0] < hit[0]):
-                failures.append((tuple(map(float, chunk[k])),
-                                 f"leaves X at t = {grid[left[0]]:.4g} s"))
-            elif not len(hit):
-                d = np.max(np.maximum(g_lo - Y[-1, k], Y[-1, k] - g_hi))
-                failures.append((tuple(map(float, chunk[k])),
-                                 f"not in G at T = {T:g} s (distance {d:.3g} at T)"))
-            else:
-                worst = max(worst, float(grid[hit[0]]))
+            sol = solve_ivp(rhs, (t, t1), y.ravel(), method="DOP853", rtol=rtol / scale,
+                            atol=atol / scale, dense_output=True)
+            if sol.status < 0:
+                failures += [(tuple(map(float, chunk[k])), f"solve_ivp failed: {sol.message}")
+                             for k in alive]
+                alive = []
+                break
+            grid = np.linspace(t, t1, GRID + 1)
+            Y = sol.sol(grid).T.reshape(len(grid), N, n)  # (time, trace, state)
+            inside_g = np.all((Y >= g_lo - slack) & (Y <= g_hi + slack), axis=2)
+            outside_x = np.any((Y < x_lo) | (Y > x_hi) | ~np.isfinite(Y), axis=2)
+            keep = []
+            for j, k in enumerate(alive):
+                hit = np.flatnonzero(inside_g[:, j])
+                left = np.flatnonzero(outside_x[:, j])
+                if len(left) and (not len(hit) or left[0] < hit[0]):
+                    failures.append((tuple(map(float, chunk[k])),
+                                     f"leaves X at t = {grid[left[0]]:.4g} s"))
+                elif len(hit):
+                    worst = max(worst, float(grid[hit[0]]))
+                else:
+                    keep.append(j)
+            y = sol.y[:, -1].reshape(N, n)[keep]
+            alive = [alive[j] for j in keep]
+            t = t1
+        for j, k in enumerate(alive):  # still outside G at T
+            d = float(np.max(np.maximum(g_lo - y[j], y[j] - g_hi)))
+            failures.append((tuple(map(float, chunk[k])),
+                             f"not in G at T = {T:g} s (distance {d:.3g} at T)"))
     return CrossCheck(len(X0), tuple(failures), worst)
