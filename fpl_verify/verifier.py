@@ -619,7 +619,7 @@ def _work_split(backend: str, obls: Sequence[Obligation], workers: int | None,
     return max(1, int(workers)), max(1, int(split))
 
 
-INTERVAL_BACKENDS = ("codac", "dreal")  # they take a decrease query over the level shell
+INTERVAL_BACKENDS = ("codac", "dreal", "ivk")  # they take a decrease query over the level shell
 
 
 def _from_shell(answer: Answer, center: Sequence[float]) -> Answer:

@@ -17,6 +17,8 @@ cvc5      QF_NRAT: polynomial and transcendental (sin, cos, tan, exp, ...);
           unknown is a legitimate answer
 dreal     dReal 4's delta-complete CheckSatisfiability where ``import dreal`` works
           (it needs libibex 2.7.4 and friends from dReal's own Ubuntu packages)
+ivk       compiled interval branch-and-bound (numba; natural and mean-value forms,
+          outward rounded by nextafter); one kernel for every query
 ========  =====================================================================
 
 :func:`~.smtlib.to_smt2` exports any query as SMT-LIB2 for external solvers.
@@ -40,6 +42,7 @@ BACKENDS: dict[str, tuple[str, str]] = {
     "z3": ("z3_backend", "Z3Backend"),
     "cvc5": ("cvc5_backend", "Cvc5Backend"),
     "dreal": ("dreal_backend", "DRealBackend"),
+    "ivk": ("interval_backend", "IntervalKernelBackend"),
 }
 
 

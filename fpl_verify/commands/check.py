@@ -15,7 +15,7 @@ HELP = ("falsify, then prove a policy with a Lyapunov certificate (exit 0 VERIFI
 
 def configure(p) -> None:
     p.add_argument("policy", nargs="?", help="policy JSON file (omit to re-check --certificate)")
-    p.add_argument("--backend", default="codac", choices=["codac", "z3", "cvc5", "dreal"],
+    p.add_argument("--backend", default="codac", choices=["codac", "z3", "cvc5", "dreal", "ivk"],
                    help="formal backend (default codac)")
     p.add_argument("--delta", type=float, default=1e-3,
                    help="box width of the interval search / dReal's delta (default 1e-3)")
