@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 import threading
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -330,6 +331,29 @@ def runtime():
         return _MODULE
 
 
+@contextmanager
+def to_nearest():
+    """Run the kernel in round-to-nearest, which its outward rounding assumes (codac's
+    import switches a process to round-upward; :mod:`fpl_verify.solvers.rounding`):
+    the mode is set (FE_TONEAREST is 0 in glibc on every supported platform), checked
+    by dividing in compiled code (1/3 and 1/10 must give the nearest doubles), and the
+    caller's restored. RuntimeError if the FPU cannot be put in that mode."""
+    from .solvers.rounding import get_mode, set_mode
+
+    rt = runtime()
+    before = get_mode()
+    try:
+        if before not in (None, 0):
+            set_mode(0)
+        if not (rt.probe(1.0, 3.0) == 0.3333333333333333 and rt.probe(1.0, 10.0) == 0.1):
+            raise RuntimeError("the FPU does not round to nearest; the interval kernel's "
+                               "outward rounding needs it")
+        yield rt
+    finally:
+        if before not in (None, 0):
+            set_mode(before)
+
+
 def evaluate(tape: Tape, lo: np.ndarray, hi: np.ndarray, *, point: bool = False,
              chunk: int = 256) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Enclosures of the tape's outputs over boxes ``lo``/``hi`` (B, n): (out_lo, out_hi)
@@ -343,8 +367,9 @@ def evaluate(tape: Tape, lo: np.ndarray, hi: np.ndarray, *, point: bool = False,
     rhi = np.empty((L, B))
     flags = np.empty(B, np.int64)
     if B and L:
-        rt.evaluate(tape.code, tape.const_lo, tape.const_hi, tape.value_end, lo, hi, rlo, rhi,
-                    flags, point, chunk)
+        with to_nearest():
+            rt.evaluate(tape.code, tape.const_lo, tape.const_hi, tape.value_end, lo, hi, rlo, rhi,
+                        flags, point, chunk)
     else:
         flags[:] = 0
     out = list(tape.outputs)

@@ -7,8 +7,8 @@ there is rewritten if it says anything else), compiled by numba with ``cache=Tru
 holds no problem-specific code: a query reaches it as a tape (an int array of
 instructions and the constants' enclosures), so one compiled kernel serves every query.
 
-Rounding (round-to-nearest FPU, which numba code runs in): IEEE + - * / sqrt are
-correctly rounded, so one ``nextafter`` outward encloses the exact result; sin, cos,
+Rounding (round-to-nearest FPU, checked by the backend with probe()): IEEE + - * / sqrt
+are correctly rounded, so one ulp outward (dn/up) encloses the exact result; sin, cos,
 tan, exp, log, tanh come from the C library (glibc documents at most 1-2 ulp for them on
 x86-64 and aarch64) and are widened by LIBM_ULPS = 4 ulp. Overflow gives an infinite
 bound; a NaN bound becomes the infinite one (never a dropped box).
@@ -18,7 +18,6 @@ import math
 
 import numba
 import numpy as np
-from numba import prange
 
 CACHE = True
 JIT = dict(nogil=True, error_model="numpy", cache=CACHE)
@@ -39,28 +38,54 @@ DONE, BUDGET, FOUND, FULL = 0, 1, 2, 3
 DISCARD, LEAF = -1, -2
 
 
+# One ulp outward without nextafter (a libm call): in round-to-nearest,
+# x - max(ETA, PHI |x|) is pred(x) or pred(pred(x)) for every finite x (Rump,
+# Zimmermann, Boldo, Melquiond, "Computing predecessor and successor in rounding to
+# nearest", BIT 49, 2009), PHI = 2^-53 (1 + 2^-52), ETA = 2^-1074. FLOOR = 2^-400 is
+# used instead of ETA: subtracting more is still below pred(x) (rounding is monotone),
+# and it keeps a widened 0 and its products normal numbers: subnormal operands cost
+# about 100 cycles each, measured 2-3x on the car's decrease query. The backend checks
+# that the FPU rounds to nearest (probe()). An infinite x stays infinite, or becomes NaN
+# (inf - inf), which sane() turns into the infinite bound.
+PHI = 2.0**-53 * (1.0 + 2.0**-52)
+FLOOR = 2.0**-400
+
+
 @numba.njit(**JIT)
 def dn(x):
-    return np.nextafter(x, -INF)
+    return x - max(FLOOR, PHI * abs(x))
 
 
 @numba.njit(**JIT)
 def up(x):
-    return np.nextafter(x, INF)
+    return x + max(FLOOR, PHI * abs(x))
 
 
 @numba.njit(**JIT)
 def dn_libm(x):
     for _ in range(LIBM_ULPS):
-        x = np.nextafter(x, -INF)
+        x = dn(x)
     return x
 
 
 @numba.njit(**JIT)
 def up_libm(x):
     for _ in range(LIBM_ULPS):
-        x = np.nextafter(x, INF)
+        x = up(x)
     return x
+
+
+@numba.njit(**JIT)
+def dn0(x):
+    # a lower bound of a quantity known to be >= 0 (also when dn(x) is NaN: x = inf)
+    y = dn(x)
+    return y if y >= 0.0 else 0.0
+
+
+@numba.njit(**JIT)
+def probe(a, b):
+    # a / b in this code's rounding mode (the backend checks 1/3 and 1/10: nearest)
+    return a / b
 
 
 @numba.njit(**JIT)
@@ -116,13 +141,13 @@ def pow_round(x, p, upward):
             r = r * base
             if r != r:
                 r = INF if upward else 0.0
-            r = up(r) if upward else max(dn(r), 0.0)
+            r = up(r) if upward else dn0(r)
         p >>= 1
         if p > 0:
             base = base * base
             if base != base:
                 base = INF if upward else 0.0
-            base = up(base) if upward else max(dn(base), 0.0)
+            base = up(base) if upward else dn0(base)
     return r
 
 
@@ -248,11 +273,12 @@ def eval_tape(code, cl, ch, upto, vend, xlo, xhi, start, count, rlo, rhi, flags,
                 elif lo < 0.0:  # defined on the part >= 0 only
                     flags[b] |= CLIP
                     lo = 0.0
-                rlo[k, b] = max(dn(math.sqrt(lo)), 0.0)
+                rlo[k, b] = dn0(math.sqrt(lo))
                 rhi[k, b] = up(math.sqrt(hi))
         elif op == EXP:
             for b in range(count):
-                rlo[k, b] = max(dn_libm(math.exp(rlo[a, b])), 0.0)
+                e = dn_libm(math.exp(rlo[a, b]))
+                rlo[k, b] = e if e >= 0.0 else 0.0  # also when e is NaN (exp = inf)
                 rhi[k, b] = up_libm(math.exp(rhi[a, b]))
         elif op == LOG:
             for b in range(count):
@@ -335,19 +361,17 @@ def eval_tape(code, cl, ch, upto, vend, xlo, xhi, start, count, rlo, rhi, flags,
             rhi[k, b] = hi
 
 
-@numba.njit(parallel=True, **JIT)
+@numba.njit(**JIT)
 def evaluate(code, cl, ch, vend, xlo, xhi, rlo, rhi, flags, point, chunk):
-    """Every register over every box xlo/xhi[B, n] (parallel over chunks of boxes):
-    rlo/rhi[L, B], flags[B]."""
+    """Every register over every box xlo/xhi[B, n], in chunks of boxes: rlo/rhi[L, B],
+    flags[B]."""
     B = xlo.shape[0]
     L = code.shape[0]
-    nchunks = (B + chunk - 1) // chunk
-    for c in prange(nchunks):
-        s = c * chunk
+    tl = np.empty((L, chunk))
+    th = np.empty((L, chunk))
+    fl = np.empty(chunk, np.int64)
+    for s in range(0, B, chunk):
         cnt = min(chunk, B - s)
-        tl = np.empty((L, cnt))
-        th = np.empty((L, cnt))
-        fl = np.empty(cnt, np.int64)
         eval_tape(code, cl, ch, L, vend, xlo, xhi, s, cnt, tl, th, fl, point)
         for k in range(L):
             for b in range(cnt):
@@ -388,35 +412,35 @@ def proves(rel, lo, hi):
 
 
 @numba.njit(**JIT)
-def decide(c, b, s, blo, bhi, rlo, rhi, plo, phi, flags, pflags, vout, gout, rel, delta,
-           smear, enc):
-    """The fate of batch box s (row b of chunk c): DISCARD, LEAF or the direction to split.
-    enc[s, j, :]: the enclosure used for constraint j (natural and centred intersected)."""
+def decide(b, blo, bhi, rlo, rhi, plo, phi, flags, pflags, vout, gout, rel, delta, smear,
+           enc):
+    """The fate of batch box b: DISCARD, LEAF or the direction to split.
+    enc[b, j, :]: the enclosure used for constraint j (natural and centred intersected)."""
     n = blo.shape[1]
-    if flags[c, b] & EMPTY:
+    if flags[b] & EMPTY:
         return DISCARD
-    centred = (flags[c, b] & CLIP) == 0 and (pflags[c, b] & EMPTY) == 0
+    centred = (flags[b] & CLIP) == 0 and (pflags[b] & EMPTY) == 0
     for j in range(vout.shape[0]):
         r = vout[j]
-        lo = rlo[c, r, b]
-        hi = rhi[c, r, b]
+        lo = rlo[r, b]
+        hi = rhi[r, b]
         if centred and gout[j, 0] >= 0 and not refutes(rel[j], lo, hi):
             # mean-value form g(m) + sum_i G_i(X) (X_i - m_i), m the midpoint
-            clo = plo[c, r, b]
-            chi = phi[c, r, b]
+            clo = plo[r, b]
+            chi = phi[r, b]
             for i in range(n):
                 g = gout[j, i]
-                xl = blo[s, i]
-                xh = bhi[s, i]
+                xl = blo[b, i]
+                xh = bhi[b, i]
                 m = min(max(0.5 * xl + 0.5 * xh, xl), xh)
-                ql, qh = imul(rlo[c, g, b], rhi[c, g, b], dn(xl - m), up(xh - m))
+                ql, qh = imul(rlo[g, b], rhi[g, b], dn(xl - m), up(xh - m))
                 clo = dn(clo + ql)
                 chi = up(chi + qh)
             clo, chi = sane(clo, chi)
             lo = max(lo, clo)
             hi = min(hi, chi)
-        enc[s, j, 0] = lo
-        enc[s, j, 1] = hi
+        enc[b, j, 0] = lo
+        enc[b, j, 1] = hi
         if refutes(rel[j], lo, hi):
             return DISCARD
     best = -1
@@ -424,8 +448,8 @@ def decide(c, b, s, blo, bhi, rlo, rhi, plo, phi, flags, pflags, vout, gout, rel
     widest = -1
     wmax = -1.0
     for i in range(n):
-        xl = blo[s, i]
-        xh = bhi[s, i]
+        xl = blo[b, i]
+        xh = bhi[b, i]
         w = xh - xl
         m = 0.5 * xl + 0.5 * xh
         if not (w > delta and xl < m and m < xh):
@@ -438,7 +462,7 @@ def decide(c, b, s, blo, bhi, rlo, rhi, plo, phi, flags, pflags, vout, gout, rel
             for j in range(vout.shape[0]):
                 g = gout[j, i]
                 if g >= 0:
-                    sm = max(sm, max(abs(rlo[c, g, b]), abs(rhi[c, g, b])))
+                    sm = max(sm, max(abs(rlo[g, b]), abs(rhi[g, b])))
             if sm * w > score:
                 score = sm * w
                 best = i
@@ -450,49 +474,34 @@ def decide(c, b, s, blo, bhi, rlo, rhi, plo, phi, flags, pflags, vout, gout, rel
 
 
 @numba.njit(**JIT)
-def process_chunk(c, nb, chunk, code, cl, ch, L, vend, vout, gout, rel, delta, smear,
-                  blo, bhi, rlo, rhi, plo, phi, flags, pflags, fate, enc):
-    # batch boxes [c chunk, (c + 1) chunk): enclosures over each box and at its midpoint
-    s0 = c * chunk
-    cnt = min(chunk, nb - s0)
-    eval_tape(code, cl, ch, L, vend, blo, bhi, s0, cnt, rlo[c], rhi[c], flags[c], False)
-    eval_tape(code, cl, ch, vend, vend, blo, bhi, s0, cnt, plo[c], phi[c], pflags[c], True)
-    for b in range(cnt):
-        fate[s0 + b] = decide(c, b, s0 + b, blo, bhi, rlo, rhi, plo, phi, flags, pflags,
-                              vout, gout, rel, delta, smear, enc)
-
-
-@numba.njit(parallel=True, **JIT)
-def search(code, cl, ch, vend, vout, gout, rel, slo, shi, sp, budget, delta, smear,
-           nchunks, chunk, blo, bhi, rlo, rhi, plo, phi, flags, pflags, fate, enc,
-           clo, chi, ccert):
+def search(code, cl, ch, vend, vout, gout, rel, slo, shi, sp, budget, delta, smear, chunk,
+           blo, bhi, rlo, rhi, plo, phi, flags, pflags, fate, enc, clo, chi, ccert):
     """Depth-first branch-and-bound over the stack slo/shi[:sp] in batches of up to
-    nchunks * chunk boxes (evaluated in parallel), until the stack is empty, ``budget``
-    boxes were processed, a batch gave candidates (up to clo.shape[0], in clo/chi with
-    ccert: the midpoint proves every constraint) or the stack could overflow.
-    Returns (code, sp, boxes, candidates)."""
+    ``chunk`` boxes, until the stack is empty, ``budget`` boxes were processed, a batch
+    gave candidates (up to clo.shape[0], in clo/chi with ccert: the midpoint proves every
+    constraint) or the stack could overflow. No GIL: the backend runs one search per
+    thread, each on its own stack. Returns (code, sp, boxes, candidates, batches)."""
     n = slo.shape[1]
     cap = slo.shape[0]
     L = code.shape[0]
     done = 0
+    batches = 0
     while sp > 0 and done < budget:
-        nb = min(sp, nchunks * chunk)
+        nb = min(sp, chunk)
         if sp + nb > cap:
-            return FULL, sp, done, 0
+            return FULL, sp, done, 0, batches
+        batches += 1
         base = sp - nb
         for s in range(nb):
             for i in range(n):
                 blo[s, i] = slo[base + s, i]
                 bhi[s, i] = shi[base + s, i]
         sp = base
-        used = (nb + chunk - 1) // chunk
-        if used == 1:  # no parallel region for a single chunk (its start costs more)
-            process_chunk(0, nb, chunk, code, cl, ch, L, vend, vout, gout, rel, delta,
-                          smear, blo, bhi, rlo, rhi, plo, phi, flags, pflags, fate, enc)
-        else:
-            for c in prange(used):
-                process_chunk(c, nb, chunk, code, cl, ch, L, vend, vout, gout, rel, delta,
-                              smear, blo, bhi, rlo, rhi, plo, phi, flags, pflags, fate, enc)
+        eval_tape(code, cl, ch, L, vend, blo, bhi, 0, nb, rlo, rhi, flags, False)
+        eval_tape(code, cl, ch, vend, vend, blo, bhi, 0, nb, plo, phi, pflags, True)
+        for b in range(nb):
+            fate[b] = decide(b, blo, bhi, rlo, rhi, plo, phi, flags, pflags, vout, gout, rel,
+                             delta, smear, enc)
         done += nb
         found = 0
         for s in range(nb - 1, -1, -1):  # pushed in reverse: the batch's first box on top
@@ -501,12 +510,10 @@ def search(code, cl, ch, vend, vout, gout, rel, slo, shi, sp, budget, delta, sme
                 continue
             if f == LEAF:
                 if found < clo.shape[0]:
-                    c = s // chunk
-                    b = s - c * chunk
-                    ok = (pflags[c, b] & EMPTY) == 0
+                    ok = (pflags[s] & EMPTY) == 0
                     for j in range(vout.shape[0]):
                         r = vout[j]
-                        if not proves(rel[j], plo[c, r, b], phi[c, r, b]):
+                        if not proves(rel[j], plo[r, s], phi[r, s]):
                             ok = False
                     for i in range(n):
                         clo[found, i] = blo[s, i]
@@ -524,5 +531,5 @@ def search(code, cl, ch, vend, vout, gout, rel, slo, shi, sp, budget, delta, sme
             shi[sp + 1, f] = m
             sp += 2
         if found > 0:
-            return FOUND, sp, done, found
-    return (DONE if sp == 0 else BUDGET), sp, done, 0
+            return FOUND, sp, done, found, batches
+    return (DONE if sp == 0 else BUDGET), sp, done, 0, batches

@@ -6,7 +6,7 @@ The algorithm (:mod:`fpl_verify.interval_kernel`, :mod:`fpl_verify.interval_runt
    (a straight-line program over placeholders; constants enclosed exactly by
    :func:`~.base.enclose`). The kernel is compiled once per machine (on-disk cache), not
    per query.
-2. Depth-first over a stack of boxes, in batches evaluated in parallel (numba prange):
+2. Depth-first over stacks of boxes (one per thread, rebalanced), in batches:
    each g_j is enclosed by its natural interval extension intersected with the
    mean-value form g_j(m) + sum_i G_ji(X) (X_i - m_i) (m the midpoint, G the interval
    gradient); a box is discarded when some constraint is false on its enclosure
@@ -30,7 +30,9 @@ codac backend.
 from __future__ import annotations
 
 import math
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -44,8 +46,9 @@ class IntervalKernelBackend(Backend):
     """Compiled interval branch-and-bound (sound: its unsat is a proof; candidates are
     delta-sat).
 
-    Options: ``threads`` (numba threads; None = numba's default, all cores),
-    ``chunk`` (boxes per thread per batch), ``split`` ('smear': largest |gradient| x
+    Options: ``threads`` (searches run in parallel, each on its own stack, idle ones
+    given half of the fullest stack between calls; None = one per core), ``chunk``
+    (boxes evaluated together), ``split`` ('smear': largest |gradient| x
     width, or 'widest'), ``centred`` (use the mean-value form), ``refine`` (candidates
     are boxes no wider than delta / refine: a finer search before giving up a box),
     ``max_candidates``, ``patience`` (as the codac backend: further leaves examined for
@@ -55,9 +58,9 @@ class IntervalKernelBackend(Backend):
     name = "ivk"
     sound = True
 
-    def __init__(self, *, threads: int | None = None, chunk: int = 128, split: str = "smear",
+    def __init__(self, *, threads: int | None = None, chunk: int = 64, split: str = "smear",
                  centred: bool = True, refine: float = 1.0, max_candidates: int = 1,
-                 patience: int = 16, budget: int = 50_000, processes: int | None = None):
+                 patience: int = 16, budget: int = 20_000, processes: int | None = None):
         if split not in ("smear", "widest"):
             raise ValueError("split must be 'smear' or 'widest'")
         if max_candidates < 1:
@@ -114,84 +117,81 @@ class IntervalKernelBackend(Backend):
         return None
 
     def _solve(self, query: Query, delta: float, timeout: float) -> Answer:
-        from fpl_verify.interval_kernel import RELATION_CODES, runtime
+        from fpl_verify.interval_kernel import to_nearest
+
+        with to_nearest() as rt:
+            return self._search(rt, query, delta, timeout)
+
+    def _search(self, rt, query: Query, delta: float, timeout: float) -> Answer:
+        from fpl_verify.interval_kernel import RELATION_CODES
 
         start = time.monotonic()
         deadline = start + timeout
         tape, gout = self._tape(query)
-        rt = runtime()
-        n, k, L = tape.n, len(query.constraints), tape.size
-        threads = self._threads()
-        chunk = self.chunk
-        nbatch = threads * chunk
+        n, k = tape.n, len(query.constraints)
         vout = np.array(tape.outputs, np.int64)
         rel = np.array([RELATION_CODES[c.relation] for c in query.constraints], np.int64)
-        cap = 1 << 14
-        slo = np.empty((cap, n))
-        shi = np.empty((cap, n))
-        for i, (a, b) in enumerate(zip(query.lower, query.upper)):
-            slo[0, i] = enclose(a)[0]
-            shi[0, i] = enclose(b)[1]
-        sp_ = 1
-        blo = np.empty((nbatch, n))
-        bhi = np.empty((nbatch, n))
-        rlo = np.empty((threads, max(L, 1), chunk))
-        rhi = np.empty_like(rlo)
-        plo = np.empty_like(rlo)
-        phi = np.empty_like(rlo)
-        flags = np.empty((threads, chunk), np.int64)
-        pflags = np.empty_like(flags)
-        fate = np.empty(nbatch, np.int64)
-        enc = np.empty((nbatch, max(k, 1), 2))
         ncand = max(1, self.max_candidates + self.patience)
-        clo = np.empty((ncand, n))
-        chi = np.empty((ncand, n))
-        ccert = np.empty(ncand, np.bool_)
+        workers = [_Worker(n, k, tape.size, self.chunk, ncand) for _ in range(self._threads())]
+        for i, (a, b) in enumerate(zip(query.lower, query.upper)):
+            workers[0].slo[0, i] = enclose(a)[0]
+            workers[0].shi[0, i] = enclose(b)[1]
+        workers[0].sp = 1
+        common = (tape.code, tape.const_lo, tape.const_hi, tape.value_end, vout, gout, rel)
         eff_delta = delta / self.refine
         smear = self.split == "smear"
-        stats = {"boxes": 0, "threads": threads, "tape": L, "calls": 0}
+        stats = {"boxes": 0, "threads": len(workers), "tape": tape.size, "calls": 0,
+                 "batches": 0}
         candidates: list[tuple[tuple, tuple, bool]] = []
         wanted, patience = self.max_candidates, self.patience
         reason = ""
-        import numba
 
-        before = numba.get_num_threads()
-        numba.set_num_threads(threads)
+        def run(w: _Worker) -> None:
+            w.code, w.sp, w.done, w.found, w.batches = rt.search(
+                *common, w.slo, w.shi, w.sp, self.budget, eff_delta, smear, self.chunk,
+                w.blo, w.bhi, w.rlo, w.rhi, w.plo, w.phi, w.flags, w.pflags, w.fate, w.enc,
+                w.clo, w.chi, w.ccert)
+
+        pool = None  # started when a second stack has boxes
         try:
             while True:
-                code, sp_, done, found = rt.search(
-                    tape.code, tape.const_lo, tape.const_hi, tape.value_end, vout, gout, rel,
-                    slo, shi, sp_, self.budget, eff_delta, smear, threads, chunk, blo, bhi,
-                    rlo, rhi, plo, phi, flags, pflags, fate, enc, clo, chi, ccert)
-                stats["boxes"] += int(done)
-                stats["calls"] += 1
-                for f in range(found):
-                    box = tuple((float(a), float(b)) for a, b in zip(clo[f], chi[f]))
-                    point = tuple(min(max(0.5 * a + 0.5 * b, a), b) for a, b in box)
-                    candidates.append((point, box, bool(ccert[f])))
-                if code == rt.DONE:
+                busy = [w for w in workers if w.sp > 0]
+                if not busy:
                     break
-                if code == rt.FULL:
-                    if cap >= MAX_STACK:
-                        reason = (f"the stack of open boxes reached {cap} "
+                if len(busy) == 1:
+                    run(busy[0])
+                else:
+                    if pool is None:
+                        pool = ThreadPoolExecutor(len(workers))
+                    list(pool.map(run, busy))
+                for w in busy:
+                    stats["boxes"] += int(w.done)
+                    stats["calls"] += 1
+                    stats["batches"] += int(w.batches)
+                    for f in range(w.found):
+                        box = tuple((float(a), float(b)) for a, b in zip(w.clo[f], w.chi[f]))
+                        point = tuple(min(max(0.5 * a + 0.5 * b, a), b) for a, b in box)
+                        candidates.append((point, box, bool(w.ccert[f])))
+                    if w.code == rt.FULL and not w.grow():
+                        reason = (f"the stack of open boxes reached {w.slo.shape[0]} "
                                   f"({stats['boxes']} boxes explored)")
-                        break
-                    cap *= 2
-                    slo = np.concatenate([slo, np.empty_like(slo)])
-                    shi = np.concatenate([shi, np.empty_like(shi)])
-                    continue
+                if reason:
+                    break
                 certified = sum(1 for c in candidates if c[2])
                 if candidates and (certified >= wanted
                                    or len(candidates) >= wanted + patience):
                     break
                 if time.monotonic() >= deadline:
+                    open_ = sum(w.sp for w in workers)
                     reason = (f"timeout after {timeout:g} s ({stats['boxes']} boxes explored, "
-                              f"{sp_} open)")
+                              f"{open_} open)")
                     break
+                _balance(workers)
         finally:
-            numba.set_num_threads(before)
+            if pool is not None:
+                pool.shutdown()
         stats["seconds"] = time.monotonic() - start
-        stats["open_boxes"] = int(sp_)
+        stats["open_boxes"] = int(sum(w.sp for w in workers))
         if candidates:
             candidates.sort(key=lambda c: not c[2])
             (point, box, certified), rest = candidates[0], candidates[1:wanted]
@@ -204,10 +204,59 @@ class IntervalKernelBackend(Backend):
         return Answer(UNSAT, self.name, reason="every box was refuted", stats=stats)
 
     def _threads(self) -> int:
-        import numba
+        return max(1, int(self.threads or os.cpu_count() or 1))
 
-        limit = numba.config.NUMBA_NUM_THREADS
-        return max(1, min(int(self.threads or limit), limit))
+
+class _Worker:
+    """One thread's stack of open boxes and the kernel's scratch arrays."""
+
+    def __init__(self, n: int, k: int, L: int, chunk: int, ncand: int):
+        self.slo = np.empty((1 << 12, n))
+        self.shi = np.empty_like(self.slo)
+        self.sp = 0
+        self.blo = np.empty((chunk, n))
+        self.bhi = np.empty_like(self.blo)
+        self.rlo = np.empty((max(L, 1), chunk))
+        self.rhi = np.empty_like(self.rlo)
+        self.plo = np.empty_like(self.rlo)
+        self.phi = np.empty_like(self.rlo)
+        self.flags = np.empty(chunk, np.int64)
+        self.pflags = np.empty_like(self.flags)
+        self.fate = np.empty(chunk, np.int64)
+        self.enc = np.empty((chunk, max(k, 1), 2))
+        self.clo = np.empty((ncand, n))
+        self.chi = np.empty_like(self.clo)
+        self.ccert = np.empty(ncand, np.bool_)
+        self.code = self.done = self.found = self.batches = 0
+
+    def grow(self) -> bool:
+        """Double the stack (False at MAX_STACK boxes)."""
+        if self.slo.shape[0] >= MAX_STACK:
+            return False
+        self.slo = np.concatenate([self.slo, np.empty_like(self.slo)])
+        self.shi = np.concatenate([self.shi, np.empty_like(self.shi)])
+        return True
+
+    def take(self, other: _Worker, count: int) -> None:
+        """Move the ``count`` boxes at the bottom of ``other``'s stack (the largest, near
+        the root) onto this (empty) stack."""
+        while self.slo.shape[0] < count and self.grow():
+            pass
+        self.slo[:count] = other.slo[:count]
+        self.shi[:count] = other.shi[:count]
+        other.slo[:other.sp - count] = other.slo[count:other.sp].copy()
+        other.shi[:other.sp - count] = other.shi[count:other.sp].copy()
+        other.sp -= count
+        self.sp = count
+
+
+def _balance(workers: list[_Worker]) -> None:
+    """Give each idle worker half of the fullest stack."""
+    for w in workers:
+        if w.sp == 0:
+            donor = max(workers, key=lambda v: v.sp)
+            if donor.sp >= 2:
+                w.take(donor, donor.sp // 2)
 
 
 __all__ = ["IntervalKernelBackend"]
