@@ -355,10 +355,12 @@ def to_nearest():
 
 
 def evaluate(tape: Tape, lo: np.ndarray, hi: np.ndarray, *, point: bool = False,
-             chunk: int = 256) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+             chunk: int = 256, registers=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Enclosures of the tape's outputs over boxes ``lo``/``hi`` (B, n): (out_lo, out_hi)
     of shape (B, len(outputs)), and each box's flags (1: a value is undefined on the
-    whole box, 2: on part of it or not smooth there). ``point``: at the midpoints."""
+    whole box, 2: on part of it or not smooth there). ``point``: at the midpoints.
+    ``registers``: an int array of registers to return instead of the outputs (e.g. the
+    gradient registers ``gout`` of :func:`build_tape`: shape (B, *gout.shape))."""
     rt = runtime()
     lo = np.ascontiguousarray(lo, np.float64).reshape(-1, max(tape.n, 1))
     hi = np.ascontiguousarray(hi, np.float64).reshape(lo.shape)
@@ -372,8 +374,8 @@ def evaluate(tape: Tape, lo: np.ndarray, hi: np.ndarray, *, point: bool = False,
                         flags, point, chunk)
     else:
         flags[:] = 0
-    out = list(tape.outputs)
-    return rlo[out].T.copy(), rhi[out].T.copy(), flags
+    out = np.asarray(tape.outputs if registers is None else registers, np.int64)
+    return (np.moveaxis(rlo[out], -1, 0).copy(), np.moveaxis(rhi[out], -1, 0).copy(), flags)
 
 
 __all__ = ["NotInGrammar", "Tape", "build_tape", "evaluate", "runtime"]

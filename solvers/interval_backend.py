@@ -211,7 +211,7 @@ class _Worker:
     """One thread's stack of open boxes and the kernel's scratch arrays."""
 
     def __init__(self, n: int, k: int, L: int, chunk: int, ncand: int):
-        self.slo = np.empty((1 << 12, n))
+        self.slo = np.empty((min(1 << 12, MAX_STACK), n))
         self.shi = np.empty_like(self.slo)
         self.sp = 0
         self.blo = np.empty((chunk, n))
