@@ -146,9 +146,13 @@ class IntervalKernelBackend(Backend):
         wanted, patience = self.max_candidates, self.patience
         reason = ""
 
+        # boxes per compiled call: at most ``budget``, and about 0.1 s of work (a few ns
+        # per instruction and box) so that the clock is read often on long tapes
+        budget = max(self.chunk, min(self.budget, int(3e7 / (tape.size + tape.value_end))))
+
         def run(w: _Worker) -> None:
             w.code, w.sp, w.done, w.found, w.batches = rt.search(
-                *common, w.slo, w.shi, w.sp, self.budget, eff_delta, smear, self.chunk,
+                *common, w.slo, w.shi, w.sp, budget, eff_delta, smear, self.chunk,
                 w.blo, w.bhi, w.rlo, w.rhi, w.plo, w.phi, w.flags, w.pflags, w.fate, w.enc,
                 w.clo, w.chi, w.ccert)
 
