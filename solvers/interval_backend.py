@@ -151,6 +151,10 @@ class IntervalKernelBackend(Backend):
         budget = max(self.chunk, min(self.budget, int(3e7 / (tape.size + tape.value_end))))
 
         def run(w: _Worker) -> None:
+            # the rounding mode is per thread (a pool thread inherits the mode set by
+            # to_nearest when it is created): checked in the thread that searches
+            if not (rt.probe(1.0, 3.0) == 0.3333333333333333 and rt.probe(1.0, 10.0) == 0.1):
+                raise RuntimeError("a search thread does not round to nearest")
             w.code, w.sp, w.done, w.found, w.batches = rt.search(
                 *common, w.slo, w.shi, w.sp, budget, eff_delta, smear, self.chunk,
                 w.blo, w.bhi, w.rlo, w.rhi, w.plo, w.phi, w.flags, w.pflags, w.fate, w.enc,

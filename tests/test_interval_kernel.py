@@ -4,11 +4,11 @@
 * Containment over random boxes: every grammar function and the shipped models'
   expressions (duffing, car, ducted fan dynamics with the inputs free in U; the learned
   car's and the shipped duffing policy's saturated closed loops; the shipped duffing
-  certificate's obligations). 1,054,000 boxes in all: at a random point of each box the
-  float value must lie in the enclosure up to a 1e-6 relative slack (a float evaluation is
-  not exact: this check only catches gross errors), and at 2,480 of them the value
-  computed by mpmath at 50 digits must lie in the enclosure, with no slack (the rigorous
-  sample).
+  certificate's obligations), and the interval gradients the mean-value form uses.
+  1,130,000 boxes in all: at a random point of each box the float value must lie in the
+  enclosure up to a 1e-6 relative slack (a float evaluation is not exact: this check only
+  catches gross errors), and at 2,160 of them the value computed by mpmath at 50 digits
+  must lie in the enclosure, with no slack (the rigorous sample).
 * The backend: same verdicts as codac on the soundness corpus (no wrong certificate ever
   VERIFIED, every valid one VERIFIED) and no definite contradiction with codac on any
   obligation of the shipped proof.
