@@ -218,11 +218,16 @@ def main() -> None:
     ap.add_argument("--budget", type=float, default=60.0, help="seconds per query and run")
     ap.add_argument("--no-car-check", action="store_true")
     args = ap.parse_args()
+    import sympy as sp
+    from fpl_verify.solvers import Constraint, Query, get_backend
+
     from fpl_verify.certificate import load_certificate
     from fpl_verify.files import load_policy
     from fpl_verify.interval_kernel import runtime
 
     runtime()  # compiled once (or loaded from the cache) before anything is timed
+    z = sp.Symbol("z")
+    get_backend("ivk").solve(Query((z,), (0.0,), (1.0,), (Constraint(z - 2, ">="),)))
     results: dict = {"load": os.getloadavg(), "rates": []}
     duffing = (load_certificate(ROOT / "proofs" / "duffing.cert.json"),
                load_policy(ROOT / "proofs" / "duffing.policy.json"))
