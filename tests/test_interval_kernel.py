@@ -132,10 +132,13 @@ def test_no_user_name_reaches_the_tape():
 # --- containment over random boxes --------------------------------------------------------
 
 def _boxes(rng, lo, hi, count):
-    """Random boxes inside [lo, hi]: widths from the whole range down to 1e-9 of it."""
+    """Random boxes inside [lo, hi]: widths from the whole range down to 1e-9 of it, and
+    every fourth box a point (width 0: there only the outward rounding separates the
+    enclosure from a wrong one)."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     n = lo.size
     w = (hi - lo) * 10.0 ** rng.uniform(-9, 0, (count, n))
+    w[::4] = 0.0
     a = lo + (hi - lo - w) * rng.random((count, n))
     return a, a + w
 
