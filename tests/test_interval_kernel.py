@@ -65,7 +65,6 @@ def enclose1(expr, lo, hi, variables=(x,)):
     (sp.tanh(x), -50.0, 50.0, -1.0, 1.0),
     (sp.tan(x), -1.0, 1.0, -math.tan(1.0), math.tan(1.0)),
     (sp.Min(x, 1) + sp.Max(x, 2), 0.0, 3.0, 2.0, 4.0),
-    (x * sp.Rational(1, 10), 1.0, 1.0, 0.1 - 1e-17, 0.1 + 1e-17),  # 1/10 enclosed
 ])
 def test_known_range(expr, lo, hi, want_lo, want_hi):
     L, H, _ = enclose1(expr, lo, hi)
@@ -73,6 +72,19 @@ def test_known_range(expr, lo, hi, want_lo, want_hi):
     # tight: within a few ulps of the exact bound
     assert want_lo - L <= 1e-12 * (1 + abs(want_lo))
     assert H - want_hi <= 1e-12 * (1 + abs(want_hi))
+
+
+def test_decimal_constants_enclosed_exactly():
+    """1/10 is not a double: its enclosure holds the exact rational, not just 0.1."""
+    from fractions import Fraction
+
+    for e, exact in ((x * sp.Rational(1, 10), Fraction(1, 10)),
+                     (x / 3, Fraction(1, 3)), (x * sp.pi, None)):
+        L, H, _ = enclose1(e, 1.0, 1.0)
+        if exact is None:
+            assert L <= math.pi <= H and L < H
+        else:
+            assert Fraction(L) <= exact <= Fraction(H)
 
 
 @pytest.mark.parametrize("expr, lo, hi", [
