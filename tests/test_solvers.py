@@ -447,10 +447,10 @@ def test_run_isolated():
 
 
 def test_registry_lists_every_backend_with_a_reason():
-    assert set(AVAILABLE) == set(BACKENDS) == {"codac", "z3", "cvc5", "dreal"}
+    assert set(AVAILABLE) == set(BACKENDS) == {"codac", "z3", "cvc5", "dreal", "ivk"}
     for name, (ok, why) in AVAILABLE.items():
         assert isinstance(ok, bool) and why, name
-    assert AVAILABLE["codac"][0] and AVAILABLE["z3"][0]
+    assert AVAILABLE["codac"][0] and AVAILABLE["z3"][0] and AVAILABLE["ivk"][0]
     assert "codac" in AVAILABLE["codac"][1]
     with pytest.raises(BadInput, match="unknown backend"):
         get_backend("mathsat")
