@@ -659,7 +659,7 @@ def _work_split(backend: str, obls: Sequence[Obligation], workers: int | None,
 
 WORKER_GRACE = 15.0  # seconds past a query's timeout before its worker counts as stuck
 
-INTERVAL_BACKENDS = ("codac", "dreal")  # they take a decrease query over the level shell
+INTERVAL_BACKENDS = ("codac", "dreal", "ivk")  # they take a decrease query over the level shell
 
 
 def _from_shell(answer: Answer, center: Sequence[float]) -> Answer:
