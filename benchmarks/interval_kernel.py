@@ -117,7 +117,7 @@ def rate_row(case, name, query, budget):
 
 
 def recheck_rows():
-    cert = ROOT / "proofs" / "duffing.cert.json"
+    cert = ROOT / "proofs" / "duffing_pd.cert.json"
     exe = str(Path(sys.executable).with_name("fpl-verify"))
     rows = []
     from fpl_verify.certificate import load_certificate
@@ -125,7 +125,7 @@ def recheck_rows():
     from fpl_verify.verifier import check_certificate
 
     c = load_certificate(cert)
-    pol = load_policy(ROOT / "proofs" / "duffing.policy.json")
+    pol = load_policy(ROOT / "proofs" / "duffing_pd.policy.json")
     for backend in ("codac", "ivk"):
         subprocess.run([exe, "recheck", str(cert), "--backend", backend], capture_output=True)
         walls = []
@@ -140,7 +140,7 @@ def recheck_rows():
             t = time.perf_counter()
             v = check_certificate(c, pol, backend=backend).verdict
             warm.append(time.perf_counter() - t)
-        rows.append({"certificate": "proofs/duffing.cert.json", "backend": backend,
+        rows.append({"certificate": "proofs/duffing_pd.cert.json", "backend": backend,
                      "exit": r.returncode, "line": r.stdout.strip(),
                      "process_seconds": round(min(walls), 3), "verdict": v,
                      "in_process_seconds": round(min(warm), 4)})
@@ -229,8 +229,8 @@ def main() -> None:
     z = sp.Symbol("z")
     get_backend("ivk").solve(Query((z,), (0.0,), (1.0,), (Constraint(z - 2, ">="),)))
     results: dict = {"load": os.getloadavg(), "rates": []}
-    duffing = (load_certificate(ROOT / "proofs" / "duffing.cert.json"),
-               load_policy(ROOT / "proofs" / "duffing.policy.json"))
+    duffing = (load_certificate(ROOT / "proofs" / "duffing_pd.cert.json"),
+               load_policy(ROOT / "proofs" / "duffing_pd.policy.json"))
     car = car_shrunk()
     fan = fan_local()
     cases = [("duffing", duffing, None),

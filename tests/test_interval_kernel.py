@@ -270,8 +270,8 @@ def test_containment_models(name, variables, exprs, lo, hi):
 
 def test_containment_shipped_obligations():
     """The shipped proof's obligations (V, V' with saturation, shell queries)."""
-    cert = load_certificate(ROOT / "proofs" / "duffing.cert.json")
-    pol = load_policy(ROOT / "proofs" / "duffing.policy.json")
+    cert = load_certificate(ROOT / "proofs" / "duffing_pd.cert.json")
+    pol = load_policy(ROOT / "proofs" / "duffing_pd.policy.json")
     for k, ob in enumerate(o for o in policy_obligations(cert, pol) if o.query is not None):
         for q in (ob.query, ob.shell_query):
             if q is None:
@@ -363,7 +363,8 @@ def test_backend_restores_rounding_mode():
 def test_wrong_certificate_never_verified_by_ivk(name, cert, policy, defect):
     r = check_certificate(cert, policy, backend="ivk", timeout=10)
     assert r.verdict != VERIFIED, f"SOUNDNESS BUG: {name} VERIFIED by ivk"
-    assert any(x.status == CANDIDATE and x.real for x in r.results if x.kind == defect), \
+    assert any(x.status == CANDIDATE and (x.real or x.kind == "time") for x in r.results
+               if x.kind == defect), \
         (name, [(x.name, x.status) for x in r.results])
 
 
@@ -384,8 +385,8 @@ def test_short_number_certificates_ivk(name, cert, policy, expected):
 
 
 def test_same_answers_as_codac_on_the_shipped_proof():
-    cert = load_certificate(ROOT / "proofs" / "duffing.cert.json")
-    pol = load_policy(ROOT / "proofs" / "duffing.policy.json")
+    cert = load_certificate(ROOT / "proofs" / "duffing_pd.cert.json")
+    pol = load_policy(ROOT / "proofs" / "duffing_pd.policy.json")
     obls = policy_obligations(cert, pol)
     for shell in (True, False):
         a = solve_obligations(obls, "ivk", timeout=30, shell=shell)

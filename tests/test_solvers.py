@@ -617,7 +617,7 @@ def test_no_backend_refutes_a_satisfiable_query_with_an_extreme_constant(c):
 
 def test_codac_overflow_inside_evaluation_keeps_the_box():
     """Finite constants whose products overflow: outward rounding gives [big, inf], the
-    box stays, the answer is a candidate (never unsat)."""
+    box stays, the answer is a candidate (never unsat), or the folded constant is refused."""
     t = exact_value(1e300)
 
     def mul(*a):
@@ -638,7 +638,10 @@ def test_codac_overflow_inside_evaluation_keeps_the_box():
     for expr, rel, (lo, hi) in cases:
         q = Query((x,), (lo,), (hi,), (Constraint(expr, rel),))
         a = codac().solve(q, timeout=20)
-        assert a.status == CANDIDATE, (expr, a.reason)
+        # never unsat; an unevaluated product that sympy folds on its way to the isolated
+        # codac process (1e300*1e300 -> 1e600) is refused instead, which is also sound
+        assert a.status == CANDIDATE or (a.status == UNKNOWN and "beyond the double range"
+                                         in a.reason), (expr, a.status, a.reason)
 
 
 def test_codac_refuses_bounds_beyond_the_double_range():
