@@ -96,8 +96,9 @@ def test_rate_form_is_bounded_rigorously_at_the_double_next_to_the_bound():
     lo, hi = reach_time_bound(cert)
     assert 0 < hi - lo < Fraction(1, 10**30)
     mpmath.mp.dps = 60
-    exact = mpmath.log1p(mpmath.mpf(1) / 2 * (mpmath.mpf("3.01") - mpmath.mpf("0.012"))
-                         / mpmath.mpf("0.005")) * 2
+    # the numbers as the proof reads them: the doubles 3.01, 0.012, 0.005, exactly
+    exact = mpmath.log1p(mpmath.mpf(1) / 2 * (mpmath.mpf(3.01) - mpmath.mpf(0.012))
+                         / mpmath.mpf(0.005)) * 2
     tol = mpmath.mpf(10) ** -50
     assert mpmath.mpf(lo.numerator) / lo.denominator <= exact + tol
     assert mpmath.mpf(hi.numerator) / hi.denominator >= exact - tol

@@ -206,14 +206,14 @@ def _near_problem(c: str, shift: str, scale: float, which: str, I_side: int | No
     return json.loads(json.dumps(d)), delta
 
 
-def _near_case(d):
+def _near_case(d, rate: float = 0.0):
     from fpl_verify.basis import Basis, Policy
     from fpl_verify.files import problem_from_dict
 
     problem = problem_from_dict(d)
     policy = Policy(problem, Basis.affine(problem), np.array([[0.0, 0.0]]))
     cert = Certificate.quadratic(problem.states, np.array([[1.0]]), (0.0,),
-                                 Box((-1.3,), (1.3,)), 2e-7, 1.5, 1e-7, "hand")
+                                 Box((-1.3,), (1.3,)), 2e-7, 1.5, 1e-7, "hand", rate=rate)
     return problem, policy, cert
 
 
@@ -250,7 +250,8 @@ def test_near_simple_twin_with_the_true_equilibrium_verifies(shift):
     true equilibrium)."""
     d, delta = _near_problem(shift, shift, 1e6, "state", I_side=-1)
     assert delta == 0
-    problem, policy, cert = _near_case(d)
+    # V = z^2, V' = -2 V: the rate form (rate 1) proves G within ln(1.5e7) = 16.5 s < T = 20
+    problem, policy, cert = _near_case(d, rate=1.0)
     for backend in ["codac"] + (["z3"] if "z3" in SMT else []):
         r = check_certificate(cert, policy, backend=backend, timeout=20)
         assert r.verdict == VERIFIED, [x.describe() for x in r.failures()]

@@ -468,6 +468,7 @@ def _dynamics(extra: str):
 
     d = json.loads((ROOT / "examples" / "duffing.json").read_text())
     d["dynamics"]["x2"] = f"x1 - x1^3/10 + u + {extra}"
+    d["horizon"] = LONG_T  # the corpus's horizon (its certificate proves G within 28 s)
     return replace(POLICY, problem=problem_from_dict(d))
 
 
