@@ -47,7 +47,11 @@ def car_shrunk():
 
     pol = load_policy(ROOT / "examples" / "car.learned.policy.json")
     small = Box((-0.5, -0.5, -0.2, -0.2), (0.5, 0.5, 0.2, 0.2))
-    pol = dataclasses.replace(pol, problem=dataclasses.replace(pol.problem, initial_set=small))
+    # T raised to 1000 s: this measures the queries' speed. Under the car's own T = 10 s
+    # no candidate meets the time obligation (the samples allow 12.8 s at best), so the
+    # certificate below proves "reaches G" on the shrunk I, not "within T".
+    pol = dataclasses.replace(pol, problem=dataclasses.replace(pol.problem, initial_set=small,
+                                                               horizon=1000.0))
     cert = synthesize_candidate(pol, samples=20000, seed=0)
     if isinstance(cert, str):
         raise SystemExit(f"car (shrunk I): no candidate: {cert}")
