@@ -473,6 +473,22 @@ def lyapunov_candidates(policy: Policy, center: np.ndarray, A_cl: np.ndarray
     return out
 
 
+def _level_set_shape(P, W, I, center, r) -> list:
+    """SDP constraints on V = (x - c)'P(x - c): P >= 1e-6 W, the corners of I inside
+    {V <= 1}, and {V <= 1} inside the box of half-widths r about c (Schur complements)."""
+    import cvxpy as cp
+
+    n = len(center)
+    cons = [P >> 1e-6 * W]
+    for c in I.corners() - center:
+        cons.append(cp.sum(cp.multiply(np.outer(c, c), P)) <= 1)
+    for i in range(n):
+        e = np.zeros((n, 1))
+        e[i] = 1
+        cons.append(cp.bmat([[np.array([[r[i] ** 2]]), e.T], [e, P]]) >> 0)
+    return cons
+
+
 def sdp_quadratic(policy: Policy, center: np.ndarray, A_cl: np.ndarray, points: np.ndarray,
                   ) -> tuple[np.ndarray, float] | str:
     """The P of the counterexample-guided SDP (see the module docstring) for the sample
@@ -489,13 +505,7 @@ def sdp_quadratic(policy: Policy, center: np.ndarray, A_cl: np.ndarray, points: 
         return "the closed-loop equilibrium is on the boundary of X"
     P = cp.Variable((n, n), symmetric=True)
     t = cp.Variable()
-    cons = [P >> 1e-6 * W, t <= 10.0]
-    for c in I.corners() - center:
-        cons.append(cp.sum(cp.multiply(np.outer(c, c), P)) <= 1)
-    for i in range(n):
-        e = np.zeros((n, 1))
-        e[i] = 1
-        cons.append(cp.bmat([[np.array([[r[i] ** 2]]), e.T], [e, P]]) >> 0)
+    cons = [*_level_set_shape(P, W, I, center, r), t <= 10.0]
     M = A_cl.T @ P + P @ A_cl
     cons.append(0.5 * (M + M.T) << -t * W)
     if len(points):
@@ -1271,13 +1281,7 @@ def sdp_fast_quadratic(policy: Policy, center: np.ndarray, A_cl: np.ndarray,
 
     def feasible(lam: float):
         P = cp.Variable((n, n), symmetric=True)
-        cons = [P >> 1e-6 * W]
-        for c in I.corners() - center:
-            cons.append(cp.sum(cp.multiply(np.outer(c, c), P)) <= 1)
-        for i in range(n):
-            e = np.zeros((n, 1))
-            e[i] = 1
-            cons.append(cp.bmat([[np.array([[r[i] ** 2]]), e.T], [e, P]]) >> 0)
+        cons = _level_set_shape(P, W, I, center, r)
         M = A_cl.T @ P + P @ A_cl
         cons.append(0.5 * (M + M.T) << -lam * P)
         if len(points):
