@@ -1,6 +1,6 @@
 """What running codac in an isolated child process costs: recheck of a shipped proof.
 
-    .venv/bin/python benchmarks/isolation.py [--repeats 7] [--cert proofs/duffing.cert.json]
+    .venv/bin/python benchmarks/isolation.py [--repeats 7] [--cert proofs/duffing_pd.cert.json]
 
 The codac backend answers every query in a persistent child process
 (solvers/workers.py call_isolated: a crash of codac's native code is a solver failure,
@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--cert", default=str(ROOT / "proofs" / "duffing.cert.json"))
+    ap.add_argument("--cert", default=str(ROOT / "proofs" / "duffing_pd.cert.json"))
     args = ap.parse_args()
 
     from fpl_verify.solvers import codac_backend, workers
