@@ -1127,6 +1127,11 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
                       "(V falling until an inner level set inside G) holds around it; "
                       "change the policy (or try --method reach)")
     A_cl = closed_loop_jacobian(policy, center)
+    if not np.all(np.isfinite(A_cl)):  # e.g. exp(800) in the model: overflow in doubles
+        return finish(UNKNOWN_VERDICT, None,
+                      f"the closed loop's Jacobian at its equilibrium {_fmt(center)} is not "
+                      "finite in floating point (an overflow): no quadratic candidate comes "
+                      "from the linearisation (give one with --lyapunov, or try --method reach)")
     eig = np.linalg.eigvals(A_cl)
     if np.max(eig.real) >= 0:
         k = int(np.argmax(eig.real))

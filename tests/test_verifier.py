@@ -382,3 +382,24 @@ def test_a_policy_that_settles_outside_the_goal_is_not_verified_with_the_reason(
     np.testing.assert_allclose(settles_outside_goal(policy), xe, atol=1e-9)
     for name in ("ducted_fan.learned.policy.json", "car.learned.policy.json"):
         assert settles_outside_goal(load_policy(ROOT / "examples" / name)) is None, name
+
+
+def test_an_overflowing_model_is_unknown_not_an_internal_error(tmp_path, capsys):
+    """Found by the fuzzer: exp(800) in the dynamics made the closed loop's Jacobian
+    infinite and numpy's eigvals raised (exit 4, internal error); it is UNKNOWN, exit 2."""
+    import json
+
+    d = json.loads((ROOT / "examples" / "duffing.json").read_text())
+    d["dynamics"]["x1"] = "x2*(1 + exp(800)*x1^2)"
+    (tmp_path / "p.json").write_text(json.dumps(d))
+    from fpl_verify.files import load_problem, save_policy
+    from fpl_verify.verifier import lqr_policy
+
+    pol = lqr_policy(load_problem(tmp_path / "p.json"))
+    save_policy(pol, tmp_path / "pol.json")
+    code = main(["check", str(tmp_path / "pol.json"), "--samples", "0", "--searches", "0",
+                 "--quiet", "--rounds", "1", "--timeout", "10"])
+    out = capsys.readouterr()
+    assert code == 2, (out.out, out.err)
+    assert out.out.startswith("UNKNOWN") and "not finite" in out.out, out.out
+    assert "internal error" not in out.err
