@@ -184,7 +184,6 @@ def _plot(runs, bikes, road, model, path: str, summary: dict) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from ..errors import BadInput
 
     fig, (ax_y, ax_top) = plt.subplots(1, 2, figsize=(13, 5),
                                        gridspec_kw={"width_ratios": [1, 1.2]})
@@ -237,10 +236,6 @@ def _plot(runs, bikes, road, model, path: str, summary: dict) -> None:
     if road.kind == "curve":
         ax_top.set_aspect("equal")
     ax_top.grid(alpha=0.3)
-    fig.tight_layout()
-    try:
-        fig.savefig(path, dpi=110)
-    except (OSError, ValueError) as exc:
-        raise BadInput(f"cannot write the plot {path!r}: {exc}") from None
-    finally:
-        plt.close(fig)
+    from .plot import save_figure
+
+    save_figure(fig, path)

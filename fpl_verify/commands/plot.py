@@ -79,7 +79,22 @@ def run(args) -> int:
                      label="Chebyshev radius")
         ax2.set_ylabel("Chebyshev radius")
         ax.set_title(f"learning: {len(iters)} iterations")
-    fig.tight_layout()
-    fig.savefig(args.output, dpi=110)
+    save_figure(fig, args.output)
     print(f"wrote {args.output}: {len(X0)} traces, {failed} do not reach G")
     return 0
+
+
+def save_figure(fig, path) -> None:
+    """Lay out, write (110 dpi) and close a matplotlib figure; an unwritable path is bad
+    input (exit 3) with the reason."""
+    import matplotlib.pyplot as plt
+
+    from ..errors import BadInput
+
+    fig.tight_layout()
+    try:
+        fig.savefig(path, dpi=110)
+    except (OSError, ValueError) as exc:
+        raise BadInput(f"cannot write the plot {path!r}: {exc}") from None
+    finally:
+        plt.close(fig)

@@ -99,7 +99,6 @@ def _plot(trace, problem, path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..errors import BadInput
 
     fig, (ax_x, ax_u) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
     # legends with explicit labels: matplotlib leaves out a label starting with _ (a state
@@ -120,10 +119,6 @@ def _plot(trace, problem, path: str) -> None:
     ax_u.set_ylabel("saturated input")
     ax_u.set_xlabel("t [s]")
     ax_u.legend(handles, [s.name for s in problem.inputs], loc="best", fontsize=8)
-    fig.tight_layout()
-    try:
-        fig.savefig(path, dpi=110)
-    except (OSError, ValueError) as exc:
-        raise BadInput(f"cannot write the plot {path!r}: {exc}") from None
-    finally:
-        plt.close(fig)
+    from .plot import save_figure
+
+    save_figure(fig, path)
