@@ -233,12 +233,13 @@ def test_a_dead_codac_worker_is_a_failure_not_a_hang(bounded, monkeypatch):
 
 def test_a_stopped_verifier_worker_is_a_solver_failure(bounded, monkeypatch, duffing_files):
     from fpl_verify import verifier
+    from fpl_verify.proving import scheduling
 
-    monkeypatch.setattr(verifier, "_solve_one", _stop_self)
-    monkeypatch.setattr(verifier, "WORKER_GRACE", 0.5)
+    monkeypatch.setattr(scheduling, "_solve_one", _stop_self)
+    monkeypatch.setattr(scheduling, "WORKER_GRACE", 0.5)
     r = verifier.recheck(duffing_files / "duffing_pd.cert.json", workers=2, timeout=1)
     assert r.verdict == "SOLVER FAILURE" and "did not answer" in r.reason, r.line()
-    monkeypatch.setattr(verifier, "_solve_one", _kill_self)
+    monkeypatch.setattr(scheduling, "_solve_one", _kill_self)
     r = verifier.recheck(duffing_files / "duffing_pd.cert.json", workers=2, timeout=60)
     assert r.verdict == "SOLVER FAILURE" and "SIGKILL" in r.reason, r.line()
 
