@@ -183,8 +183,9 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
                                 _failure_reason(checked)))
         return checked
 
-    def screened_out(origin: str, reason: str) -> None:
-        say(f"{origin}: screened out: {reason}")
+    def dropped(origin: str, reason: str, how: str = "") -> None:
+        """A candidate that never reached the backend (or the SDP that found none)."""
+        say(f"{origin}: {how}{reason}")
         attempts.append(Attempt(origin, None, reason))
 
     hints: list[np.ndarray] = []
@@ -256,7 +257,7 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
         scr = screen_quadratic(policy, P, center, origin, rng, samples,
                                proportional=proportional)
         if scr.certificate is None:
-            screened_out(origin, scr.reason)
+            dropped(origin, scr.reason, "screened out: ")
             if len(scr.violations):
                 pool = np.vstack([pool, scr.violations[:20]])
                 hints.extend(scr.violations[:3])
@@ -272,15 +273,14 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
             break
         sol = sdp_quadratic(policy, center, A_cl, pool)
         if isinstance(sol, str):
-            attempts.append(Attempt(f"sdp[{it}]", None, sol))
-            say(f"sdp[{it}]: {sol}")
+            dropped(f"sdp[{it}]", sol)
             break
         P, rate = sol
         origin = f"sdp(rate {rate:.3g}, {len(pool)} points)"
         scr = screen_quadratic(policy, P, center, origin, rng, samples,
                                proportional=proportional)
         if scr.certificate is None:
-            screened_out(origin, scr.reason)
+            dropped(origin, scr.reason, "screened out: ")
             if not len(scr.violations):
                 break
             hints.extend(scr.violations[:3])
@@ -300,13 +300,12 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
                 break
             sol = sdp_fast_quadratic(policy, center, A_cl, pool)
             if isinstance(sol, str):
-                attempts.append(Attempt(f"fast-sdp[{it}]", None, sol))
-                say(f"fast-sdp[{it}]: {sol}")
+                dropped(f"fast-sdp[{it}]", sol)
                 break
             origin = f"fast-sdp(V' <= -{sol[1]:.3g} V on {len(pool)} points)"
             scr = screen_quadratic(policy, sol[0], center, origin, rng, samples)
             if scr.certificate is None:
-                screened_out(origin, scr.reason)
+                dropped(origin, scr.reason, "screened out: ")
                 worst = _slowest(policy, sol[0], center, rng, samples)
                 if not len(worst):
                     break
