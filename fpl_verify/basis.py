@@ -149,6 +149,11 @@ class Policy:
         theta.setflags(write=False)
         object.__setattr__(self, "theta", theta)
 
+    def __repr__(self) -> str:
+        m, K = self.theta.shape
+        return (f"Policy({self.problem.name!r}, basis={self.basis.describe()!r}, "
+                f"theta={m}x{K})")
+
     @property
     def flat(self) -> np.ndarray:
         return self.theta.ravel()

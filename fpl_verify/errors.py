@@ -1,7 +1,27 @@
 """Errors and the exit codes of the whole CLI.
 
 Every error the toolkit raises on purpose is an :class:`FplError`; the CLI turns
-it into one line on stderr and its ``exit_code``, never a traceback.
+it into one line on stderr and its ``exit_code``, never a traceback. From Python,
+catch the class you care about; library code never raises ``SystemExit``::
+
+    FplError                      any of the below
+    |-- BadInput           (3)    a malformed, hostile or inconsistent file or argument
+    |-- SolverFailure      (4)    a solver failed or crashed
+    |   |-- DemonstratorFailure   the MPC could not be solved at a state
+    |   `-- SolverTimeout         a solver ran out of time: no verdict
+    |-- InternalError      (4)    a bug in fpl-verify (e.g. a VERIFIED that simulation contradicts)
+    |-- Inconclusive       (2)    no answer either way
+    |   |-- LearningFailed        no policy of the basis fits the demonstrations (FAIL)
+    |   `-- BudgetExhausted       the iteration or time budget ran out
+    |-- Falsified          (1)    a real counterexample
+    `-- Interrupted      (130)    Ctrl-C
+
+>>> from fpl_verify.errors import BadInput, FplError
+>>> try:
+...     raise BadInput("must be positive", file="p.json", path="$.horizon")
+... except FplError as exc:
+...     print(exc, exc.exit_code)
+p.json: $.horizon: must be positive 3
 """
 
 from __future__ import annotations
@@ -57,9 +77,57 @@ class SolverFailure(FplError):
 class DemonstratorFailure(SolverFailure):
     """The MPC could not be solved at a state, or its cost-to-go does not decrease there."""
 
-    def __init__(self, message: str, state=None, status: str | None = None):
+    def __init__(self, message: str, state: object = None, status: str | None = None):
         self.state = state
         self.status = status
+        super().__init__(message)
+
+
+class SolverTimeout(SolverFailure):
+    """A solver ran out of time: the toolkit gives no verdict. ``result`` is what was
+    established before (for ``check``: a :class:`fpl_verify.api.Verdict`), or None."""
+
+    def __init__(self, message: str, result: object = None):
+        self.result = result
+        super().__init__(message)
+
+
+class InternalError(FplError):
+    """A bug in fpl-verify, caught by a cross-check (say a VERIFIED that an independent
+    simulation contradicts). ``result`` is the contradicted result, or None."""
+
+    exit_code = EXIT_SOLVER_ERROR
+
+    def __init__(self, message: str, result: object = None):
+        self.result = result
+        super().__init__(message)
+
+
+class Inconclusive(FplError):
+    """Neither proof nor counterexample (LIKELY CORRECT, UNKNOWN, FAIL, budget)."""
+
+    exit_code = EXIT_INCONCLUSIVE
+
+    def __init__(self, message: str, result: object = None):
+        self.result = result
+        super().__init__(message)
+
+
+class LearningFailed(Inconclusive):
+    """The learning loop ended with FAIL: no policy of the basis fits the demonstrations."""
+
+
+class BudgetExhausted(Inconclusive):
+    """An iteration, time or counterexample budget ran out before an answer."""
+
+
+class Falsified(FplError):
+    """A real counterexample: some trace from I fails (``result`` holds it)."""
+
+    exit_code = EXIT_COUNTEREXAMPLE
+
+    def __init__(self, message: str, result: object = None):
+        self.result = result
         super().__init__(message)
 
 

@@ -177,3 +177,9 @@ def c_source(policy: Policy, *, source_note: str = "") -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+# ``fpl_verify.export_c(...)`` (the package attribute is this module) is ``fpl_verify.api.export_c``
+from .api import _callable_module  # noqa: E402
+
+_callable_module(__name__, "export_c")

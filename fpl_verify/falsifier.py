@@ -68,6 +68,10 @@ class Counterexample:
     reason: str
     source: str  # 'corner' | 'face' | 'random' | 'adversarial'
 
+    def __repr__(self) -> str:
+        x0 = ", ".join(f"{v:.6g}" for v in self.x0)
+        return f"Counterexample(x0=[{x0}], source={self.source!r}, reason={self.reason!r})"
+
     def to_json(self) -> dict:
         return {
             "x0": [float(v) for v in self.x0],
@@ -100,6 +104,9 @@ class FalsificationResult:
     @property
     def found(self) -> bool:
         return self.counterexample is not None
+
+    def __repr__(self) -> str:
+        return f"FalsificationResult({self.summary()!r})"
 
     def summary(self) -> str:
         if self.counterexample is None:

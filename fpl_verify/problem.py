@@ -208,6 +208,10 @@ class Problem:
     def __post_init__(self):
         self._check()
 
+    def __repr__(self) -> str:
+        names = lambda syms: "(" + ", ".join(s.name for s in syms) + ("," if len(syms) == 1 else "") + ")"  # noqa: E731
+        return f"Problem({self.name!r}, states={names(self.states)}, inputs={names(self.inputs)})"
+
     # --- validation ---------------------------------------------------------------
     def _check(self) -> None:
         if not isinstance(self.name, str) or not self.name:

@@ -92,6 +92,10 @@ class Trace:
             return f"left the domain X at t = {self.left_domain_at:.4g} s{detail}"
         return f"did not reach G within the horizon T = {self.horizon:.4g} s"
 
+    def __repr__(self) -> str:
+        what = f"reached G at t = {self.reached_goal_at:.4g} s" if self.ok else self.reason
+        return f"Trace({len(self.times)} states, {what})"
+
     def to_json(self) -> dict:
         return {
             "ok": self.ok,
@@ -749,3 +753,8 @@ def batch_outcome(policy: Policy, X0: np.ndarray, *, step: float | None = None,
     r = batch_simulate(policy, X0, step=step, horizon=horizon, backend=backend)
     return r.reached, r.cost
 
+
+# ``fpl_verify.simulate(...)`` (the package attribute is this module) is ``fpl_verify.api.simulate``
+from .api import _callable_module  # noqa: E402
+
+_callable_module(__name__, "simulate")

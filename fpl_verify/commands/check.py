@@ -7,7 +7,6 @@ from the files alone, like ``fpl-verify recheck``.
 from __future__ import annotations
 
 import json
-import sys
 
 HELP = ("falsify, then prove a policy with a Lyapunov certificate (exit 0 VERIFIED, "
         "1 FALSIFIED, 2 LIKELY CORRECT/UNKNOWN, 3 bad input, 4 solver error)")
@@ -55,30 +54,18 @@ def configure(p) -> None:
 
 
 def _check_args(args) -> None:
-    import math
+    from ..api import check_settings
 
-    from ..errors import BadInput
-
-    if not (args.delta > 0 and math.isfinite(args.delta)):
-        raise BadInput(f"--delta must be a positive number, got {args.delta}")
-    if not (args.timeout > 0 and math.isfinite(args.timeout)):
-        raise BadInput(f"--timeout must be a positive number, got {args.timeout}")
-    if args.rounds < 1:
-        raise BadInput("--rounds must be at least 1")
-    if not (args.reach_seconds > 0 and math.isfinite(args.reach_seconds)):
-        raise BadInput(f"--reach-seconds must be a positive number, got {args.reach_seconds}")
-    if not (0 < args.reach_step <= 10 and math.isfinite(args.reach_step)):
-        raise BadInput(f"--reach-step must be in (0, 10], got {args.reach_step}")
-    if args.reach_boxes < 1 or (args.workers is not None and args.workers < 1):
-        raise BadInput("--reach-boxes and --workers must be at least 1")
-    if args.confirm < -1:
-        raise BadInput("--confirm must be -1 (skip) or a number of random states")
-    if args.samples < 0 or args.searches < 0 or args.iterations < 0 or args.seed < 0:
-        raise BadInput("--samples, --searches, --iterations and --seed must be non-negative")
+    check_settings(delta=args.delta, timeout=args.timeout, rounds=args.rounds,
+                   reach_seconds=args.reach_seconds, reach_step=args.reach_step,
+                   reach_boxes=args.reach_boxes, workers=args.workers, confirm=args.confirm,
+                   samples=args.samples, searches=args.searches, iterations=args.iterations,
+                   seed=args.seed, spell=lambda name: "--" + name.replace("_", "-"))
 
 
 def run(args) -> int:
-    from ..errors import EXIT_COUNTEREXAMPLE, EXIT_INCONCLUSIVE, EXIT_OK, EXIT_SOLVER_ERROR, BadInput
+    from .. import api
+    from ..errors import BadInput, InternalError, SolverTimeout
 
     _check_args(args)
     if args.policy is None:
@@ -87,163 +74,28 @@ def run(args) -> int:
         from .recheck import report
 
         return report([args.certificate], json_out=args.json, confirm=args.confirm)
-
-    from pathlib import Path
-
-    from ..files import load_policy
-    from ..verifier import VERIFIED, verify
-
-    policy = load_policy(args.policy)
-    say = (lambda s: None) if (args.quiet or args.json) else \
-        (lambda s: print(s, file=sys.stderr, flush=True))
-    out: dict = {"policy": args.policy}
-
-    falsified = None
-    if args.samples or args.searches:
-        from ..falsifier import falsify
-
-        say(f"falsifier: {args.samples} simulations, {args.searches} searches")
-        fr = falsify(policy, samples=args.samples, searches=args.searches,
-                     iterations=args.iterations, seed=args.seed,
-                     progress=not (args.quiet or args.json))
-        out["falsifier"] = fr.to_json()
-        falsified = fr.found
-        if fr.found:
-            cx = fr.counterexample
-            out.update(verdict="FALSIFIED", x0=[float(v) for v in cx.x0], reason=cx.reason)
-            if args.json:
-                print(json.dumps(out))
-            else:
-                print(f"FALSIFIED: {fr.summary()}")
-            return EXIT_COUNTEREXAMPLE
-        say(f"falsifier: {fr.summary()}")
-
-    if args.method == "reach":
-        return _reach(args, policy, out, falsified, say)
-    say(f"formal verifier: backend {args.backend}, delta {args.delta:g}")
-    r = verify(policy, backend=args.backend, delta=args.delta, timeout=args.timeout,
-               V=args.lyapunov, rounds=args.rounds, seed=args.seed, log=say)
-    out["formal"] = r.to_json()
-    if r.verdict == VERIFIED and _contradicted(args, policy, out, say):
-        return _report_contradiction(args, out)
-    if r.verdict == VERIFIED:
-        code, verdict = EXIT_OK, VERIFIED
-        if args.certificate:
-            cert = bind_certificate(r.certificate, Path(args.policy), Path(args.certificate),
-                                    policy)
-            cert.save(args.certificate)
-            out["certificate"] = args.certificate
-            say(f"certificate written to {args.certificate}")
-        text = r.summary()
-    elif _timeouts(r):
-        # A solver that ran out of time is a solver failure (exit 4), never a verdict.
-        verdict, code = "SOLVER TIMEOUT", EXIT_SOLVER_ERROR
-        text = (f"{verdict}: {_timeouts(r)[0]} (the formal verifier gives no verdict; raise "
-                "--timeout or try another --backend)")
-    else:
-        verdict = "LIKELY CORRECT" if falsified is False else "UNKNOWN"
-        code = EXIT_INCONCLUSIVE
-        why = f"formal verifier {r.verdict}: {r.reason}"
-        text = f"{verdict}: " + ("the falsifier found no counterexample; " if falsified is False
-                                 else "") + why
-    out.update(verdict=verdict, reason=r.reason)
+    try:
+        v = api.check(args.policy, backend=args.backend, delta=args.delta,
+                      timeout=args.timeout, lyapunov=args.lyapunov, samples=args.samples,
+                      searches=args.searches, iterations=args.iterations, rounds=args.rounds,
+                      method=args.method, reach_seconds=args.reach_seconds,
+                      reach_step=args.reach_step, reach_boxes=args.reach_boxes,
+                      workers=args.workers, confirm=args.confirm, seed=args.seed,
+                      certificate=args.certificate,
+                      progress=not (args.quiet or args.json))
+    except (SolverTimeout, InternalError) as exc:  # no verdict: exit 4, said on stdout
+        if not isinstance(exc.result, api.Verdict):
+            raise
+        v = exc.result
     if args.json:
-        print(json.dumps(out))
+        print(json.dumps({"policy": args.policy} | v.to_json()))
     else:
-        print(text)
-    return code
-
-
-def _reach(args, policy, out: dict, falsified, say) -> int:
-    """The reach method: a cover of I by validated flowpipes (fpl_verify.reach)."""
-    from pathlib import Path
-
-    from .. import reach
-    from ..errors import EXIT_INCONCLUSIVE, EXIT_OK
-    from ..files import write_json_atomic
-
-    settings = reach.ReachSettings(step=args.reach_step)
-    say(f"reach: validated flowpipes from a cover of I (step {args.reach_step:g}, budget "
-        f"{args.reach_seconds:g} s, at most {args.reach_boxes} boxes)")
-    r = reach.prove(policy, settings=settings, max_seconds=args.reach_seconds,
-                    max_leaves=args.reach_boxes, workers=args.workers, progress=say)
-    out["reach"] = {"verdict": r.verdict, "reason": r.reason, "seconds": round(r.seconds, 3),
-                    "proved_fraction": r.proved_fraction,
-                    "boxes": len(r.cover.leaves) if r.cover else None,
-                    "reach_time": r.reach_time}
-    if r.verdict == reach.VERIFIED and _contradicted(args, policy, out, say):
-        return _report_contradiction(args, out)
-    if r.verdict == reach.VERIFIED:
-        code, verdict = EXIT_OK, "VERIFIED"
-        text = (f"VERIFIED: every trace from I reaches G within T without leaving X "
-                f"({reach.time_text(r.reach_time, policy.problem.horizon)}; validated "
-                f"flowpipes from {len(r.cover.leaves)} boxes covering I, {r.seconds:.1f} s)")
-        if args.certificate:
-            d = reach.certificate_dict(r, policy, Path(args.policy), Path(args.certificate))
-            write_json_atomic(args.certificate, d)
-            out["certificate"] = args.certificate
-            say(f"certificate written to {args.certificate}")
-        reason = ""
-    else:
-        verdict = "LIKELY CORRECT" if falsified is False else "UNKNOWN"
-        code = EXIT_INCONCLUSIVE
-        reason = f"reach {r.verdict}: {r.reason}"
-        text = f"{verdict}: " + ("the falsifier found no counterexample; " if falsified is False
-                                 else "") + reason
-    out.update(verdict=verdict, reason=reason)
-    if args.json:
-        print(json.dumps(out))
-    else:
-        print(text)
-    return code
-
-
-def _contradicted(args, policy, out: dict, say) -> bool:
-    """Confirm a VERIFIED the boring way (fpl_verify.crosscheck); True if contradicted."""
-    from ..crosscheck import confirm
-
-    if args.confirm >= 0:
-        say(f"confirming by simulation: the corners of I and {args.confirm} random states")
-    result = confirm(policy, args.confirm, seed=args.seed)
-    if result is None:
-        return False
-    out["confirmation"] = result.summary()
-    if result.ok:
-        say(f"confirmed: {result.summary()}")
-    return not result.ok
-
-
-def _report_contradiction(args, out: dict) -> int:
-    from ..crosscheck import CONTRADICTED
-    from ..errors import EXIT_SOLVER_ERROR
-
-    text = out["confirmation"]
-    out.update(verdict=CONTRADICTED, reason=text)
-    if args.json:
-        print(json.dumps(out))
-    else:
-        print("INTERNAL ERROR: the prover said VERIFIED, but an independent simulation "
-              f"contradicts it ({text}); no certificate was written")
-    return EXIT_SOLVER_ERROR
-
-
-def _timeouts(result) -> list[str]:
-    """'obligation: reason' for every obligation a backend left unanswered for lack of time."""
-    out = []
-    for attempt in result.attempts:
-        cert = attempt.certificate
-        for ob in (cert.results if cert is not None else ()):
-            if ob.status == "unknown" and "timeout" in ob.reason:
-                out.append(f"{ob.name}: {ob.reason}")
-    return out
+        print(v.summary())
+    return v.exit_code
 
 
 def bind_certificate(cert, policy_path, cert_path, policy):
     """The certificate with the policy's path (relative to the certificate) and hashes."""
-    import os
+    from ..api import bind_certificate
 
-    from ..files import problem_to_dict, sha256_file, sha256_json
-
-    rel = os.path.relpath(policy_path.resolve(), cert_path.resolve().parent)
-    return cert.bound_to(rel, sha256_file(policy_path),
-                         sha256_json(problem_to_dict(policy.problem)))
+    return bind_certificate(cert, policy_path, cert_path, policy)

@@ -18,27 +18,11 @@ def configure(p) -> None:
 
 
 def run(args) -> int:
-    from pathlib import Path
-
-    from ..errors import BadInput
-    from ..export_c import NotPrintable, c_source, header_source
+    from .. import api
     from ..files import load_policy
 
     policy = load_policy(args.policy)
-    out = Path(args.output)
-    header = Path(args.header) if args.header else out.with_suffix(".h")
-    if header == out:
-        raise BadInput(f"the header would overwrite the C file {out}: give -o FILE.c")
-    try:
-        src = c_source(policy, source_note=Path(args.policy).name)
-        hdr = header_source(policy)
-    except NotPrintable as exc:
-        raise BadInput(f"{args.policy}: the basis cannot be written as C: {exc}") from None
-    try:
-        out.write_text(src)
-        header.write_text(hdr)
-    except OSError as exc:
-        raise BadInput(f"cannot write {exc.filename}: {exc.strerror}") from None
+    out, header = api.export_c(args.policy, args.output, header=args.header)
     p = policy.problem
     if args.json:
         print(json.dumps({"c": str(out), "header": str(header), "n": p.n, "m": p.m,

@@ -67,16 +67,14 @@ def replay_command(policy_path: str, x0, horizon=None, step=None) -> str:
 
 
 def run(args) -> int:
+    from .. import api
     from ..errors import EXIT_COUNTEREXAMPLE, EXIT_OK, BadInput
-    from ..falsifier import falsify
-    from ..files import load_policy
 
-    policy = load_policy(args.policy)
     if args.chunk == 0:
         raise BadInput("--chunk must be positive")
-    r = falsify(policy, samples=args.samples, searches=args.searches,
-                iterations=args.iterations, seed=args.seed, step=args.step,
-                horizon=args.horizon, progress=not args.quiet, chunk=args.chunk)
+    r = api.falsify(args.policy, samples=args.samples, searches=args.searches,
+                    iterations=args.iterations, seed=args.seed, step=args.step,
+                    horizon=args.horizon, progress=not args.quiet, chunk=args.chunk)
     if args.json:
         out = {"policy": args.policy} | r.to_json()
         if r.found:

@@ -24,47 +24,21 @@ def configure(p) -> None:
 
 def report(targets, *, backend=None, timeout=None, json_out: bool = False,
            confirm: int = 64) -> int:
-    """Re-check every certificate among ``targets``; the worst exit code. A VERIFIED is
-    confirmed by an independent simulation (``confirm`` random states besides I's
-    corners; -1 skips): a contradiction is reported as CONTRADICTED, exit 4."""
-    from ..errors import BadInput
-    from ..verifier import certificate_files, recheck
+    """Re-check every certificate among ``targets`` (api.recheck_each), one line each as
+    it is done; the worst exit code. A VERIFIED is confirmed by an independent simulation
+    (``confirm`` random states besides I's corners; -1 skips): a contradiction is
+    reported as CONTRADICTED, exit 4."""
+    from .. import api
 
-    files = certificate_files(targets)
-    if not files:
-        raise BadInput("no certificate files found in " + ", ".join(map(str, targets)))
     worst = 0
-    for f in files:
-        r = recheck(f, backend=backend, timeout=timeout)
-        if r.verdict == "VERIFIED" and confirm >= 0:
-            r = _confirmed(r, f, confirm)
+    for r in api.recheck_each(targets, backend=backend, timeout=timeout, confirm=confirm):
         worst = max(worst, r.exit_code)
         if json_out:
-            print(json.dumps({"certificate": str(f), "verdict": r.verdict,
+            print(json.dumps({"certificate": r.path, "verdict": r.verdict,
                               "seconds": round(r.seconds, 3), "reason": r.reason}))
         else:
             print(r.line(), flush=True)
     return worst
-
-
-def _confirmed(r, path, states: int):
-    """The recheck result, with the simulation's confirmation (or contradiction) added."""
-    import time
-    from dataclasses import replace
-
-    from ..crosscheck import CONTRADICTED, crosscheck
-    from ..verifier import certified_policy
-
-    t0 = time.perf_counter()
-    result = crosscheck(certified_policy(path), random_states=states)
-    seconds = r.seconds + time.perf_counter() - t0
-    if result.ok:
-        return replace(r, seconds=seconds, reason=f"{r.reason}; confirmed by simulation: "
-                       f"{result.traces} traces" if r.reason else
-                       f"confirmed by simulation: {result.traces} traces")
-    return replace(r, verdict=CONTRADICTED, seconds=seconds,
-                   reason="the proof re-checks, but an independent simulation contradicts it "
-                          f"({result.summary()}): a bug in fpl-verify")
 
 
 def run(args) -> int:

@@ -49,76 +49,33 @@ def format_state(x) -> str:
 
 
 def run(args) -> int:
-    from ..errors import EXIT_COUNTEREXAMPLE, EXIT_OK
+    from .. import api
     from ..files import load_policy
-    from ..simulate import resolve_grid, simulate
 
     policy = load_policy(args.policy)
-    problem = policy.problem
-    x0 = parse_x0(args.x0, problem)
-    h, _ = resolve_grid(problem, args.step, args.horizon)
-    note = ""
-    if args.step is None:
-        # as the falsifier does: halve the step while this trace's outcome changes at
-        # h/2 or h/4 (a coarse RK4 step can step over into G, or out of it)
-        first = h
-        for _ in range(6):
-            outs = [simulate(policy, x0, step=h / 2**k, horizon=args.horizon).ok
-                    for k in range(3)]
-            if outs[0] == outs[1] == outs[2]:
-                break
-            h /= 2
-        if h != first:
-            note = (f"integration step {h:.4g} s: the outcome changed when {first:.4g} s "
-                    "(delta/4) was refined")
-    trace = simulate(policy, x0, step=h, horizon=args.horizon)
+    x0 = parse_x0(args.x0, policy.problem)
+    run = api.simulate(policy, x0, horizon=args.horizon, step=args.step)
+    trace = run.trace
     if args.plot:
-        _plot(trace, problem, args.plot)
+        api.save(api.plot_trace(run), args.plot)
     if args.json:
-        out = {"policy": args.policy, "x0": x0, "step": h, "note": note} | trace.to_json()
+        out = {"policy": args.policy} | run.to_json()
         if args.plot:
             out["plot"] = args.plot
         print(json.dumps(out))
     else:
         t_end = float(trace.times[-1])
-        if trace.ok:
-            print(f"reached G at t = {trace.reached_goal_at:.4g} s")
-        else:
-            print(f"FAILS: {trace.reason}")
+        print(run.summary())
         print(f"final state at t = {t_end:.4g} s: {format_state(trace.states[-1])}")
-        if note:
-            print(f"note: {note}")
+        if run.note:
+            print(f"note: {run.note}")
         if args.plot:
             print(f"plot written to {args.plot}")
-    return EXIT_OK if trace.ok else EXIT_COUNTEREXAMPLE
+    return run.exit_code
 
 
 def _plot(trace, problem, path: str) -> None:
-    import matplotlib
+    """Draw one trace to an image file (api.plot_trace, then api.save)."""
+    from .. import api
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-
-    fig, (ax_x, ax_u) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
-    # legends with explicit labels: matplotlib leaves out a label starting with _ (a state
-    # may be named _lambda0)
-    handles = [ax_x.plot(trace.times, trace.states[:, i])[0] for i in range(problem.n)]
-    labels = [s.name for s in problem.states]
-    G = problem.goal_set
-    if all(lo == G.lo[0] for lo in G.lo) and all(hi == G.hi[0] for hi in G.hi):
-        handles.append(ax_x.axhspan(G.lo[0], G.hi[0], color="tab:green", alpha=0.2))
-        labels.append("G")
-    if trace.reached_goal_at is not None:
-        ax_x.axvline(trace.reached_goal_at, color="tab:green", ls="--", lw=1)
-    ax_x.set_ylabel("state")
-    ax_x.legend(handles, labels, loc="best", fontsize=8)
-    verdict = "reaches G" if trace.ok else f"fails: {trace.reason}"
-    ax_x.set_title(f"{problem.name}: {verdict}", fontsize=10)
-    handles = [ax_u.plot(trace.times, trace.inputs[:, i])[0] for i in range(problem.m)]
-    ax_u.set_ylabel("saturated input")
-    ax_u.set_xlabel("t [s]")
-    ax_u.legend(handles, [s.name for s in problem.inputs], loc="best", fontsize=8)
-    from .plot import save_figure
-
-    save_figure(fig, path)
+    api.save(api.plot_trace(trace, problem), path)

@@ -13,46 +13,15 @@ def configure(p) -> None:
 
 
 def run(args) -> int:
-    import numpy as np
+    from .. import api
 
-    from ..files import load_any
-
-    kind, obj = load_any(args.file)
-    if kind == "reach certificate":
-        from ..verifier import load_reach_certificate
-
-        f = load_reach_certificate(args.file)
-        summary = {"file": args.file, "kind": kind, "leaves": f.leaves,
-                   "verdict": f.data.get("verdict")}
-        if args.json:
-            print(json.dumps(summary))
-        else:
-            print(f"{args.file}: valid reach certificate: a cover of I by {f.leaves} boxes "
-                  f"(re-check it with fpl-verify recheck)")
-        return 0
-    if kind == "certificate":
-        from ..certificate import load_certificate
-
-        obj = load_certificate(args.file)
-        summary = {"file": args.file, "kind": kind}
-    else:
-        problem = obj if kind == "problem" else obj.problem
-        # Compile once and evaluate at the equilibrium: catches what parsing cannot.
-        problem.casadi_rhs  # noqa: B018
-        r = problem.rhs(np.array([problem.equilibrium_state]), np.array([problem.equilibrium_input]))
-        summary = {
-            "file": args.file,
-            "kind": kind,
-            "name": problem.name,
-            "states": [s.name for s in problem.states],
-            "inputs": [s.name for s in problem.inputs],
-            "equilibrium_residual": float(np.abs(r).max()),
-        }
-        if kind == "policy":
-            summary["basis"] = obj.basis.describe()
-            summary["parameters"] = int(obj.theta.size)
+    summary = api.validate(args.file)
+    kind = summary["kind"]
     if args.json:
         print(json.dumps(summary))
+    elif kind == "reach certificate":
+        print(f"{args.file}: valid reach certificate: a cover of I by {summary['leaves']} "
+              "boxes (re-check it with fpl-verify recheck)")
     else:
         extra = ""
         if kind != "certificate":
