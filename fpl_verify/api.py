@@ -695,7 +695,7 @@ class Verdict:
         return out
 
     def __repr__(self) -> str:
-        return f"Verdict({self.verdict!r}, reason={_short(self.reason)!r})"
+        return f"Verdict({self.verdict!r}, {_short(self.reason or self.summary())!r})"
 
 
 def check(policy: Policy | PathLike, *, backend: str = "codac", delta: float = 1e-3,
