@@ -44,7 +44,8 @@ def main(out_dir: str | Path = ".", progress: bool = False) -> fpl.Verdict:
     # learn: the counterexample-guided loop, 10^4 falsifier simulations per candidate
     result = fpl.learn(problem, samples=10**4, searches=2, progress=progress)
     print(result)
-    policy = result.raise_for_outcome().policy
+    policy = result.raise_for_outcome().policy  # LearningFailed or BudgetExhausted if not
+    assert policy is not None  # (a SUCCESS always has its policy)
     # check: the falsifier, then a Lyapunov certificate proved by interval arithmetic
     verdict = fpl.check(policy, samples=10**4, searches=2, progress=progress)
     print(verdict)

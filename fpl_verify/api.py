@@ -202,15 +202,16 @@ def _save_certificate(v: Verdict, path: Path, policy_file: PathLike | None) -> N
         raise BadInput(f"only a VERIFIED verdict has a certificate to save (this one is "
                        f"{v.verdict})")
     source = Path(policy_file) if policy_file is not None else v.policy_file
-    if source is None:
+    if source is None or v.policy is None:
         raise BadInput("a certificate refers to its policy file: save the policy first and "
                        "give policy_file=, or check the policy from its file")
+    proof: Any = v.proof
     if v.method == "reach":
         from . import reach
 
-        write_json_atomic(path, reach.certificate_dict(v.proof, v.policy, source, path))
+        write_json_atomic(path, reach.certificate_dict(proof, v.policy, source, path))
         return
-    bind_certificate(v.proof.certificate, source, path, v.policy).save(path)
+    bind_certificate(proof.certificate, source, path, v.policy).save(path)
 
 
 def bind_certificate(cert: Certificate, policy_path: Path, cert_path: Path,
@@ -247,7 +248,7 @@ def validate(path: PathLike) -> dict[str, Any]:
 
         load_certificate(path)
         return {"file": str(path), "kind": kind}
-    problem = obj if kind == "problem" else obj.problem  # type: ignore[attr-defined]
+    problem: Any = obj if kind == "problem" else obj.problem  # type: ignore[attr-defined]
     # Compile once and evaluate at the equilibrium: catches what parsing cannot.
     problem.casadi_rhs  # noqa: B018
     r = problem.rhs(np.array([problem.equilibrium_state]), np.array([problem.equilibrium_input]))
@@ -514,7 +515,7 @@ def _versions() -> dict[str, str]:
     import numpy
     import scipy
 
-    return {"casadi": casadi.__version__, "numpy": numpy.__version__, "scipy": scipy.__version__}
+    return {m.__name__: str(getattr(m, "__version__", "?")) for m in (casadi, numpy, scipy)}
 
 
 def learn(problem: Problem | PathLike, *, basis: str | Basis | None = None,
