@@ -33,7 +33,7 @@ __all__ = [
     # fpl_verify.api
     "LearnResult", "Simulation", "Verdict", "check", "export_c", "falsify", "learn", "load",
     "make_basis", "plot_trace", "plot_traces", "recheck", "recheck_each", "sample_traces",
-    "save", "simulate", "validate",
+    "save", "simulate", "validate", "demonstrate", "check_demonstrator",
     # fpl_verify.problem, fpl_verify.basis
     "Box", "CoordinateChange", "LearningSettings", "MPCSettings", "Problem", "Basis", "Policy",
     # fpl_verify.errors
@@ -49,6 +49,8 @@ if TYPE_CHECKING:
         Simulation,
         Verdict,
         check,
+        check_demonstrator,
+        demonstrate,
         export_c,
         falsify,
         learn,

@@ -49,6 +49,7 @@ if TYPE_CHECKING:  # the heavy modules load on first use
     from .basis import Basis, Policy
     from .certificate import Certificate
     from .crosscheck import CrossCheck
+    from .demonstrator import Demonstration
     from .falsifier import Counterexample, FalsificationResult
     from .loop import IterationStats, Sample
     from .problem import Problem
@@ -59,7 +60,8 @@ if TYPE_CHECKING:  # the heavy modules load on first use
 __all__ = [
     "LearnResult", "Simulation", "Verdict",
     "load", "save", "validate", "learn", "falsify", "check", "recheck", "recheck_each",
-    "simulate", "sample_traces", "plot_trace", "plot_traces", "export_c",
+    "simulate", "sample_traces", "plot_trace", "plot_traces", "export_c", "make_basis",
+    "demonstrate", "check_demonstrator",
 ]
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -609,6 +611,54 @@ def _regression(problem: Problem, basis: Basis, demonstrator: Any, falsifier: An
                        method="regression", lam=demonstrator.lam,
                        regression={"traces": fit.traces, "pairs": fit.pairs,
                                    "rms_residual": fit.residual})
+
+
+# --- the demonstrator ----------------------------------------------------------------------
+
+
+def demonstrate(problem: Problem | PathLike, x0: Sequence[float], *, lam: float | None = None,
+                solver: str = "auto") -> Demonstration:
+    """The MPC demonstrator at one state: ``u_star``, ``value`` (V*), ``grad`` (grad V*),
+    ``vdot`` (grad V*.F(x, u*)) and U_lambda(x) = {u : A u <= b} (``A``, ``b``); ``lam``
+    defaults to the problem's. Raises NoDecrease (a DemonstratorFailure) where the MPC does
+    not decrease its own cost-to-go. The MPC solves in a worker process, stopped after.
+
+    >>> import fpl_verify as fpl
+    >>> d = fpl.demonstrate("examples/duffing.json", [0.5, 0.0])
+    >>> d.vdot < 0, d.A.shape[1]
+    (True, 1)
+    """
+    import numpy as np
+
+    from .demonstrator import Demonstrator
+    from .simulate import parse_state
+
+    prob, _ = _as_problem(problem)
+    x = parse_state(prob, x0)
+    with Demonstrator(prob, lam=lam, solver=solver) as dem:
+        return dem.query(np.asarray(x, float))
+
+
+def check_demonstrator(problem: Problem | PathLike, *, samples: int = 100, seed: int = 0,
+                       lam: float | None = None, solver: str = "auto",
+                       lqr_samples: int = 10000, progress: ProgressArg = False
+                       ) -> dict[str, Any]:
+    """The demonstrator's health check (``fpl-verify demonstrate --check``): the closed-loop
+    MPC from the corners of I and ``samples`` random states must reach G within T with V*
+    strictly decreasing, beside an LQR with the same weights (from ``lqr_samples`` more
+    states). A JSON-ready report; ``report["passed"]`` is the answer.
+
+    >>> import fpl_verify as fpl
+    >>> report = fpl.check_demonstrator("examples/duffing.json", samples=0, lqr_samples=0)
+    >>> report["passed"]
+    True
+    """
+    from .health import health_check
+
+    prob, _ = _as_problem(problem)
+    _, bars = _reporter(progress)
+    return health_check(prob, samples=samples, seed=seed, lam=lam, solver=solver,
+                        lqr_samples=lqr_samples, progress=bars)
 
 
 # --- checking ------------------------------------------------------------------------------
