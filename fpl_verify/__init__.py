@@ -34,6 +34,7 @@ __all__ = [
     "LearnResult", "Simulation", "Verdict", "check", "export_c", "falsify", "learn", "load",
     "make_basis", "plot_trace", "plot_traces", "recheck", "recheck_each", "sample_traces",
     "save", "simulate", "validate", "demonstrate", "check_demonstrator",
+    "export_smt2",
     # fpl_verify.problem, fpl_verify.basis
     "Box", "CoordinateChange", "LearningSettings", "MPCSettings", "Problem", "Basis", "Policy",
     # fpl_verify.errors
@@ -52,6 +53,7 @@ if TYPE_CHECKING:
         check_demonstrator,
         demonstrate,
         export_c,
+        export_smt2,
         falsify,
         learn,
         load,

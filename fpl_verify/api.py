@@ -61,7 +61,7 @@ __all__ = [
     "LearnResult", "Simulation", "Verdict",
     "load", "save", "validate", "learn", "falsify", "check", "recheck", "recheck_each",
     "simulate", "sample_traces", "plot_trace", "plot_traces", "export_c", "make_basis",
-    "demonstrate", "check_demonstrator",
+    "demonstrate", "check_demonstrator", "export_smt2",
 ]
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -1133,3 +1133,83 @@ def export_c(policy: Policy | PathLike, path: PathLike, *, header: PathLike | No
     except OSError as exc:
         raise BadInput(f"cannot write {exc.filename}: {exc.strerror}") from None
     return out, hdr_path
+
+
+def export_smt2(policy: Policy | PathLike | None, out_dir: PathLike, *,
+                certificate: PathLike | None = None, lyapunov: str | sp.Expr | None = None,
+                logic: str | None = None, seed: int = 0) -> dict[str, Any]:
+    """Write each obligation query of a certificate as an SMT-LIB2 file (every one must be
+    unsat; for z3, cvc5, the dreal command line) and ``index.json``; returns the index.
+    The certificate is the file ``certificate`` (its policy loaded from it when ``policy``
+    is None), else a candidate synthesised by sampling (no solver), or ``lyapunov``.
+    Raises Inconclusive when there is no candidate; queries with a constant beyond the
+    double range are listed in the index as refused (``index["refused"]``).
+
+    >>> import fpl_verify as fpl, tempfile
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     index = fpl.export_smt2(None, tmp, certificate="proofs/duffing_pd.cert.json")
+    >>> len([q for q in index["queries"] if "file" in q]) > 0, index["refused"]
+    (True, [])
+    """
+    from .certificate import load_certificate, policy_obligations
+    from .expr import to_text
+    from .files import sha256_file, write_json_atomic
+    from .solvers.base import OutOfDoubleRange
+    from .solvers.smtlib import to_smt2
+    from .verifier import load_bound, synthesize_candidate
+
+    cert: Any
+    if certificate is not None and policy is None:
+        cert, pol = load_bound(certificate)
+        policy_file: Path | None = None
+    elif policy is None:
+        raise BadInput("give a policy and/or a certificate file")
+    else:
+        pol, policy_file = _as_policy(policy)
+        if certificate is not None:
+            cert = load_certificate(certificate)
+            if policy_file is not None and cert.policy_sha256 and \
+                    cert.policy_sha256 != sha256_file(policy_file):
+                raise BadInput(f"the certificate {certificate} is not for this policy file "
+                               "(its sha256 differs): the proof must be regenerated")
+        else:
+            cert = synthesize_candidate(pol, V=lyapunov, seed=seed)
+            if isinstance(cert, str):
+                raise Inconclusive(f"no certificate candidate to export: {cert}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    index: dict[str, Any] = {
+        "format": "fpl-verify/smt2-index/1", "V": to_text(cert.V), "c_in": cert.c_in,
+        "c_out": cert.c_out, "eps": cert.eps,
+        "box": {"lo": list(cert.box.lo), "hi": list(cert.box.hi)}, "queries": []}
+    k = 0
+    refused: list[str] = []
+    for ob in policy_obligations(cert, pol):
+        if ob.for_shell:  # the exported decrease queries are in state coordinates
+            continue
+        entry: dict[str, Any] = {"kind": ob.kind, "name": ob.name}
+        if ob.query is None:
+            entry.update(decided=ob.decided, note=ob.note)
+        else:
+            try:
+                text = to_smt2(ob.query, logic=logic)
+            except OutOfDoubleRange as exc:
+                entry["refused"] = str(exc)
+                refused.append(ob.name)
+                index["queries"].append(entry)
+                continue
+            k += 1
+            fname = f"{k:03d}_{_smt2_name(ob.name)[:100]}.smt2"
+            header = (f"; fpl-verify obligation {ob.name} ({ob.kind}): must be unsat\n"
+                      f"; policy {policy if policy_file is not None else cert.policy_path}\n")
+            (out / fname).write_text(header + text)
+            entry["file"] = fname
+        index["queries"].append(entry)
+    write_json_atomic(out / "index.json", index)
+    return index | {"refused": refused}
+
+
+def _smt2_name(name: str) -> str:
+    import re
+
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_") or "query"
