@@ -110,16 +110,6 @@ def _as_policy(policy: Policy | PathLike) -> tuple[Policy, Path | None]:
     raise BadInput(f"expected a Policy or a policy file path, got {type(policy).__name__}")
 
 
-def _positive(name: str, value: float) -> None:
-    if not (isinstance(value, (int, float)) and value > 0 and math.isfinite(value)):
-        raise BadInput(f"{name} must be a positive number, got {value!r}")
-
-
-def _count(name: str, value: int, low: int = 0) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise BadInput(f"{name} must be an integer of at least {low}, got {value!r}")
-
-
 def _callable_module(module_name: str, function: str) -> None:
     """Make the module ``module_name`` callable as ``function`` of this module: the package
     attribute ``fpl_verify.simulate`` is the module of that name (``from fpl_verify import
@@ -573,9 +563,7 @@ def learn(problem: Problem | PathLike, *, basis: str | Basis | None = None,
                        checkpoint=None if checkpoint is None else Path(checkpoint),
                        resume=resume, report=say, settings=settings)
     finally:
-        close = getattr(demonstrator, "close", None)
-        if callable(close):
-            close()
+        demonstrator.close()  # its MPC worker processes
     policy = r.policy
     if policy is not None:
         learning = {
