@@ -33,16 +33,17 @@ __all__ = [
     # fpl_verify.api
     "LearnResult", "Simulation", "Verdict", "check", "export_c", "falsify", "learn", "load",
     "make_basis", "plot_trace", "plot_traces", "recheck", "recheck_each", "sample_traces",
-    "save", "simulate", "validate", "demonstrate", "check_demonstrator",
-    "export_smt2",
+    "save", "simulate", "validate", "demonstrate", "check_demonstrator", "export_smt2",
     # fpl_verify.problem, fpl_verify.basis
     "Box", "CoordinateChange", "LearningSettings", "MPCSettings", "Problem", "Basis", "Policy",
     # fpl_verify.errors
-    "BadInput", "BudgetExhausted", "Falsified", "FplError", "Inconclusive", "InternalError",
-    "Interrupted", "LearningFailed", "SolverFailure", "SolverTimeout",
+    "BadInput", "BudgetExhausted", "DemonstratorFailure", "Falsified", "FplError",
+    "Inconclusive", "InternalError", "Interrupted", "LearningFailed", "SolverFailure",
+    "SolverTimeout",
 ]
-_HOME = {"Box": "problem", "CoordinateChange": "problem", "LearningSettings": "problem",
-         "MPCSettings": "problem", "Problem": "problem", "Basis": "basis", "Policy": "basis"}
+_MODEL = {"Box": "problem", "CoordinateChange": "problem", "LearningSettings": "problem",
+          "MPCSettings": "problem", "Problem": "problem", "Basis": "basis", "Policy": "basis"}
+_ERRORS = __all__[__all__.index("BadInput"):]
 
 if TYPE_CHECKING:
     from .api import (
@@ -71,6 +72,7 @@ if TYPE_CHECKING:
     from .errors import (
         BadInput,
         BudgetExhausted,
+        DemonstratorFailure,
         Falsified,
         FplError,
         Inconclusive,
@@ -90,8 +92,7 @@ def __getattr__(name: str) -> Any:
 
     if name in ("simulate", "export_c"):  # modules of those names, callable as the functions
         return importlib.import_module(f".{name}", __name__)
-    module = _HOME.get(name) or ("errors" if name[0].isupper() and name not in
-                                 ("LearnResult", "Simulation", "Verdict") else "api")
+    module = _MODEL.get(name) or ("errors" if name in _ERRORS else "api")
     value = getattr(importlib.import_module(f".{module}", __name__), name)
     globals()[name] = value
     return value
