@@ -904,7 +904,13 @@ def _timeouts(result: Any) -> list[str]:
 def recheck_each(targets: PathLike | Sequence[PathLike], *, backend: str | None = None,
                  timeout: float | None = None, confirm: int = 64) -> Iterator[RecheckResult]:
     """Re-prove every certificate file among ``targets`` (files or directories) from the
-    files alone, one result at a time (see :func:`recheck`)."""
+    files alone, one result at a time (see :func:`recheck`).
+
+    >>> import fpl_verify as fpl
+    >>> for r in fpl.recheck_each(["proofs/duffing_pd.cert.json"], confirm=-1):
+    ...     print(r.verdict)
+    VERIFIED
+    """
     from . import verifier as prover
 
     if confirm < -1:

@@ -239,7 +239,7 @@ def test_docstring_examples_run(module, monkeypatch):
     if module == "fpl_verify.api":
         public = [getattr(mod, n) for n in mod.__all__ if callable(getattr(mod, n))
                   and not isinstance(getattr(mod, n), type)]
-        assert all(">>>" in (f.__doc__ or "") for f in public if f is not api.recheck_each)
+        assert public and all(">>>" in (f.__doc__ or "") for f in public)
 
 
 @pytest.mark.slow
