@@ -34,6 +34,7 @@ __all__ = [
     "LearnResult", "Simulation", "Verdict", "check", "export_c", "falsify", "learn", "load",
     "make_basis", "plot_trace", "plot_traces", "recheck", "recheck_each", "sample_traces",
     "save", "simulate", "validate", "demonstrate", "check_demonstrator", "export_smt2",
+    "drive", "plot_drive",
     # fpl_verify.problem, fpl_verify.basis
     "Box", "CoordinateChange", "LearningSettings", "MPCSettings", "Problem", "Basis", "Policy",
     # fpl_verify.errors
@@ -53,12 +54,14 @@ if TYPE_CHECKING:
         check,
         check_demonstrator,
         demonstrate,
+        drive,
         export_c,
         export_smt2,
         falsify,
         learn,
         load,
         make_basis,
+        plot_drive,
         plot_trace,
         plot_traces,
         recheck,

@@ -50,6 +50,7 @@ if TYPE_CHECKING:  # the heavy modules load on first use
     from .certificate import Certificate
     from .crosscheck import CrossCheck
     from .demonstrator import Demonstration
+    from .drive import DriveResult
     from .falsifier import Counterexample, FalsificationResult
     from .loop import IterationStats, Sample
     from .problem import Problem
@@ -61,7 +62,7 @@ __all__ = [
     "LearnResult", "Simulation", "Verdict",
     "load", "save", "validate", "learn", "falsify", "check", "recheck", "recheck_each",
     "simulate", "sample_traces", "plot_trace", "plot_traces", "export_c", "make_basis",
-    "demonstrate", "check_demonstrator", "export_smt2",
+    "demonstrate", "check_demonstrator", "export_smt2", "drive", "plot_drive",
 ]
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -1207,3 +1208,41 @@ def _smt2_name(name: str) -> str:
     import re
 
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_") or "query"
+
+
+# --- the car on a physics engine -----------------------------------------------------------
+
+
+def drive(policy: Policy | PathLike, *, road: str = "straight", radius: float = 100.0,
+          runs: int = 10, seed: int = 0, duration: float = 15.0, period: float = 0.05,
+          gps_noise: float = 0.05, friction: float = 1.0) -> DriveResult:
+    """Drive a car policy (the bicycle model's states [y, v, a, b]) on a multibody car in
+    PyBullet (the ``sim`` extra) along a straight or curved road (``radius`` metres,
+    turning left) from ``runs`` random states of I, with noisy sensors (``gps_noise``
+    metres), beside the bicycle model from the same states. ``.ok``: every run enters the
+    goal band and stays; ``.summary`` is what ``fpl-verify drive --json`` prints. (The
+    example is not run by the test suite: PyBullet is an optional extra.)
+
+    >>> import fpl_verify as fpl
+    >>> r = fpl.drive("examples/car.policy.json", runs=1, duration=2.0)  # doctest: +SKIP
+    >>> r.summary["runs"]  # doctest: +SKIP
+    1
+    """
+    from .drive import drive as run
+
+    pol, _ = _as_policy(policy)
+    return run(pol, road=road, radius=radius, runs=runs, seed=seed, duration=duration,
+               period=period, gps_noise=gps_noise, friction=friction)
+
+
+def plot_drive(result: DriveResult) -> Figure:
+    """A Figure of :func:`drive`'s runs: the lateral deviation over time (car and bicycle
+    model) and the top view of the paths on the road.
+
+    >>> import fpl_verify as fpl
+    >>> fig = fpl.plot_drive(fpl.drive("examples/car.policy.json", runs=1))  # doctest: +SKIP
+    """
+    from .drive import drive_figure
+
+    fig: Figure = drive_figure(result)
+    return fig
