@@ -102,6 +102,23 @@ def test_falsify_finds_a_real_counterexample_and_check_says_falsified():
     assert exc.value.exit_code == EXIT_COUNTEREXAMPLE and exc.value.result is v
 
 
+def test_check_gives_what_the_cli_prints(tmp_path, capsys):
+    """The same verdict object: check --json is {"policy": path} | Verdict.to_json()."""
+    path = tmp_path / "slow.policy.json"
+    fpl.save(_slow_policy(), path)
+    for extra, verdict in (([], "FALSIFIED"), (["--samples", "0", "--searches", "0"], None)):
+        code = cli.main(["check", str(path), "--json", "--confirm", "3", *extra])
+        out = json.loads(capsys.readouterr().out)
+        kw = {"samples": 0, "searches": 0} if extra else {}
+        v = fpl.check(path, confirm=3, **kw)
+        assert code == v.exit_code and out["verdict"] == v.verdict
+        assert verdict is None or v.verdict == verdict
+        mine = json.loads(json.dumps(v.to_json()))
+        assert out.pop("policy") == str(path) and set(out) == set(mine)
+        assert out["reason"] == mine["reason"]
+        assert v.verdict != "VERIFIED"  # slower than T: never proved
+
+
 def test_check_verifies_the_shipped_policy_writes_its_certificate_and_rechecks(tmp_path):
     cert = tmp_path / "pd.cert.json"
     v = fpl.check(PD_POLICY, samples=0, searches=0, confirm=4, certificate=cert)
