@@ -762,15 +762,13 @@ def check(policy: Policy | PathLike, *, backend: str = "codac", delta: float = 1
     >>> v.verdict, v.certificate.kind
     ('VERIFIED', 'quadratic')
     """
-    from . import verifier as prover
-
     pol, policy_file = _as_policy(policy)
     check_settings(delta=delta, timeout=timeout, rounds=rounds, reach_seconds=reach_seconds,
                    reach_step=reach_step, reach_boxes=reach_boxes, workers=workers,
                    confirm=confirm, samples=samples, searches=searches, iterations=iterations,
                    seed=seed)
-    if method not in ("lyapunov", "reach"):
-        raise BadInput(f"method must be 'lyapunov' or 'reach', got {method!r}")
+    if method not in _PROVERS:
+        raise BadInput(f"method must be one of {', '.join(map(repr, _PROVERS))}, got {method!r}")
     if certificate is not None and policy_file is None:
         raise BadInput("certificate= needs the policy as a file path (a certificate refers "
                        "to its policy file): save(policy, path) first")
@@ -794,38 +792,23 @@ def check(policy: Policy | PathLike, *, backend: str = "codac", delta: float = 1
         say(f"falsifier: {fr.summary()}")
     base["falsification"] = fr
 
-    proof: Any
-    if method == "reach":
-        from . import reach
+    settings = {"backend": backend, "delta": delta, "timeout": timeout, "lyapunov": lyapunov,
+                "rounds": rounds, "seed": seed, "reach_seconds": reach_seconds,
+                "reach_step": reach_step, "reach_boxes": reach_boxes, "workers": workers}
+    outcome = _PROVERS[method](pol, settings, say)
+    base["proof"] = outcome.result
 
-        say(f"reach: validated flowpipes from a cover of I (step {reach_step:g}, budget "
-            f"{reach_seconds:g} s, at most {reach_boxes} boxes)")
-        proof = reach.prove(pol, settings=reach.ReachSettings(step=reach_step),
-                            max_seconds=reach_seconds, max_leaves=reach_boxes, workers=workers,
-                            progress=say)
-        proved = proof.verdict == reach.VERIFIED
-    else:
-        say(f"formal verifier: backend {backend}, delta {delta:g}")
-        proof = prover.verify(pol, backend=backend, delta=delta, timeout=timeout, V=lyapunov,
-                              rounds=rounds, seed=seed, log=say)
-        proved = proof.verdict == prover.VERIFIED
-    base["proof"] = proof
-
-    if not proved:
-        timeouts = _timeouts(proof) if method == "lyapunov" else []
-        if timeouts:
+    if not outcome.proved:
+        if outcome.timeout:
             # A solver that ran out of time is a solver failure (exit 4), never a verdict.
-            text = (f"{SOLVER_TIMEOUT}: {timeouts[0]} (the formal verifier gives no verdict; "
-                    "raise --timeout or try another --backend)")
-            v = Verdict(SOLVER_TIMEOUT, proof.reason, line=text, **base)
+            text = (f"{SOLVER_TIMEOUT}: {outcome.timeout} (the formal verifier gives no "
+                    "verdict; raise --timeout or try another --backend)")
+            v = Verdict(SOLVER_TIMEOUT, outcome.reason, line=text, **base)
             raise SolverTimeout(text, result=v)
         verdict = LIKELY_CORRECT if falsified is False else UNKNOWN
-        why = f"{'reach' if method == 'reach' else 'formal verifier'} {proof.verdict}: " \
-              f"{proof.reason}"
-        reason = why if method == "reach" else proof.reason
         text = f"{verdict}: " + ("the falsifier found no counterexample; " if falsified is False
-                                 else "") + why
-        return Verdict(verdict, reason, line=text, **base)
+                                 else "") + outcome.why
+        return Verdict(verdict, outcome.reason, line=text, **base)
 
     # VERIFIED: confirm it the boring way (fpl_verify.crosscheck) before saying so
     from .crosscheck import confirm as simulate_confirm
@@ -842,21 +825,65 @@ def check(policy: Policy | PathLike, *, backend: str = "codac", delta: float = 1
         raise InternalError(v.line, result=v)
     if confirmation is not None:
         say(f"confirmed: {confirmation.summary()}")
-    if method == "reach":
-        from . import reach
-
-        text = (f"VERIFIED: every trace from I reaches G within T without leaving X "
-                f"({reach.time_text(proof.reach_time, pol.problem.horizon)}; validated "
-                f"flowpipes from {len(proof.cover.leaves)} boxes covering I, "
-                f"{proof.seconds:.1f} s)")
-        v = Verdict(VERIFIED, "", line=text, **base)
-    else:
-        v = Verdict(VERIFIED, proof.reason, line=proof.summary(), **base)
+    v = Verdict(VERIFIED, outcome.reason, line=outcome.line(), **base)
     if certificate is not None:
         _save_certificate(v, Path(certificate), None)
         say(f"certificate written to {certificate}")
         v = replace(v, certificate_file=str(certificate))
     return v
+
+
+@dataclass(frozen=True)
+class _ProofOutcome:
+    """What one proof method of :func:`check` established (before the confirmation)."""
+
+    result: Any  # the method's own result (VerificationResult, ReachResult)
+    proved: bool
+    reason: str  # the Verdict's reason
+    line: Callable[[], str] = str  # the CLI's VERIFIED line (said after the confirmation)
+    why: str = ""  # the method's own verdict and reason, when not proved
+    timeout: str = ""  # "obligation: reason" of a query that ran out of time
+
+
+def _prove_lyapunov(policy: Policy, o: Mapping[str, Any], say: Callable[[str], None]
+                    ) -> _ProofOutcome:
+    """A certificate V proved by a backend (fpl_verify.verifier.verify)."""
+    from . import verifier as prover
+
+    say(f"formal verifier: backend {o['backend']}, delta {o['delta']:g}")
+    r = prover.verify(policy, backend=o["backend"], delta=o["delta"], timeout=o["timeout"],
+                      V=o["lyapunov"], rounds=o["rounds"], seed=o["seed"], log=say)
+    if r.verdict == prover.VERIFIED:
+        return _ProofOutcome(r, True, r.reason, line=r.summary)
+    timeouts = _timeouts(r)
+    return _ProofOutcome(r, False, r.reason, why=f"formal verifier {r.verdict}: {r.reason}",
+                         timeout=timeouts[0] if timeouts else "")
+
+
+def _prove_reach(policy: Policy, o: Mapping[str, Any], say: Callable[[str], None]
+                 ) -> _ProofOutcome:
+    """Validated flowpipes from a cover of I into G (fpl_verify.reach)."""
+    from . import reach
+
+    say(f"reach: validated flowpipes from a cover of I (step {o['reach_step']:g}, budget "
+        f"{o['reach_seconds']:g} s, at most {o['reach_boxes']} boxes)")
+    r = reach.prove(policy, settings=reach.ReachSettings(step=o["reach_step"]),
+                    max_seconds=o["reach_seconds"], max_leaves=o["reach_boxes"],
+                    workers=o["workers"], progress=say)
+    if r.verdict != reach.VERIFIED:
+        why = f"reach {r.verdict}: {r.reason}"
+        return _ProofOutcome(r, False, why, why=why)
+    assert r.cover is not None
+    line = (f"VERIFIED: every trace from I reaches G within T without leaving X "
+            f"({reach.time_text(r.reach_time, policy.problem.horizon)}; validated "
+            f"flowpipes from {len(r.cover.leaves)} boxes covering I, {r.seconds:.1f} s)")
+    return _ProofOutcome(r, True, "", line=lambda: line)
+
+
+# check(method=...): each proof method, by name
+_PROVERS: dict[str, Callable[[Policy, Mapping[str, Any], Callable[[str], None]],
+                             _ProofOutcome]] = {"lyapunov": _prove_lyapunov,
+                                                "reach": _prove_reach}
 
 
 def check_settings(*, delta: float = 1e-3, timeout: float = 300.0, rounds: int = 4,
