@@ -87,7 +87,22 @@ def _short(text: str, limit: int = 160) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def _as_problem(problem: Problem | PathLike) -> tuple[Problem, Path | None]:
+def _strict(d: Mapping[str, Any]) -> Any:
+    """A dict in the file format, read back by the files' strict reader (no NaN, no
+    infinity, no duplicate keys, bounded depth; a float is its exact double, as in a file)."""
+    import json
+
+    from .files import loads_strict
+
+    try:
+        text = json.dumps(d, allow_nan=True)
+    except (TypeError, ValueError) as exc:
+        raise BadInput(f"not a JSON object: {exc}") from None
+    return loads_strict(text)
+
+
+def _as_problem(problem: Problem | PathLike | Mapping[str, Any]) -> tuple[Problem, Path | None]:
+    """A Problem, from itself, a file path, or a dict in the file format (schema-checked)."""
     from .problem import Problem
 
     if isinstance(problem, Problem):
@@ -96,10 +111,17 @@ def _as_problem(problem: Problem | PathLike) -> tuple[Problem, Path | None]:
         from .files import load_problem
 
         return load_problem(problem), Path(problem)
-    raise BadInput(f"expected a Problem or a problem file path, got {type(problem).__name__}")
+    if isinstance(problem, Mapping):
+        from .files import problem_from_dict
+
+        return problem_from_dict(_strict(problem)), None
+    raise BadInput(f"expected a Problem, a problem file path or a dict, got "
+                   f"{type(problem).__name__}")
 
 
-def _as_policy(policy: Policy | PathLike) -> tuple[Policy, Path | None]:
+def _as_policy(policy: Policy | PathLike | Mapping[str, Any]) -> tuple[Policy, Path | None]:
+    """A Policy, from itself, a file path, or a dict in the file format (a problem path in
+    it is relative to the current directory)."""
     from .basis import Policy
 
     if isinstance(policy, Policy):
@@ -108,7 +130,12 @@ def _as_policy(policy: Policy | PathLike) -> tuple[Policy, Path | None]:
         from .files import load_policy
 
         return load_policy(policy), Path(policy)
-    raise BadInput(f"expected a Policy or a policy file path, got {type(policy).__name__}")
+    if isinstance(policy, Mapping):
+        from .files import policy_from_dict
+
+        return policy_from_dict(_strict(policy), None, Path.cwd()), None
+    raise BadInput(f"expected a Policy, a policy file path or a dict, got "
+                   f"{type(policy).__name__}")
 
 
 def _callable_module(module_name: str, function: str) -> None:

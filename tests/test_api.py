@@ -196,6 +196,18 @@ def test_bad_input_is_bad_input_never_system_exit(call):
     assert "\n" not in str(exc.value)
 
 
+def test_a_dict_in_the_file_format_is_read_like_a_file():
+    d = json.loads(DUFFING.read_text())
+    assert fpl.validate(DUFFING)["states"] == ["x1", "x2"]
+    run = fpl.simulate(json.loads(PD_POLICY.read_text()) | {"problem": d}, [1.0, -1.0])
+    assert run.ok
+    d["horizon"] = float("nan")
+    with pytest.raises(BadInput):
+        fpl.learn(d)
+    with pytest.raises(BadInput):
+        fpl.learn({"format": "fpl-verify/problem/1", "x": object()})
+
+
 def test_silent_by_default_and_progress_to_a_callback(capsys):
     fpl.check(PD_POLICY, samples=100, searches=1, confirm=2)
     cap = capsys.readouterr()
