@@ -650,28 +650,24 @@ def _worker_cover(lo, hi, goal, domain, horizon, settings, max_leaves, deadline)
 WORKER_GRACE = 15.0  # seconds past the budget before a worker counts as stuck
 
 
-def _cover_parts(policy, order, args, workers, deadline, t0, progress) -> list:
-    """Every part's (cover, why) from ``workers`` processes, in the order of ``args``.
+def _cover_parts(ex, args, deadline, t0, progress) -> list:
+    """Every part's (cover, why) from the executor ``ex`` (:mod:`fpl_verify.proving.cluster`:
+    local processes or Dask workers), in the order of ``args``.
 
     Every wait honours the budget (``deadline``, time.time(), plus WORKER_GRACE): a
     worker that dies (multiprocessing.Pool would drop its task and wait forever) or
     does not answer in time is a SolverFailure, and the workers are killed at the end."""
     from .errors import SolverFailure
-    from .solvers.workers import WorkerError, WorkerLost, Workers, WorkerTimeout
+    from .solvers.workers import WorkerError, WorkerLost, WorkerTimeout
 
     results: dict[int, tuple] = {}
     try:
-        with Workers(min(workers, len(args)), _worker_init, (policy, order),
-                     what="reach worker") as pool:
-            while len(results) < len(args):
-                while pool.idle and len(results) + pool.busy < len(args):
-                    k = len(results) + pool.busy
-                    pool.submit(_worker_cover, args[k], tag=k)
-                k, res = pool.wait(max(1.0, deadline - time.time()) + WORKER_GRACE)
-                results[k] = res
-                if progress:
-                    progress(f"reach: part {len(results)}/{len(args)} done, "
-                             f"{time.monotonic() - t0:.1f} s")
+        for k, res in ex.map_unordered(_worker_cover, args, timeout=lambda: max(
+                1.0, deadline - time.time()) + WORKER_GRACE):
+            results[k] = res
+            if progress:
+                progress(f"reach: part {len(results)}/{len(args)} done, "
+                         f"{time.monotonic() - t0:.1f} s")
     except WorkerTimeout:
         raise SolverFailure("a reach worker process did not answer within the budget "
                             f"(+{WORKER_GRACE:g} s); it was killed") from None
@@ -711,13 +707,13 @@ def time_text(reach_time: float, horizon: float) -> str:
 
 def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
           max_leaves: int = 4096, max_seconds: float = 600.0, workers: int | None = None,
-          progress: Callable[[str], None] | None = None) -> ReachResult:
+          progress: Callable[[str], None] | None = None, scheduler: str | None = None
+          ) -> ReachResult:
     """Search a cover of I whose every leaf's flowpipe reaches G (see the module doc).
-    The integration runs in worker processes (one with ``workers=1``): a crash in codac
-    is a SolverFailure, not the end of the caller."""
-    import multiprocessing
-    import os
-
+    The integration runs in worker processes (one with ``workers=1``), or on the Dask
+    scheduler at ``scheduler``: a crash in codac is a SolverFailure, not the end of the
+    caller. The cover depends on ``workers`` (I is cut into 4 parts per worker; with a
+    scheduler, default: its workers), not on where the parts run."""
     t0 = time.monotonic()
     pr = policy.problem
     from .definedness import policy_expressions
@@ -726,21 +722,18 @@ def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
               or divisors_reason(policy))
     if reason is not None:
         return ReachResult(UNKNOWN, reason, None, settings, order, time.monotonic() - t0)
-    workers = workers or min(4, os.cpu_count() or 1)
-    prefix, parts = presplit(pr.initial_set, 1 if workers == 1 else 4 * workers)
-    deadline = time.time() + max_seconds
-    per_part = max(1, max_leaves // len(parts))
-    args = [(lo, hi, pr.goal_set, pr.domain, float(pr.horizon), settings, per_part, deadline)
-            for lo, hi in parts]
-    results = []
-    if multiprocessing.current_process().daemon:  # may not start processes: here
-        _worker_init(policy, order)
-        for k, a in enumerate(args):
-            results.append(_worker_cover(*a))
-            if progress:
-                progress(f"reach: part {k + 1}/{len(args)} done, {time.monotonic() - t0:.1f} s")
-    else:
-        results = _cover_parts(policy, order, args, workers, deadline, t0, progress)
+    from .proving.cluster import Setup, cells_executor
+
+    with cells_executor(scheduler, workers, setup=Setup(_worker_init, (policy, order)),
+                        what="reach worker") as ex:
+        prefix, parts = presplit(pr.initial_set, 1 if ex.size == 1 else 4 * ex.size)
+        deadline = time.time() + max_seconds
+        per_part = max(1, max_leaves // len(parts))
+        args = [(lo, hi, pr.goal_set, pr.domain, float(pr.horizon), settings, per_part,
+                 deadline) for lo, hi in parts]
+        if progress:
+            progress(f"reach: {len(args)} parts of I on {ex.where}")
+        results = _cover_parts(ex, args, deadline, t0, progress)
     tree: list = []
     leaves: list[Flowpipe] = []
     it = iter(results)
@@ -805,12 +798,11 @@ def _recheck_leaf(lo, hi, goal, domain, horizon, settings):
 
 
 def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *,
-                  workers: int | None = None, timeout: float = 600.0) -> tuple[str, str, float]:
-    """Integrate every leaf of a recorded cover again: (verdict, reason, reach time).
+                  workers: int | None = None, timeout: float = 600.0,
+                  scheduler: str | None = None) -> tuple[str, str, float]:
+    """Integrate every leaf of a recorded cover again: (verdict, reason, reach time), in
+    local processes or on the Dask scheduler at ``scheduler``.
     Raises SolverFailure when ``timeout`` seconds pass first (no verdict)."""
-    import multiprocessing
-    import os
-
     from .errors import SolverFailure
 
     pr = policy.problem
@@ -822,39 +814,28 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
         return UNKNOWN, reason, 0.0
     boxes = leaves_of(tree, pr.initial_set.lo, pr.initial_set.hi)
     args = [(lo, hi, pr.goal_set, pr.domain, float(pr.horizon), settings) for lo, hi in boxes]
-    workers = min(workers or min(4, os.cpu_count() or 1), len(args))
     deadline = time.monotonic() + timeout
     late = SolverFailure(f"the reach re-check ran out of time ({timeout:g} s, "
                          f"{len(args)} leaves); give more with --timeout")
-    pipes = []
-    if multiprocessing.current_process().daemon:  # may not start processes: here
-        _worker_init(policy, order)
-        for a in args:
-            if time.monotonic() > deadline:
-                raise late
-            pipes.append(_recheck_leaf(*a))
-    else:
-        from .solvers.workers import WorkerError, WorkerLost, Workers, WorkerTimeout
+    from .proving.cluster import Setup, cells_executor
+    from .solvers.workers import WorkerError, WorkerLost, WorkerTimeout
 
-        # chunks of leaves; every wait bounded by the deadline (a dead worker is a
-        # solver failure at once, not a wait for the whole timeout)
-        size = max(1, len(args) // (8 * workers))
-        chunks = [args[i:i + size] for i in range(0, len(args), size)]
-        done: dict[int, list] = {}
-        try:
-            with Workers(workers, _worker_init, (policy, order),
-                         what="reach worker") as pool:
-                while len(done) < len(chunks):
-                    while pool.idle and len(done) + pool.busy < len(chunks):
-                        k = len(done) + pool.busy
-                        pool.submit(_recheck_leaves, (chunks[k],), tag=k)
-                    k, out = pool.wait(max(0.01, deadline - time.monotonic()))
-                    done[k] = out
-        except WorkerTimeout:
-            raise late from None
-        except (WorkerLost, WorkerError) as exc:
-            raise SolverFailure(f"the reach re-check failed: {exc}") from None
-        pipes = [p for k in range(len(chunks)) for p in done[k]]
+    # chunks of leaves; every wait bounded by the deadline (a dead worker is a solver
+    # failure at once, not a wait for the whole timeout)
+    done: dict[int, list] = {}
+    try:
+        with cells_executor(scheduler, workers, setup=Setup(_worker_init, (policy, order)),
+                            what="reach worker") as ex:
+            size = max(1, len(args) // (8 * ex.size))
+            chunks = [args[i:i + size] for i in range(0, len(args), size)]
+            for k, out in ex.map_unordered(_recheck_leaves, [(c,) for c in chunks],
+                                           timeout=lambda: max(0.01, deadline - time.monotonic())):
+                done[k] = out
+    except WorkerTimeout:
+        raise late from None
+    except (WorkerLost, WorkerError) as exc:
+        raise SolverFailure(f"the reach re-check failed: {exc}") from None
+    pipes = [p for k in range(len(chunks)) for p in done[k]]
     # integrate() stops at the horizon; a leaf past it is never proved (checked again here:
     # the times the file records are never read, only these recomputed ones)
     bad = [p for p in pipes if not p.reached or not p.time <= float(pr.horizon)]

@@ -45,6 +45,9 @@ def configure(p) -> None:
                    help="most boxes in the reach cover of I (default 4096)")
     p.add_argument("--workers", type=int, default=None,
                    help="processes for the reach method (default: the cores, at most 4)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the reach method's cells on this Dask scheduler "
+                        "(tcp://HOST:PORT; default: $FPL_VERIFY_SCHEDULER, else local processes)")
     p.add_argument("--confirm", type=int, default=200, metavar="N",
                    help="after a VERIFIED, simulate the closed loop independently (scipy, "
                         "tight tolerances) from the corners of I and N random states; a "
@@ -73,6 +76,9 @@ def _check_args(args) -> None:
         raise BadInput("--reach-boxes and --workers must be at least 1")
     if args.confirm < -1:
         raise BadInput("--confirm must be -1 (skip) or a number of random states")
+    from ..proving.cluster import scheduler_address
+
+    args.scheduler = scheduler_address(args.scheduler)
     if args.samples < 0 or args.searches < 0 or args.iterations < 0 or args.seed < 0:
         raise BadInput("--samples, --searches, --iterations and --seed must be non-negative")
 
@@ -86,7 +92,8 @@ def run(args) -> int:
             raise BadInput("give a POLICY file, or --certificate FILE to re-check a proof")
         from .recheck import report
 
-        return report([args.certificate], json_out=args.json, confirm=args.confirm)
+        return report([args.certificate], json_out=args.json, confirm=args.confirm,
+                      scheduler=args.scheduler)
 
     from pathlib import Path
 
@@ -166,7 +173,8 @@ def _reach(args, policy, out: dict, falsified, say) -> int:
     say(f"reach: validated flowpipes from a cover of I (step {args.reach_step:g}, budget "
         f"{args.reach_seconds:g} s, at most {args.reach_boxes} boxes)")
     r = reach.prove(policy, settings=settings, max_seconds=args.reach_seconds,
-                    max_leaves=args.reach_boxes, workers=args.workers, progress=say)
+                    max_leaves=args.reach_boxes, workers=args.workers, progress=say,
+                    scheduler=args.scheduler)
     out["reach"] = {"verdict": r.verdict, "reason": r.reason, "seconds": round(r.seconds, 3),
                     "proved_fraction": r.proved_fraction,
                     "boxes": len(r.cover.leaves) if r.cover else None,

@@ -20,10 +20,13 @@ def configure(p) -> None:
                         "corners of I and N random states; a contradiction is exit 4 "
                         "(default 64; -1 skips)")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="re-integrate a reach certificate's leaves on this Dask scheduler "
+                        "(tcp://HOST:PORT; default: $FPL_VERIFY_SCHEDULER, else local processes)")
 
 
 def report(targets, *, backend=None, timeout=None, json_out: bool = False,
-           confirm: int = 64) -> int:
+           confirm: int = 64, scheduler: str | None = None) -> int:
     """Re-check every certificate among ``targets``; the worst exit code. A VERIFIED is
     confirmed by an independent simulation (``confirm`` random states besides I's
     corners; -1 skips): a contradiction is reported as CONTRADICTED, exit 4."""
@@ -35,7 +38,7 @@ def report(targets, *, backend=None, timeout=None, json_out: bool = False,
         raise BadInput("no certificate files found in " + ", ".join(map(str, targets)))
     worst = 0
     for f in files:
-        r = recheck(f, backend=backend, timeout=timeout)
+        r = recheck(f, backend=backend, timeout=timeout, scheduler=scheduler)
         if r.verdict == "VERIFIED" and confirm >= 0:
             r = _confirmed(r, f, confirm)
         worst = max(worst, r.exit_code)
@@ -72,5 +75,7 @@ def run(args) -> int:
         from ..errors import BadInput
 
         raise BadInput("--confirm must be -1 (skip) or a number of random states")
+    from ..proving.cluster import scheduler_address
+
     return report(args.targets, backend=args.backend, timeout=args.timeout, json_out=args.json,
-                  confirm=args.confirm)
+                  confirm=args.confirm, scheduler=scheduler_address(args.scheduler))
