@@ -416,14 +416,15 @@ class _Executor:
 
 def cells_executor(scheduler: str | None = None, workers: int | None = None, *,
                    setup: Setup | None = None, what: str = "worker",
-                   connect_timeout: float = CONNECT_TIMEOUT) -> _Executor:
+                   connect_timeout: float | None = None) -> _Executor:
     """``with cells_executor(...) as ex: ex.map_unordered(fn, items, timeout=...)``:
     Dask at ``scheduler`` (an address from :func:`scheduler_address`), else local
     processes. ``workers``: the local pool's size, or (with a scheduler) the size the
     caller partitions for (default: the cluster's workers). See the module doc."""
     if scheduler is None:
         return _Executor(LocalCells(workers, setup, what))
-    return _Executor(DaskCells(scheduler, workers, setup, what, connect_timeout))
+    return _Executor(DaskCells(scheduler, workers, setup, what,
+                               CONNECT_TIMEOUT if connect_timeout is None else connect_timeout))
 
 
 __all__ = ["CONNECT_TIMEOUT", "ENV", "ClusterError", "DaskCells", "LocalCells", "PolicyFile",
