@@ -241,3 +241,28 @@ def test_distributed_is_imported_only_for_a_scheduler():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=120, cwd=ROOT)
     assert out.stdout.strip() == "False", out.stderr
+
+
+def test_workers_without_fpl_verify_are_refused_with_the_reason():
+    """A worker started without the package (python -S: no .pth files, so the editable
+    install is invisible; run from a folder without the clone)."""
+    import subprocess
+    import sys
+
+    from distributed import LocalCluster
+
+    site = Path(np.__file__).resolve().parents[1]  # the venv's site-packages
+    with LocalCluster(n_workers=0, processes=True, dashboard_address=None) as c:
+        worker = subprocess.Popen(
+            [sys.executable, "-S", "-m", "distributed.cli.dask_worker", c.scheduler_address,
+             "--no-nanny", "--nthreads", "1"], cwd="/", env=dict(os.environ, PYTHONPATH=str(site)),
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            with pytest.raises(cluster.ClusterError) as e:
+                with cluster.cells_executor(c.scheduler_address, connect_timeout=120):
+                    pass
+        finally:
+            worker.kill()
+            worker.wait()
+    assert "cannot import fpl_verify" in str(e.value) and "No module named" in str(e.value)
+    assert "install fpl-verify" in str(e.value)
