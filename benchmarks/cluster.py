@@ -1,0 +1,128 @@
+"""The same reach cover from the local process pool and from a Dask LocalCluster.
+
+    .venv/bin/python benchmarks/cluster.py [--workers 2] [--skip-full]
+
+Cases: the duffing policy of proofs/ on its whole I (the shipped reach proof, about 200
+leaves), and the small case of tests/test_cluster.py (I = [0.6, 1]^2, G = [-0.8, 0.8]^2,
+enclosures at most 0.18 wide, u = sat(-2.75 (x1 + x2))). Per case: ``reach.prove`` on
+the local pool of ``--workers`` processes; then on a ``distributed.LocalCluster`` of as
+many worker processes (one thread each), once on fresh workers (they import the package
+and build the closed loop on their first cell) and once more (warm); then the recheck of
+the cover on both. Times, the ratio to the local run, whether the cover tree and the
+leaves' times are identical, and the machine's load (``uptime``: the machine is shared)
+before and after each row. Writes benchmarks/results/cluster.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+
+
+def load() -> str:
+    out = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    return out.split("load average:")[-1].strip() if "load average" in out else out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--skip-full", action="store_true", help="only the small case")
+    args = ap.parse_args()
+
+    import numpy as np
+    from distributed import LocalCluster
+
+    from fpl_verify import reach
+    from fpl_verify.basis import Basis, Policy
+    from fpl_verify.files import load_policy, load_problem
+    from fpl_verify.problem import Box
+
+    duffing = load_problem(ROOT / "examples" / "duffing.json")
+    small = dataclasses.replace(duffing, initial_set=Box((0.6, 0.6), (1.0, 1.0)),
+                                goal_set=Box((-0.8, -0.8), (0.8, 0.8)))
+    cases = [("small (tests/test_cluster.py)", Policy(small, Basis.affine(small),
+                                                      np.array([[0.0, -2.75, -2.75]])),
+              reach.ReachSettings(max_width=0.03))]
+    if not args.skip_full:
+        cases.append(("duffing, proofs/ policy, whole I",
+                      load_policy(ROOT / "proofs" / "duffing.policy.json"), reach.ReachSettings()))
+
+    rows = []
+    t = time.perf_counter()
+    with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cl:
+        startup = time.perf_counter() - t
+        address = cl.scheduler_address
+        for name, policy, settings in cases:
+            def run(where, name=name, policy=policy, settings=settings, **kw):
+                before = load()
+                t0 = time.perf_counter()
+                r = reach.prove(policy, settings=settings, max_seconds=1800, **kw)
+                s = time.perf_counter() - t0
+                row = {"case": name, "where": where, "what": "prove", "verdict": r.verdict,
+                       "seconds": s, "leaves": len(r.cover.leaves) if r.cover else None,
+                       "load": f"{before} / {load()}", "result": r}
+                rows.append(row)
+                print(name, where, r.verdict, f"{s:.1f} s", row["leaves"], row["load"], flush=True)
+                return r
+
+            local = run(f"local pool, {args.workers} processes", workers=args.workers)
+            for warm in ("fresh workers", "warm workers"):
+                r = run(f"LocalCluster, {args.workers} workers ({warm})", scheduler=address)
+                rows[-1]["same"] = (r.cover is not None and local.cover is not None
+                                    and r.cover.tree == local.cover.tree
+                                    and [p.time for p in r.cover.leaves]
+                                    == [p.time for p in local.cover.leaves])
+            if local.cover is None:
+                continue
+            for where, kw in ((f"local pool, {args.workers} processes", {"workers": args.workers}),
+                              (f"LocalCluster, {args.workers} workers", {"scheduler": address})):
+                before = load()
+                t0 = time.perf_counter()
+                verdict, _, rt = reach.recheck_cover(policy, local.cover.tree, settings, 4,
+                                                     timeout=1800, **kw)
+                s = time.perf_counter() - t0
+                rows.append({"case": name, "where": where, "what": "recheck", "verdict": verdict,
+                             "seconds": s, "leaves": len(local.cover.leaves),
+                             "load": f"{before} / {load()}",
+                             "same": rt == local.reach_time})
+                print(name, where, "recheck", verdict, f"{s:.1f} s", flush=True)
+
+    base: dict = {}
+    lines = ["# Reach proofs on the local pool and on a Dask LocalCluster", "",
+             "`.venv/bin/python benchmarks/cluster.py` on "
+             f"{platform.node() or 'this machine'} ({os.cpu_count()} cores, shared with other "
+             f"jobs: the load is `uptime`'s 1/5/15-minute averages before / after each row), "
+             f"Python {platform.python_version()}. LocalCluster start: {startup:.1f} s "
+             "(not counted below). `same`: the cover tree and every leaf's time equal the "
+             "local run's (prove), or the recomputed reach time equals it (recheck).", "",
+             "| case | run | where | verdict | leaves | seconds | ratio to local | same | load |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for row in rows:
+        key = (row["case"], row["what"])
+        base.setdefault(key, row["seconds"])
+        same = "" if "same" not in row else ("yes" if row["same"] else "NO")
+        lines.append(f"| {row['case']} | {row['what']} | {row['where']} | {row['verdict']} | "
+                     f"{row['leaves']} | {row['seconds']:.1f} | {row['seconds'] / base[key]:.2f} "
+                     f"| {same} | {row['load']} |")
+    lines += ["", "Both run the same cells (I cut into 4 parts per worker, each part's cover "
+              "searched by one worker); the cluster adds the pickling of each part's cover, "
+              "the scheduler's round trips and, on fresh workers, each worker's first import "
+              "of fpl_verify, sympy and codac and its first closed loop. On one machine it "
+              "cannot be faster than the local pool; its point is more machines.", ""]
+    out = HERE / "results" / "cluster.md"
+    out.write_text("\n".join(lines))
+    print(out)
+
+
+if __name__ == "__main__":
+    main()
