@@ -1,16 +1,18 @@
 """The same reach cover from the local process pool and from a Dask LocalCluster.
 
-    .venv/bin/python benchmarks/cluster.py [--workers 2] [--skip-full]
+    .venv/bin/python benchmarks/cluster.py [--workers 2] [--whole]
 
-Cases: the duffing policy of proofs/ on its whole I (the shipped reach proof, about 200
-leaves), and the small case of tests/test_cluster.py (I = [0.6, 1]^2, G = [-0.8, 0.8]^2,
-enclosures at most 0.18 wide, u = sat(-2.75 (x1 + x2))). Per case: ``reach.prove`` on
-the local pool of ``--workers`` processes; then on a ``distributed.LocalCluster`` of as
-many worker processes (one thread each), once on fresh workers (they import the package
-and build the closed loop on their first cell) and once more (warm); then the recheck of
-the cover on both. Times, the ratio to the local run, whether the cover tree and the
-leaves' times are identical, and the machine's load (``uptime``: the machine is shared)
-before and after each row. Writes benchmarks/results/cluster.md.
+Cases: the small case of tests/test_cluster.py (I = [0.6, 1]^2, G = [-0.8, 0.8]^2,
+enclosures at most 0.18 wide, u = sat(-2.75 (x1 + x2))); the duffing policy of proofs/
+on the corner [-1, -0.5]^2 of its I, where its cover is finest; with ``--whole``, on
+all of its I (the shipped reach proof, 212 leaves; 39 s on a quiet machine, about 15
+minutes per run at a load of 19). Per case: ``reach.prove`` on the local pool of
+``--workers`` processes; then twice on a ``distributed.LocalCluster`` of as many
+worker processes (one thread each; the first run of the first case is on fresh
+workers, which import the package on their first cell); then the recheck of the cover
+on both. Times, the ratio to the local run, whether the cover tree and the leaves'
+times are identical, and the machine's load (``uptime``: the machine is shared) before
+and after each row. Writes benchmarks/results/cluster.md after every row.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ def load() -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--skip-full", action="store_true", help="only the small case")
+    ap.add_argument("--whole", action="store_true", help="also the whole I of proofs/ (slow)")
     args = ap.parse_args()
 
     import numpy as np
@@ -52,9 +54,12 @@ def main() -> None:
     cases = [("small (tests/test_cluster.py)", Policy(small, Basis.affine(small),
                                                       np.array([[0.0, -2.75, -2.75]])),
               reach.ReachSettings(max_width=0.03))]
-    if not args.skip_full:
-        cases.append(("duffing, proofs/ policy, whole I",
-                      load_policy(ROOT / "proofs" / "duffing.policy.json"), reach.ReachSettings()))
+    shipped = load_policy(ROOT / "proofs" / "duffing.policy.json")
+    corner = dataclasses.replace(shipped.problem, initial_set=Box((-1.0, -1.0), (-0.5, -0.5)))
+    cases.append(("proofs/duffing.policy.json, I's corner [-1, -0.5]^2",
+                  dataclasses.replace(shipped, problem=corner), reach.ReachSettings()))
+    if args.whole:
+        cases.append(("proofs/duffing.policy.json, whole I", shipped, reach.ReachSettings()))
 
     rows = []
     t = time.perf_counter()
@@ -70,14 +75,15 @@ def main() -> None:
                 s = time.perf_counter() - t0
                 row = {"case": name, "where": where, "what": "prove", "verdict": r.verdict,
                        "seconds": s, "leaves": len(r.cover.leaves) if r.cover else None,
-                       "load": f"{before} / {load()}", "result": r}
+                       "load": f"{before} / {load()}"}
                 rows.append(row)
+                write(rows, startup)
                 print(name, where, r.verdict, f"{s:.1f} s", row["leaves"], row["load"], flush=True)
                 return r
 
             local = run(f"local pool, {args.workers} processes", workers=args.workers)
-            for warm in ("fresh workers", "warm workers"):
-                r = run(f"LocalCluster, {args.workers} workers ({warm})", scheduler=address)
+            for k in (1, 2):
+                r = run(f"LocalCluster, {args.workers} workers (run {k})", scheduler=address)
                 rows[-1]["same"] = (r.cover is not None and local.cover is not None
                                     and r.cover.tree == local.cover.tree
                                     and [p.time for p in r.cover.leaves]
@@ -95,8 +101,14 @@ def main() -> None:
                              "seconds": s, "leaves": len(local.cover.leaves),
                              "load": f"{before} / {load()}",
                              "same": rt == local.reach_time})
+                write(rows, startup)
                 print(name, where, "recheck", verdict, f"{s:.1f} s", flush=True)
 
+    write(rows, startup, done=True)
+    print(HERE / "results" / "cluster.md")
+
+
+def write(rows, startup, done=False) -> None:
     base: dict = {}
     lines = ["# Reach proofs on the local pool and on a Dask LocalCluster", "",
              "`.venv/bin/python benchmarks/cluster.py` on "
@@ -118,10 +130,10 @@ def main() -> None:
               "searched by one worker); the cluster adds the pickling of each part's cover, "
               "the scheduler's round trips and, on fresh workers, each worker's first import "
               "of fpl_verify, sympy and codac and its first closed loop. On one machine it "
-              "cannot be faster than the local pool; its point is more machines.", ""]
-    out = HERE / "results" / "cluster.md"
-    out.write_text("\n".join(lines))
-    print(out)
+              "need not be faster than the local pool; its point is more machines.", ""]
+    if not done:
+        lines.append("(a partial run: the rows so far)")
+    (HERE / "results" / "cluster.md").write_text("\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -301,7 +301,7 @@ class DaskCells:
         try:
             self.client = distributed.Client(address, timeout=connect_timeout,
                                              set_as_default=False)
-        except (OSError, TimeoutError) as exc:
+        except Exception as exc:  # OSError, TimeoutError; a tls:// address without keys
             raise ClusterError(f"cannot reach the Dask scheduler at {address} within "
                                f"{connect_timeout:g} s ({_one_line(exc, 120)})") from None
         try:
