@@ -129,8 +129,12 @@ def write(rows, startup, done=False) -> None:
     lines += ["", "Both run the same cells (I cut into 4 parts per worker, each part's cover "
               "searched by one worker); the cluster adds the pickling of each part's cover, "
               "the scheduler's round trips and, on fresh workers, each worker's first import "
-              "of fpl_verify, sympy and codac and its first closed loop. On one machine it "
-              "need not be faster than the local pool; its point is more machines.", ""]
+              "of fpl_verify, sympy and codac. Its workers persist between runs, while the "
+              "local pool forks fresh processes for every call, which pay again what a warm "
+              "worker has done once (the closed loop's sympy derivation, 0.5 s cold and 0.04 s "
+              "warm for this policy; the first import of scipy.linalg in the integrator; "
+              "codac's first calls): hence the cluster's second run is faster than the local "
+              "pool on the same machine. Its real point is more machines.", ""]
     if not done:
         lines.append("(a partial run: the rows so far)")
     (HERE / "results" / "cluster.md").write_text("\n".join(lines))
