@@ -266,3 +266,41 @@ def test_workers_without_fpl_verify_are_refused_with_the_reason():
             worker.wait()
     assert "cannot import fpl_verify" in str(e.value) and "No module named" in str(e.value)
     assert "install fpl-verify" in str(e.value)
+
+
+def test_check_and_recheck_take_the_scheduler_to_the_prover(dask_cluster, duffing_problem,
+                                                            tmp_path, capsys):
+    """End to end: `check --scheduler` writes a certificate, `recheck --scheduler` (and the
+    environment variable) re-proves it there; the progress names the scheduler."""
+    from fpl_verify.files import problem_to_dict, save_policy
+
+    d = problem_to_dict(duffing_problem)
+    d["initial_set"] = {"lo": [0.3, 0.3], "hi": [0.8, 0.8]}
+    (tmp_path / "small.json").write_text(json.dumps(d))
+    from fpl_verify.files import load_problem
+
+    pr = load_problem(tmp_path / "small.json")
+    policy = tmp_path / "small.policy.json"
+    save_policy(Policy(pr, Basis.affine(pr), THETA), policy, problem_ref=tmp_path / "small.json")
+    cert = tmp_path / "small.reach.json"
+    address = dask_cluster.scheduler_address
+    capsys.readouterr()
+    code = main(["check", str(policy), "--method", "reach", "--samples", "0", "--searches", "0",
+                 "--confirm", "-1", "--scheduler", address, "--certificate", str(cert)])
+    cap = capsys.readouterr()
+    assert code == 0 and "VERIFIED" in cap.out, (cap.out, cap.err)
+    assert f"on the Dask scheduler {address}" in cap.err, cap.err
+    assert main(["recheck", str(cert), "--scheduler", address, "--confirm", "-1"]) == 0
+    assert "VERIFIED" in capsys.readouterr().out
+
+
+def test_recheck_reads_the_scheduler_from_the_environment(dask_cluster, duffing_files,
+                                                          monkeypatch, capsys):
+    """The environment variable reaches the prover (here: a cell that raises there, so the
+    recheck is a solver failure from the cluster, which a local run would not give)."""
+    monkeypatch.setenv(cluster.ENV, dask_cluster.scheduler_address)
+    monkeypatch.setattr(reach, "_recheck_leaves", _raise_in_cell)
+    capsys.readouterr()
+    assert main(["recheck", str(duffing_files / "duffing.reach.json"), "--confirm", "-1"]) == 4
+    out = capsys.readouterr().out
+    assert "SOLVER FAILURE" in out and "on the Dask cluster" in out, out
