@@ -64,7 +64,7 @@ def main() -> None:
     rows = []
     t = time.perf_counter()
     with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
-                      dashboard_address=None) as cl:
+                      dashboard_address=":0") as cl:
         startup = time.perf_counter() - t
         address = cl.scheduler_address
         for name, policy, settings in cases:

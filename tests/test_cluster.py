@@ -59,7 +59,7 @@ def dask_cluster():
 
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
         with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                          dashboard_address=None) as c:
+                          dashboard_address=":0") as c:
             yield c
 
 
@@ -252,11 +252,12 @@ def test_workers_without_fpl_verify_are_refused_with_the_reason():
     from distributed import LocalCluster
 
     site = Path(np.__file__).resolve().parents[1]  # the venv's site-packages
-    with LocalCluster(n_workers=0, processes=True, dashboard_address=None) as c:
+    with LocalCluster(n_workers=0, processes=True, dashboard_address=":0") as c:
         worker = subprocess.Popen(
             [sys.executable, "-S", "-m", "distributed.cli.dask_worker", c.scheduler_address,
-             "--no-nanny", "--nthreads", "1"], cwd="/", env=dict(os.environ, PYTHONPATH=str(site)),
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+             "--no-nanny", "--nthreads", "1", "--no-dashboard"], cwd="/",
+            env=dict(os.environ, PYTHONPATH=str(site)), stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL)
         try:
             with pytest.raises(cluster.ClusterError) as e:
                 with cluster.cells_executor(c.scheduler_address, connect_timeout=120):
