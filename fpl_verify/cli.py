@@ -101,7 +101,13 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     debug = os.environ.get("FPL_VERIFY_DEBUG") == "1"
     try:
-        return int(args._module.run(args))
+        # --scheduler (check, recheck) or FPL_VERIFY_SCHEDULER: where the provers' cells
+        # run (fpl_verify.proving.cluster); a malformed address is bad input, here
+        from .proving.cluster import scheduler_address, using_scheduler
+
+        with using_scheduler(scheduler_address(getattr(args, "scheduler", None))
+                             if hasattr(args, "scheduler") else None):
+            return int(args._module.run(args))
     except FplError as exc:
         if debug:
             raise

@@ -1474,7 +1474,7 @@ def load_reach_certificate(path: str | os.PathLike) -> ReachCertificateFile:
 
 
 def recheck_reach(path: str | os.PathLike, *, workers: int | None = None,
-                  timeout: float | None = None, scheduler: str | None = None) -> RecheckResult:
+                  timeout: float | None = None) -> RecheckResult:
     """Re-check a reach certificate: rebuild its cover of I, integrate every leaf again
     (within ``timeout`` seconds, default 600: past it SOLVER FAILURE, never a verdict)."""
     from . import reach
@@ -1485,7 +1485,7 @@ def recheck_reach(path: str | os.PathLike, *, workers: int | None = None,
         f = load_reach_certificate(path)
         verdict, reason, t = reach.recheck_cover(f.policy, f.data["cover"]["tree"], f.settings,
                                                  f.order, workers=workers,
-                                                 timeout=timeout or 600.0, scheduler=scheduler)
+                                                 timeout=timeout or 600.0)
         if verdict == VERIFIED:  # the recomputed time, never the file's reach_time
             reason = reach.time_text(t, f.policy.problem.horizon)
     except BadInput as exc:
@@ -1497,13 +1497,13 @@ def recheck_reach(path: str | os.PathLike, *, workers: int | None = None,
 
 def recheck(path: str | os.PathLike, *, backend: str | None = None, delta: float | None = None,
             timeout: float | None = None, workers: int | None = None,
-            split: int | None = None, scheduler: str | None = None) -> RecheckResult:
+            split: int | None = None) -> RecheckResult:
     """Re-prove every obligation of a certificate file from the files alone (no synthesis).
     By default with the backend, delta and timeout the certificate records."""
     t0 = time.perf_counter()
     name = str(path)
     if _format_of(path).startswith("fpl-verify/reach-certificate/"):
-        return recheck_reach(path, workers=workers, timeout=timeout, scheduler=scheduler)
+        return recheck_reach(path, workers=workers, timeout=timeout)
     try:
         cert, policy = load_bound(path)
     except BadInput as exc:

@@ -76,9 +76,6 @@ def _check_args(args) -> None:
         raise BadInput("--reach-boxes and --workers must be at least 1")
     if args.confirm < -1:
         raise BadInput("--confirm must be -1 (skip) or a number of random states")
-    from ..proving.cluster import scheduler_address
-
-    args.scheduler = scheduler_address(args.scheduler)
     if args.samples < 0 or args.searches < 0 or args.iterations < 0 or args.seed < 0:
         raise BadInput("--samples, --searches, --iterations and --seed must be non-negative")
 
@@ -92,8 +89,7 @@ def run(args) -> int:
             raise BadInput("give a POLICY file, or --certificate FILE to re-check a proof")
         from .recheck import report
 
-        return report([args.certificate], json_out=args.json, confirm=args.confirm,
-                      scheduler=args.scheduler)
+        return report([args.certificate], json_out=args.json, confirm=args.confirm)
 
     from pathlib import Path
 
@@ -173,8 +169,7 @@ def _reach(args, policy, out: dict, falsified, say) -> int:
     say(f"reach: validated flowpipes from a cover of I (step {args.reach_step:g}, budget "
         f"{args.reach_seconds:g} s, at most {args.reach_boxes} boxes)")
     r = reach.prove(policy, settings=settings, max_seconds=args.reach_seconds,
-                    max_leaves=args.reach_boxes, workers=args.workers, progress=say,
-                    scheduler=args.scheduler)
+                    max_leaves=args.reach_boxes, workers=args.workers, progress=say)
     out["reach"] = {"verdict": r.verdict, "reason": r.reason, "seconds": round(r.seconds, 3),
                     "proved_fraction": r.proved_fraction,
                     "boxes": len(r.cover.leaves) if r.cover else None,

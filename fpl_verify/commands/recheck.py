@@ -26,7 +26,7 @@ def configure(p) -> None:
 
 
 def report(targets, *, backend=None, timeout=None, json_out: bool = False,
-           confirm: int = 64, scheduler: str | None = None) -> int:
+           confirm: int = 64) -> int:
     """Re-check every certificate among ``targets``; the worst exit code. A VERIFIED is
     confirmed by an independent simulation (``confirm`` random states besides I's
     corners; -1 skips): a contradiction is reported as CONTRADICTED, exit 4."""
@@ -38,7 +38,7 @@ def report(targets, *, backend=None, timeout=None, json_out: bool = False,
         raise BadInput("no certificate files found in " + ", ".join(map(str, targets)))
     worst = 0
     for f in files:
-        r = recheck(f, backend=backend, timeout=timeout, scheduler=scheduler)
+        r = recheck(f, backend=backend, timeout=timeout)
         if r.verdict == "VERIFIED" and confirm >= 0:
             r = _confirmed(r, f, confirm)
         worst = max(worst, r.exit_code)
@@ -75,7 +75,5 @@ def run(args) -> int:
         from ..errors import BadInput
 
         raise BadInput("--confirm must be -1 (skip) or a number of random states")
-    from ..proving.cluster import scheduler_address
-
     return report(args.targets, backend=args.backend, timeout=args.timeout, json_out=args.json,
-                  confirm=args.confirm, scheduler=scheduler_address(args.scheduler))
+                  confirm=args.confirm)

@@ -45,6 +45,8 @@ pending are cancelled and the local processes killed.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import hashlib
 import logging
 import os
@@ -77,6 +79,29 @@ def scheduler_address(option: str | None) -> str | None:
         raise BadInput(f"{source}: {shown!r} is not a Dask scheduler address "
                        "(expected tcp://HOST:PORT, e.g. tcp://10.0.0.5:8786)")
     return m.group(0)
+
+
+_SCHEDULER: contextvars.ContextVar[str | None] = contextvars.ContextVar("fpl_verify_scheduler",
+                                                                       default=None)
+
+
+@contextlib.contextmanager
+def using_scheduler(address: str | None):
+    """Inside the block, :func:`cells_executor` without a ``scheduler`` uses ``address``
+    (None: the environment variable, else local processes). The commands wrap their
+    work in it, so every prover below them (reach, recheck, a composite proof) runs its
+    cells there without the address passed down through each layer."""
+    token = _SCHEDULER.set(address)
+    try:
+        yield
+    finally:
+        _SCHEDULER.reset(token)
+
+
+def current_scheduler() -> str | None:
+    """The scheduler :func:`cells_executor` uses when given none: the one of the
+    innermost :func:`using_scheduler` block, else FPL_VERIFY_SCHEDULER, else None."""
+    return _SCHEDULER.get() or scheduler_address(None)
 
 
 class ClusterError(SolverFailure):
@@ -418,9 +443,12 @@ def cells_executor(scheduler: str | None = None, workers: int | None = None, *,
                    setup: Setup | None = None, what: str = "worker",
                    connect_timeout: float | None = None) -> _Executor:
     """``with cells_executor(...) as ex: ex.map_unordered(fn, items, timeout=...)``:
-    Dask at ``scheduler`` (an address from :func:`scheduler_address`), else local
-    processes. ``workers``: the local pool's size, or (with a scheduler) the size the
-    caller partitions for (default: the cluster's workers). See the module doc."""
+    Dask at ``scheduler`` (an address from :func:`scheduler_address`; None: the
+    :func:`current_scheduler`), else local processes. ``workers``: the local pool's
+    size, or (with a scheduler) the size the caller partitions for (default: the
+    cluster's workers). See the module doc."""
+    if scheduler is None:
+        scheduler = current_scheduler()
     if scheduler is None:
         return _Executor(LocalCells(workers, setup, what))
     return _Executor(DaskCells(scheduler, workers, setup, what,
@@ -428,5 +456,5 @@ def cells_executor(scheduler: str | None = None, workers: int | None = None, *,
 
 
 __all__ = ["CONNECT_TIMEOUT", "ENV", "ClusterError", "DaskCells", "LocalCells", "PolicyFile",
-           "Setup", "VersionMismatch", "cells_executor", "identity", "scheduler_address",
-           "ship", "unship"]
+           "Setup", "VersionMismatch", "cells_executor", "current_scheduler", "identity",
+           "scheduler_address", "ship", "unship", "using_scheduler"]
