@@ -22,7 +22,10 @@ Where the cells run:
   :class:`fpl_verify.solvers.workers.Workers` (default: the cores, at most 4), each
   running ``setup`` once; a daemonic process (which may not start processes) runs the
   cells itself, one after another.
-- on Dask distributed (``scheduler`` "tcp://host:8786"): the scheduler's workers. What
+- on Dask distributed (``scheduler`` "tcp://host:8786"; without one, the address of
+  the innermost :func:`using_scheduler` block, which ``fpl-verify check`` and
+  ``recheck`` open for ``--scheduler``, else FPL_VERIFY_SCHEDULER): the scheduler's
+  workers. What
   travels to them: ``fn`` and ``setup.fn`` by name; the setup's arguments, a
   :class:`~fpl_verify.basis.Policy` among them as its file form (problem embedded),
   rebuilt on the worker by the file parser and refused unless the rebuilt policy has
