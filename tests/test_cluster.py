@@ -293,6 +293,7 @@ def test_check_and_recheck_take_the_scheduler_to_the_prover(dask_cluster, duffin
     assert f"on the Dask scheduler {address}" in cap.err, cap.err
     assert main(["recheck", str(cert), "--scheduler", address, "--confirm", "-1"]) == 0
     assert "VERIFIED" in capsys.readouterr().out
+    assert cluster.current_scheduler() is None  # the option held for those commands only
 
 
 def test_recheck_reads_the_scheduler_from_the_environment(dask_cluster, duffing_files,
