@@ -44,6 +44,9 @@ def configure(p) -> None:
                    help="most boxes in the reach cover of I (default 4096)")
     p.add_argument("--workers", type=int, default=None,
                    help="processes for the reach method (default: the cores, at most 4)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the reach method's cells on this Dask scheduler "
+                        "(tcp://HOST:PORT; default: $FPL_VERIFY_SCHEDULER, else local processes)")
     p.add_argument("--confirm", type=int, default=200, metavar="N",
                    help="after a VERIFIED, simulate the closed loop independently (scipy, "
                         "tight tolerances) from the corners of I and N random states; a "

@@ -20,6 +20,9 @@ def configure(p) -> None:
                         "corners of I and N random states; a contradiction is exit 4 "
                         "(default 64; -1 skips)")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="re-integrate a reach certificate's leaves on this Dask scheduler "
+                        "(tcp://HOST:PORT; default: $FPL_VERIFY_SCHEDULER, else local processes)")
 
 
 def report(targets, *, backend=None, timeout=None, json_out: bool = False,
