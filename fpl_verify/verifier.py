@@ -70,9 +70,10 @@ from .certificate import (
 )
 from .errors import BadInput, SolverFailure
 from .problem import Box, Problem
+from .solvers import recheck_backend
 from .solvers.query import CANDIDATE, UNKNOWN, UNSAT, Answer, Query
 
-DEFAULT_BACKEND = "codac"
+DEFAULT_BACKEND = "auto"  # ivk where it accepts the query, codac otherwise
 DEFAULT_DELTA = 1e-3
 DEFAULT_TIMEOUT = 300.0
 
@@ -669,7 +670,7 @@ def _work_split(backend: str, obls: Sequence[Obligation], workers: int | None,
 
 WORKER_GRACE = 15.0  # seconds past a query's timeout before its worker counts as stuck
 
-INTERVAL_BACKENDS = ("codac", "dreal", "ivk")  # they take a decrease query over the level shell
+INTERVAL_BACKENDS = ("codac", "dreal", "ivk", "auto")  # they take a decrease query over the level shell
 
 
 def _from_shell(answer: Answer, center: Sequence[float]) -> Answer:
@@ -845,7 +846,8 @@ def _solve_batch(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND, *,
             results[k] = ObligationResult(ob.kind, ob.name, UNKNOWN, backend, seconds,
                                           unknowns[0][1].reason, stats=stats)
         else:
-            results[k] = ObligationResult(ob.kind, ob.name, UNSAT, backend, seconds, stats=stats)
+            results[k] = ObligationResult(ob.kind, ob.name, UNSAT, "+".join(sorted(
+                {a.backend for _, a in pairs})), seconds, stats=stats)
     return [results[k] for k in range(len(obls))]
 
 
@@ -1111,7 +1113,8 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
 
     # The proportional decrease gives a short reach-time bound but costs exact solvers
     # dearly, and codac too past 3 states (measured on the car: 745k boxes against 540k).
-    proportional = backend in ("codac", "dreal") and policy.problem.n <= 3
+    proportional = backend in ("ivk", "auto") or (backend in ("codac", "dreal")
+                                                   and policy.problem.n <= 3)
     center = closed_loop_equilibrium(policy)
     if not is_equilibrium(policy, center):
         say(f"no closed-loop equilibrium found (|f| > 1e-9 at {_fmt(center)}); candidates "
@@ -1525,7 +1528,7 @@ def recheck(path: str | os.PathLike, *, backend: str | None = None, delta: float
                              + ": the proof must be regenerated")
     try:
         checked = check_certificate(
-            cert, policy, backend=backend or cert.backend or DEFAULT_BACKEND,
+            cert, policy, backend=backend or recheck_backend(cert.backend),
             delta=delta or cert.delta or DEFAULT_DELTA,
             timeout=timeout or cert.timeout or DEFAULT_TIMEOUT, workers=workers, split=split,
             obligations=obls)

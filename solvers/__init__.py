@@ -9,7 +9,9 @@ unknown; see :mod:`.query` and :mod:`.base`)::
 Backends (``available_backends()`` says which load here, and why not):
 
 ========  =====================================================================
-codac     interval branch-and-contract, outward rounded (default; pip only)
+auto      the default: ivk where it accepts the query, codac where it does not (or
+          where ivk fails); each answer names the backend that gave it
+codac     interval branch-and-contract, outward rounded (the reference; pip only)
 z3        exact nonlinear real arithmetic; polynomial queries only (Min/Max/Abs
           as if-then-else); refuses sin/cos/exp/...: a Taylor polynomial without
           a remainder bound would be unsound
@@ -34,7 +36,11 @@ from .base import Backend
 from .query import CANDIDATE, UNKNOWN, UNSAT, Answer, Constraint, Query
 from .smtlib import to_smt2
 
-DEFAULT_BACKEND = "codac"
+DEFAULT_BACKEND = "auto"
+# Backends that answer the same queries by the same method (outward-rounded interval
+# branch-and-bound to width delta): a certificate one of them proved is re-checked with
+# the default; one proved by another (exact or delta-complete SMT) with that one.
+INTERVAL_FAMILY = ("auto", "ivk", "codac")
 
 # name -> (module, class); imported only when asked for
 BACKENDS: dict[str, tuple[str, str]] = {
@@ -43,7 +49,15 @@ BACKENDS: dict[str, tuple[str, str]] = {
     "cvc5": ("cvc5_backend", "Cvc5Backend"),
     "dreal": ("dreal_backend", "DRealBackend"),
     "ivk": ("interval_backend", "IntervalKernelBackend"),
+    "auto": ("auto_backend", "AutoBackend"),
 }
+
+
+def recheck_backend(recorded: str | None) -> str:
+    """The backend ``recheck`` uses for a certificate that records ``recorded`` (when no
+    --backend is given): the default for the interval family (both are sound; the
+    default is the faster), the recorded one otherwise."""
+    return DEFAULT_BACKEND if not recorded or recorded in INTERVAL_FAMILY else recorded
 
 
 def backend_class(name: str) -> type[Backend]:
@@ -76,11 +90,13 @@ __all__ = [
     "CANDIDATE",
     "Constraint",
     "DEFAULT_BACKEND",
+    "INTERVAL_FAMILY",
     "Query",
     "UNKNOWN",
     "UNSAT",
     "available_backends",
     "backend_class",
     "get_backend",
+    "recheck_backend",
     "to_smt2",
 ]

@@ -15,8 +15,9 @@ HELP = ("falsify, then prove a policy with a Lyapunov certificate (exit 0 VERIFI
 
 def configure(p) -> None:
     p.add_argument("policy", nargs="?", help="policy JSON file (omit to re-check --certificate)")
-    p.add_argument("--backend", default="codac", choices=["codac", "z3", "cvc5", "dreal", "ivk"],
-                   help="formal backend (default codac)")
+    p.add_argument("--backend", default="auto",
+                   choices=["auto", "codac", "z3", "cvc5", "dreal", "ivk"],
+                   help="formal backend (default auto: ivk, codac where ivk refuses)")
     p.add_argument("--delta", type=float, default=1e-3,
                    help="box width of the interval search / dReal's delta (default 1e-3)")
     p.add_argument("--timeout", type=float, default=300.0,

@@ -26,7 +26,7 @@ def configure(p) -> None:
     p.add_argument("--iterations", type=int, default=1000, help="adversarial iterations in total")
     p.add_argument("--lam", type=float, default=None, help="lambda of U_lambda (default: problem's)")
     p.add_argument("--verifier", choices=["falsifier", "formal"], default="falsifier")
-    p.add_argument("--backend", default="codac", help="formal verifier backend")
+    p.add_argument("--backend", default="auto", help="formal verifier backend (default auto)")
     p.add_argument("--method", choices=["cegis", "regression"], default="cegis")
     p.add_argument("--traces", type=int, default=100, help="MPC traces for --method regression")
     p.add_argument("--checkpoint", default=None, help="checkpoint file (default OUTPUT.ckpt.json)")

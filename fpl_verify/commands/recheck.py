@@ -10,8 +10,10 @@ HELP = ("re-check certificate files (no synthesis): one line per certificate, ex
 
 def configure(p) -> None:
     p.add_argument("targets", nargs="+", help="certificate files or directories of them")
-    p.add_argument("--backend", default=None, choices=["codac", "z3", "cvc5", "dreal", "ivk"],
-                   help="override the backend each certificate records")
+    p.add_argument("--backend", default=None,
+                   choices=["auto", "codac", "z3", "cvc5", "dreal", "ivk"],
+                   help="the backend (default: auto for a certificate proved by auto, ivk "
+                        "or codac; otherwise the one it records)")
     p.add_argument("--timeout", type=float, default=None,
                    help="seconds per query of a Lyapunov certificate (default: the "
                         "certificate's), or in total for a reach certificate (default 600)")
