@@ -120,7 +120,21 @@ def rate_row(case, name, query, budget):
     return row
 
 
-def recheck_rows():
+def _run(args, env=None, timeout=3600):
+    """(wall seconds, CompletedProcess) of a command in a new process."""
+    t = time.perf_counter()
+    r = subprocess.run(args, capture_output=True, text=True, env=env, timeout=timeout)
+    return time.perf_counter() - t, r
+
+
+RECHECK_BACKENDS = ("codac", "ivk", "auto")
+
+
+def recheck_rows(repeats=3):
+    """The shipped Lyapunov proof re-checked with each backend: the whole command (a new
+    process, warm kernel cache, the default confirmation by simulation), the proof time
+    it reports (--confirm -1 --json: loading, obligations, solving), check_certificate
+    repeated in a warm process, and the backends' own solving time in it."""
     cert = ROOT / "proofs" / "duffing_pd.cert.json"
     exe = str(Path(sys.executable).with_name("fpl-verify"))
     rows = []
@@ -130,30 +144,75 @@ def recheck_rows():
 
     c = load_certificate(cert)
     pol = load_policy(ROOT / "proofs" / "duffing_pd.policy.json")
-    for backend in ("codac", "ivk"):
-        subprocess.run([exe, "recheck", str(cert), "--backend", backend], capture_output=True)
-        walls = []
-        for _ in range(3):
-            t = time.perf_counter()
-            r = subprocess.run([exe, "recheck", str(cert), "--backend", backend],
-                               capture_output=True, text=True)
-            walls.append(time.perf_counter() - t)
+    for backend in RECHECK_BACKENDS:
+        _run([exe, "recheck", str(cert), "--backend", backend])  # caches warm
+        walls, proofs, line = [], [], ""
+        for _ in range(repeats):
+            dt, r = _run([exe, "recheck", str(cert), "--backend", backend])
+            walls.append(dt)
+            line = r.stdout.strip()
+            _, rj = _run([exe, "recheck", str(cert), "--backend", backend, "--confirm", "-1",
+                          "--json"])
+            proofs.append(json.loads(rj.stdout)["seconds"])
         check_certificate(c, pol, backend=backend)  # warm
-        warm = []
-        for _ in range(3):
+        warm, solving = [], []
+        for _ in range(repeats):
             t = time.perf_counter()
-            v = check_certificate(c, pol, backend=backend).verdict
+            checked = check_certificate(c, pol, backend=backend)
             warm.append(time.perf_counter() - t)
+            solving.append(sum(x.seconds for x in checked.results))
+        by = sorted({x.backend for x in checked.results})
         rows.append({"certificate": "proofs/duffing_pd.cert.json", "backend": backend,
-                     "exit": r.returncode, "line": r.stdout.strip(),
-                     "process_seconds": round(min(walls), 3), "verdict": v,
-                     "in_process_seconds": round(min(warm), 4)})
-        print(f"  recheck {backend}: {r.stdout.strip()} process {min(walls):.2f}s, "
-              f"in-process {min(warm):.3f}s", flush=True)
+                     "exit": r.returncode, "line": line, "verdict": checked.verdict,
+                     "answered_by": by, "process_seconds": round(min(walls), 3),
+                     "reported_proof_seconds": round(min(proofs), 3),
+                     "in_process_seconds": round(min(warm), 4),
+                     "solving_seconds": round(min(solving), 4)})
+        print(f"  recheck {backend}: {line} | command {min(walls):.2f}s, reported proof "
+              f"{min(proofs):.2f}s, in-process {min(warm):.3f}s (solving {min(solving):.4f}s)",
+              flush=True)
     return rows
 
 
+def start_cost():
+    """The interval kernel's per-process cost: a cold kernel cache (the one-off build:
+    ahead of time, or numba's JIT with FPL_VERIFY_IVK=jit), then a warm cache in a new
+    process (loading it), and the recheck command on a cold cache."""
+    import tempfile
+
+    exe = str(Path(sys.executable).with_name("fpl-verify"))
+    load = ("import time; t = time.perf_counter(); from fpl_verify.interval_kernel import "
+            "runtime; import fpl_verify.interval_kernel as K; rt = runtime(); "
+            "rt.probe(1.0, 3.0); import sys; print(rt.kind, time.perf_counter() - t, "
+            "'numba' in sys.modules)")
+    out = {}
+    for kind in ("aot", "jit"):
+        with tempfile.TemporaryDirectory(prefix="ivk-bench-") as tmp:
+            env = dict(os.environ, FPL_VERIFY_CACHE=tmp)
+            if kind == "jit":
+                env["FPL_VERIFY_IVK"] = "jit"
+            cold, r = _run([sys.executable, "-c", load], env=env)
+            got = r.stdout.split()
+            warm = []
+            for _ in range(3):
+                _, r = _run([sys.executable, "-c", load], env=env)
+                warm.append(float(r.stdout.split()[1]))
+            row = {"kind": got[0] if got else "?", "cold_seconds": round(cold, 2),
+                   "warm_load_seconds": round(min(warm), 3),
+                   "numba_imported": r.stdout.split()[2] == "True"}
+            if kind == "aot":  # the whole recheck command on a cold cache
+                dt, _ = _run([exe, "recheck", str(ROOT / "proofs" / "duffing_pd.cert.json"),
+                              "--backend", "auto"],
+                             env=dict(os.environ, FPL_VERIFY_CACHE=tmp + "/fresh"))
+                row["cold_recheck_seconds"] = round(dt, 2)
+            out[kind] = row
+            print(f"  kernel {kind}: {row}", flush=True)
+    return out
+
+
 def car_check():
+    """The learned car's certificate on the shrunk I with T raised to 1000 s (the speed of
+    its four reachability obligations), with ivk."""
     from fpl_verify.verifier import check_certificate
 
     cert, pol = car_shrunk()
@@ -167,17 +226,42 @@ def car_check():
            "hardest_boxes": hardest.stats.get("boxes"),
            "decrease_boxes": sum(int(r.stats.get("boxes", 0)) for r in dec),
            "unsat": sum(r.status == "unsat" for r in c.results), "obligations": len(c.results)}
-    print(f"  car shrunk I, ivk: {c.verdict} in {dt:.1f}s", flush=True)
+    print(f"  car shrunk I (T = 1000 s), ivk: {c.verdict} in {dt:.1f}s", flush=True)
     return out
+
+
+CAR_POLICY = "benchmarks/car_shrunk/car_shrunk.learned.policy.json"
+
+
+def car_verdict():
+    """``fpl-verify check`` of the learned car on the shrunk I under the car's own T."""
+    exe = str(Path(sys.executable).with_name("fpl-verify"))
+    dt, r = _run([exe, "check", str(ROOT / CAR_POLICY), "--json", "--quiet"], timeout=3600)
+    try:
+        d = json.loads(r.stdout.strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        d = {"verdict": f"exit {r.returncode}", "reason": r.stderr.strip()[-300:]}
+    out = {"verdict": d.get("verdict"), "exit": r.returncode, "seconds": round(dt, 1),
+           "reason": d.get("reason", "")}
+    print(f"  fpl-verify check {CAR_POLICY}: {out['verdict']} in {dt:.1f}s", flush=True)
+    return out
+
+
+def _uptime() -> str:
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        return "load average " + " ".join(f"{v:.2f}" for v in os.getloadavg())
 
 
 def write(results, args):
     lines = ["# Compiled interval kernel (ivk) against codac", "",
              f"Command: `.venv/bin/python benchmarks/interval_kernel.py --budget {args.budget:g}"
              + (" --no-car-check" if args.no_car_check else "") + "`; "
-             f"{os.cpu_count()} cores, shared (load average at the start "
-             f"{results['load'][0]:.1f}, at the end {results['load_end'][0]:.1f}); "
-             f"delta 1e-3, {args.budget:g} s per query and configuration.", "",
+             f"{os.cpu_count()} cores, shared by other jobs: `uptime` at the start "
+             f"`{results['uptime']}`, at the end `{results['uptime_end']}`. "
+             f"delta 1e-3, {args.budget:g} s per query and configuration. The default "
+             "backend is `auto` (ivk where it accepts the query, codac otherwise).", "",
              "## Boxes per second (decrease pieces, over the level shell)", "",
              "| case | query | codac 1 | ivk 1 | ratio 1 core | codac 2 | ivk 2 | ratio 2 | "
              "time ratio (1 / 2 cores, both unsat) |", "|---|---|---|---|---|---|---|---|---|"]
@@ -192,26 +276,48 @@ def write(results, args):
         lines.append(f"| {row['case']} | {row['query']} | {cell(R['codac/1'])} | "
                      f"{cell(R['ivk/1'])} | {row['rate_ratio_1']}x | {cell(R['codac/2'])} | "
                      f"{cell(R['ivk/2'])} | {row['rate_ratio_2']}x | {tr} |")
-    lines += ["", "## Shipped proofs re-checked", "",
-              "| certificate | backend | verdict | `fpl-verify recheck` (new process) | "
-              "check_certificate (warm process) |", "|---|---|---|---|---|"]
+    if "start" in results:
+        lines += ["", "## The kernel's start cost (per process)", "",
+                  "| build | first use, cold cache (new process) | later processes: load | "
+                  "numba imported |", "|---|---|---|---|"]
+        for kind, r in results["start"].items():
+            lines.append(f"| {kind} ({r['kind']}) | {r['cold_seconds']:.1f}s | "
+                         f"{r['warm_load_seconds']:.3f}s | {r['numba_imported']} |")
+        a = results["start"].get("aot", {})
+        if "cold_recheck_seconds" in a:
+            lines += ["", f"`fpl-verify recheck proofs/duffing_pd.cert.json` on a cold cache "
+                      f"(the one-off build included): {a['cold_recheck_seconds']:.1f}s."]
+    lines += ["", "## The shipped Lyapunov proof re-checked (proofs/duffing_pd.cert.json)", "",
+              "| backend | answered by | verdict | whole command (new process, warm cache, "
+              "confirmation included) | proof time it reports (--confirm -1) | "
+              "check_certificate repeated in-process | solving alone (sum of answers) |",
+              "|---|---|---|---|---|---|---|"]
     for r in results["recheck"]:
-        lines.append(f"| {r['certificate']} | {r['backend']} | {r['verdict']} | "
-                     f"{r['process_seconds']:.2f}s | {r['in_process_seconds']:.3f}s |")
+        lines.append(f"| {r['backend']} | {', '.join(r['answered_by'])} | {r['verdict']} | "
+                     f"{r['process_seconds']:.2f}s | {r['reported_proof_seconds']:.2f}s | "
+                     f"{r['in_process_seconds']:.3f}s | {r['solving_seconds']:.4f}s |")
     rc = {r["backend"]: r for r in results["recheck"]}
-    if "codac" in rc and "ivk" in rc:
-        c, k = rc["codac"], rc["ivk"]
-        lines += ["", f"Ratio codac / ivk: {c['process_seconds'] / k['process_seconds']:.1f}x "
-                  f"as a new process, {c['in_process_seconds'] / k['in_process_seconds']:.1f}x "
-                  "in a warm process."]
+    for b in ("ivk", "auto"):
+        if "codac" in rc and b in rc:
+            c, k = rc["codac"], rc[b]
+            lines += ["", f"codac / {b}: whole command "
+                      f"{c['process_seconds'] / k['process_seconds']:.2f}x, reported proof time "
+                      f"{c['reported_proof_seconds'] / k['reported_proof_seconds']:.2f}x, "
+                      f"in-process {c['in_process_seconds'] / k['in_process_seconds']:.1f}x, "
+                      f"solving alone {c['solving_seconds'] / k['solving_seconds']:.0f}x."]
     if "car" in results:
         c = results["car"]
-        lines += ["", "## The learned car on the shrunk I, whole certificate, ivk", "",
+        lines += ["", "## The learned car on the shrunk I: its certificate's obligations with "
+                  "T raised to 1000 s, ivk", "",
                   f"{c['verdict']} in {c['seconds']} s ({c['unsat']} of {c['obligations']} "
                   f"obligations unsat; decrease pieces {c['decrease_boxes']:,} boxes; the "
                   f"hardest, {c['hardest']}, {c['hardest_seconds']} s over "
                   f"{c['hardest_boxes']:,} boxes). codac did not finish it in 47 minutes "
                   "(benchmarks/results/shell.md)."]
+    if "car_verdict" in results:
+        c = results["car_verdict"]
+        lines += ["", f"## `fpl-verify check {CAR_POLICY}` (the car's own T = 10 s)", "",
+                  f"{c['verdict']} (exit {c['exit']}) in {c['seconds']} s: {c['reason']}"]
     (ROOT / "benchmarks" / "results" / "interval_kernel.md").write_text("\n".join(lines) + "\n")
     (ROOT / "benchmarks" / "results" / "interval_kernel.json").write_text(
         json.dumps(results, indent=1) + "\n")
@@ -221,6 +327,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--budget", type=float, default=60.0, help="seconds per query and run")
     ap.add_argument("--no-car-check", action="store_true")
+    ap.add_argument("--no-start", action="store_true", help="skip the cold-cache builds")
+    ap.add_argument("--only-recheck", action="store_true",
+                    help="only the shipped proof's recheck (and the start cost)")
     args = ap.parse_args()
     import sympy as sp
     from fpl_verify.solvers import Constraint, Query, get_backend
@@ -232,7 +341,7 @@ def main() -> None:
     runtime()  # compiled once (or loaded from the cache) before anything is timed
     z = sp.Symbol("z")
     get_backend("ivk").solve(Query((z,), (0.0,), (1.0,), (Constraint(z - 2, ">="),)))
-    results: dict = {"load": os.getloadavg(), "rates": []}
+    results: dict = {"uptime": _uptime(), "rates": []}
     duffing = (load_certificate(ROOT / "proofs" / "duffing_pd.cert.json"),
                load_policy(ROOT / "proofs" / "duffing_pd.policy.json"))
     car = car_shrunk()
@@ -242,13 +351,17 @@ def main() -> None:
               ("decrease[u1=lo,u2=free]", "decrease[u1=free,u2=free]")),
              ("ducted fan (learned, small levels)", fan,
               ("decrease[u_c=lo,u_s=lo]", "decrease[u_c=free,u_s=free]"))]
-    for case, (cert, pol), names in cases:
-        for name, q in decrease_queries(cert, pol, names):
-            results["rates"].append(rate_row(case, name, q, args.budget))
+    if not args.only_recheck:
+        for case, (cert, pol), names in cases:
+            for name, q in decrease_queries(cert, pol, names):
+                results["rates"].append(rate_row(case, name, q, args.budget))
     results["recheck"] = recheck_rows()
-    if not args.no_car_check:
+    if not args.no_start:
+        results["start"] = start_cost()
+    if not args.no_car_check and not args.only_recheck:
         results["car"] = car_check()
-    results["load_end"] = os.getloadavg()
+        results["car_verdict"] = car_verdict()
+    results["uptime_end"] = _uptime()
     write(results, args)
 
 

@@ -307,28 +307,183 @@ def build_tape(variables, exprs, *, gradients: bool = True) -> tuple[Tape, np.nd
 
 
 # --- the compiled kernel ---------------------------------------------------------------
+#
+# The runtime is compiled ahead of time once per machine into an extension module in the
+# kernel cache directory (numba's pycc: the same source, the same LLVM compiler and flags
+# as the JIT -- error_model "numpy", the GIL released -- linked into a .so). A process
+# then imports it in milliseconds, without importing numba (whose import and first
+# dispatch cost about 1.5 s per process, more than a small proof). Where that cannot be
+# done (no cache directory, no C compiler, a numba without pycc), the runtime is
+# numba-jitted with ``cache=True`` as before. FPL_VERIFY_IVK=jit forces the JIT.
 
 _LOCK = threading.Lock()
 _MODULE = None
+AOT_SECONDS = 60  # what the one-off compilation takes here, about (16 s CPU, 75 s loaded)
+
+_A2, _I2, _F1, _I1 = "f8[:,::1]", "i8[:,::1]", "f8[::1]", "i8[::1]"
+AOT_EXPORTS = {
+    "probe": "f8(f8,f8)",
+    "codes": "UniTuple(i8,4)()",
+    "evaluate": f"void({_I2},{_F1},{_F1},i8,{_A2},{_A2},{_A2},{_A2},{_I1},b1,i8)",
+    "search": (f"UniTuple(i8,5)({_I2},{_F1},{_F1},i8,{_I1},{_I2},{_I1},{_A2},{_A2},i8,i8,f8,"
+               f"b1,i8,{_A2},{_A2},{_A2},{_A2},{_A2},{_A2},{_I1},{_I1},{_I1},f8[:,:,::1],"
+               f"{_A2},{_A2},b1[::1])"),
+}
 
 
-def runtime():
-    """The compiled runtime module (:mod:`fpl_verify.interval_runtime`), loaded once per
-    process from the on-disk kernel cache (or compiled in memory without one)."""
+class _Runtime:
+    """The runtime's entry points and search codes, from either build."""
+
+    def __init__(self, module, kind: str):
+        self.probe, self.evaluate, self.search = module.probe, module.evaluate, module.search
+        self.DONE, self.BUDGET, self.FOUND, self.FULL = (int(c) for c in module.codes())
+        self.kind = kind  # "aot" or "jit"
+
+
+def runtime() -> _Runtime:
+    """The compiled runtime (:mod:`fpl_verify.interval_runtime`), loaded once per process:
+    the ahead-of-time build in the kernel cache (built on first use), else numba's JIT
+    (through the on-disk cache, or in memory without one)."""
     global _MODULE
     with _LOCK:
         if _MODULE is None:
-            from .simulate import _cached_module
-
-            src = _RUNTIME.read_text()
-            module = _cached_module(src)
-            if module is None:
-                namespace: dict = {"__name__": "fpl_verify_interval_runtime_mem"}
-                text = src.replace("\nCACHE = True\n", "\nCACHE = False\n")
-                exec(compile(text, str(_RUNTIME), "exec"), namespace)  # noqa: S102 (our file)
-                module = type("Runtime", (), namespace)
-            _MODULE = module
+            _MODULE = _aot_runtime() or _jit_runtime()
         return _MODULE
+
+
+def _jit_runtime() -> _Runtime:
+    from .simulate import _cached_module
+
+    src = _RUNTIME.read_text()
+    module = _cached_module(src)
+    if module is None:
+        namespace: dict = {"__name__": "fpl_verify_interval_runtime_mem"}
+        text = src.replace("\nCACHE = True\n", "\nCACHE = False\n")
+        exec(compile(text, str(_RUNTIME), "exec"), namespace)  # noqa: S102 (our file)
+        module = type("Runtime", (), namespace)
+    return _Runtime(module, "jit")
+
+
+def aot_path() -> Path | None:
+    """Where the ahead-of-time build lives (None without a cache directory): its name
+    holds a digest of the runtime's source, numba's version, the interpreter and the
+    machine, so a change to any of them builds anew."""
+    import hashlib
+    import importlib.machinery
+    import importlib.metadata
+    import platform
+    import sys
+
+    from .simulate import kernel_cache_dir
+
+    base = kernel_cache_dir()
+    if base is None:
+        return None
+    try:
+        numba_version = importlib.metadata.version("numba")
+    except importlib.metadata.PackageNotFoundError:
+        return None
+    try:  # the CPU's features (a cache directory shared by other machines)
+        flags = next((ln for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                      if ln.startswith(("flags", "Features"))), "")
+    except OSError:
+        flags = ""
+    key = "\n".join([_RUNTIME.read_text(), repr(AOT_EXPORTS), numba_version, sys.version,
+                     platform.machine(), flags])
+    digest = hashlib.sha256(key.encode()).hexdigest()[:24]
+    return base / f"fpl_verify_ivk_{digest}{importlib.machinery.EXTENSION_SUFFIXES[0]}"
+
+
+def _aot_runtime() -> _Runtime | None:
+    """The ahead-of-time build, imported (built first if absent); None where it cannot be
+    built or loaded (the caller uses the JIT)."""
+    import os
+
+    if os.environ.get("FPL_VERIFY_IVK", "").lower() == "jit":
+        return None
+    path = aot_path()
+    if path is None:
+        return None
+    try:
+        if not path.is_file():
+            _build_aot(path)
+        return _Runtime(_import_extension(path), "aot")
+    except Exception:  # noqa: BLE001 - no compiler, no pycc, a broken file: the JIT
+        return None
+
+
+def _import_extension(path: Path):
+    import importlib.machinery
+    import importlib.util
+
+    name = path.name.split(".")[0]
+    loader = importlib.machinery.ExtensionFileLoader(name, str(path))
+    spec = importlib.util.spec_from_file_location(name, path, loader=loader)
+    module = importlib.util.module_from_spec(spec)
+    loader.exec_module(module)
+    return module
+
+
+def _build_aot(path: Path) -> None:
+    """Compile the runtime into ``path`` (one process at a time: a lock file; the others
+    wait and then load it). Prints one line on stderr: it takes about a minute."""
+    import os
+    import shutil
+    import sys
+    import tempfile
+    import time
+
+    base = path.parent
+    base.mkdir(parents=True, exist_ok=True)
+    with open(base / ".fpl_verify_ivk.lock", "w") as lock:
+        try:
+            import fcntl
+
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        except ImportError:  # not POSIX: no lock (two builds at worst)
+            pass
+        if path.is_file():  # another process built it meanwhile
+            return
+        sys.stderr.write(f"note: compiling the interval kernel once (about {AOT_SECONDS} s; "
+                         f"later processes load it from {base})\n")
+        sys.stderr.flush()
+        t0 = time.perf_counter()
+        tmp = Path(tempfile.mkdtemp(prefix=".ivk-build-", dir=base))
+        try:
+            _compile_aot(tmp, path.name.split(".")[0])
+            built = next(tmp.glob(path.name.split(".")[0] + "*"))
+            os.replace(built, path)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        sys.stderr.write(f"note: interval kernel compiled in {time.perf_counter() - t0:.0f} s\n")
+
+
+def _compile_aot(outdir: Path, name: str) -> None:
+    """numba.pycc over the runtime's source, with the JIT's flags (error_model "numpy",
+    the GIL released: the backend searches on several threads)."""
+    import numba.pycc.compiler as pycc_compiler
+    from numba.core.compiler import Flags
+    from numba.pycc import CC
+
+    class _Flags(Flags):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.release_gil = True
+            self.error_model = "numpy"
+
+    src = _RUNTIME.read_text().replace("\nCACHE = True\n", "\nCACHE = False\n")
+    namespace: dict = {"__name__": "fpl_verify_interval_runtime_aot"}
+    exec(compile(src, str(_RUNTIME), "exec"), namespace)  # noqa: S102 (our file)
+    cc = CC(name)
+    cc.output_dir = str(outdir)
+    for fn, signature in AOT_EXPORTS.items():
+        cc.export(fn, signature)(namespace[fn].py_func)
+    plain = pycc_compiler.Flags
+    pycc_compiler.Flags = _Flags
+    try:
+        cc.compile()
+    finally:
+        pycc_compiler.Flags = plain
 
 
 @contextmanager

@@ -83,6 +83,12 @@ def dn0(x):
 
 
 @numba.njit(**JIT)
+def codes():
+    # the search's return codes (the backend reads them from either build)
+    return DONE, BUDGET, FOUND, FULL
+
+
+@numba.njit(**JIT)
 def probe(a, b):
     # a / b in this code's rounding mode (the backend checks 1/3 and 1/10: nearest)
     return a / b

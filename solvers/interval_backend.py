@@ -79,11 +79,15 @@ class IntervalKernelBackend(Backend):
 
     @classmethod
     def available(cls) -> tuple[bool, str]:
+        # numba is not imported here: a process that loads the ahead-of-time build of the
+        # kernel (fpl_verify.interval_kernel) never imports it
+        import importlib.metadata
+
         try:
-            import numba
-        except Exception as exc:
-            return False, f"numba does not import: {exc}"
-        return True, f"ivk 1 (numba {numba.__version__})"
+            version = importlib.metadata.version("numba")
+        except importlib.metadata.PackageNotFoundError:
+            return False, "numba is not installed"
+        return True, f"ivk 1 (numba {version})"
 
     def _tape(self, query: Query):
         from fpl_verify.interval_kernel import build_tape

@@ -454,7 +454,7 @@ def test_run_isolated():
 
 
 def test_registry_lists_every_backend_with_a_reason():
-    assert set(AVAILABLE) == set(BACKENDS) == {"codac", "z3", "cvc5", "dreal", "ivk"}
+    assert set(AVAILABLE) == set(BACKENDS) == {"codac", "z3", "cvc5", "dreal", "ivk", "auto"}
     for name, (ok, why) in AVAILABLE.items():
         assert isinstance(ok, bool) and why, name
     assert AVAILABLE["codac"][0] and AVAILABLE["z3"][0] and AVAILABLE["ivk"][0]
