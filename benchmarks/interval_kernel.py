@@ -1,6 +1,7 @@
 """The compiled interval kernel (backend ``ivk``) against codac, same machine, same run.
 
     .venv/bin/python benchmarks/interval_kernel.py [--budget 60] [--no-car-check]
+        [--no-start] [--only-recheck]
 
 1. Boxes per second on decrease pieces, each backend on one core and on two (codac:
    ``processes``; ivk: ``threads``), every query with the same delta (1e-3) and a time
@@ -12,14 +13,21 @@
    A codac box is one branch-and-contract step (every contractor once), an ivk box one
    evaluation (natural and mean-value forms of every constraint): ivk needs more boxes
    for the same query, so the time to the answer, where both finish, is shown too.
-2. The shipped proof re-checked end to end: ``fpl-verify recheck <cert> --backend B``
-   (a new process each time: imports, the kernel loaded from the on-disk cache) and
-   check_certificate in a warm process.
-3. Unless --no-car-check: the learned car's whole certificate on the shrunk I with ivk
-   (codac did not finish it in 47 minutes, benchmarks/results/shell.md).
+2. The shipped Lyapunov proof (proofs/duffing_pd.cert.json) re-checked with codac, ivk
+   and auto (the default): ``fpl-verify recheck <cert> --backend B`` as a new process
+   with a warm kernel cache (the whole command, and the proof time it reports with
+   --confirm -1), check_certificate repeated in a warm process, and the backends' own
+   solving time there.
+3. Unless --no-start: the kernel's start cost, on an empty kernel cache (the one-off
+   build, ahead of time or numba's JIT) and then loading it in a new process; the
+   recheck command on an empty cache.
+4. Unless --no-car-check: the learned car's certificate on the shrunk I with T raised to
+   1000 s (the speed of its obligations; codac did not finish it in 47 minutes,
+   benchmarks/results/shell.md), and ``fpl-verify check
+   benchmarks/car_shrunk/car_shrunk.learned.policy.json`` under the car's own T = 10 s.
 
-Writes benchmarks/results/interval_kernel.md and .json. The machine is shared: the load
-average is printed with the figures.
+Writes benchmarks/results/interval_kernel.md and .json. The machine is shared: `uptime`
+is recorded with the figures.
 """
 
 from __future__ import annotations

@@ -1239,6 +1239,14 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
             if last.verdict == VERIFIED:
                 return finish(VERIFIED, last, "")
             pool = np.vstack([_grow(pool, last), _slowest(policy, sol[0], center, rng, samples)])
+    if proportional and any("beyond the horizon" in a.reason for a in attempts):
+        from .proving.bound_search import bound_search_attempt  # the bound itself minimised
+
+        attempts.append(Attempt(*bound_search_attempt(policy, center, A_cl, pool, rng, samples,
+                                                      check, say)))
+        last = attempts[-1].certificate or last
+        if attempts[-1].verdict == VERIFIED:
+            return finish(VERIFIED, last, "")
     if last is None:
         reasons = "; ".join(f"{a.origin}: {a.reason}" for a in attempts[-3:])
         return finish(UNKNOWN_VERDICT, None, f"no quadratic certificate candidate survived "
