@@ -71,6 +71,7 @@ from .certificate import (
 from .errors import BadInput, SolverFailure
 from .problem import Box, Problem
 from .solvers import recheck_backend
+from .solvers.auto_backend import answered_by
 from .solvers.query import CANDIDATE, UNKNOWN, UNSAT, Answer, Query
 
 DEFAULT_BACKEND = "auto"  # ivk where it accepts the query, codac otherwise
@@ -1044,7 +1045,8 @@ class VerificationResult:
     def summary(self) -> str:
         if self.verified:
             c = self.certificate
-            return (f"VERIFIED by {c.backend} (delta {c.delta:g}): {c.kind} V ({c.origin}), "
+            by = answered_by(r.backend for r in c.results) if c.backend == "auto" else ""
+            return (f"VERIFIED by {c.backend}{by} (delta {c.delta:g}): {c.kind} V ({c.origin}), "
                     f"c_in {c.c_in:.4g} < c_out {c.c_out:.4g}, eps {c.eps:.3g}, rate "
                     f"{c.rate:.3g}: every trace from I reaches G within T and never "
                     f"leaves X ({time_note(c)}); "

@@ -126,6 +126,15 @@ class AutoBackend(Backend):
         return _tagged(fallback.solve(query, delta=delta, timeout=left), why)
 
 
+def answered_by(backends) -> str:
+    """" (ivk 26, codac 1, exact 3)": how many answers each backend gave (for a line)."""
+    from collections import Counter
+
+    counts = Counter(backends)
+    return (" (" + ", ".join(f"{b} {k}" for b, k in counts.most_common()) + ")"
+            if counts else "")
+
+
 def _tagged(answer: Answer, fallback: str | None) -> Answer:
     """The sub-backend's answer, with why it was the fallback's (stats["fallback"]); a
     crash's reason marked ``auto failed:`` (a solver failure for the verifier)."""
@@ -140,4 +149,4 @@ def _tagged(answer: Answer, fallback: str | None) -> Answer:
     return replace(answer, reason=reason, stats=stats)
 
 
-__all__ = ["AutoBackend"]
+__all__ = ["AutoBackend", "answered_by"]

@@ -27,7 +27,7 @@ from fpl_verify.solvers import (
     get_backend,
     recheck_backend,
 )
-from fpl_verify.solvers.auto_backend import AutoBackend
+from fpl_verify.solvers.auto_backend import AutoBackend, answered_by
 from fpl_verify.solvers.codac_backend import CodacBackend
 from fpl_verify.solvers.interval_backend import IntervalKernelBackend
 from fpl_verify.solvers.query import CANDIDATE, UNKNOWN, UNSAT, Answer
@@ -234,3 +234,8 @@ def test_wrong_certificate_never_verified_with_mixed_backends(monkeypatch, name,
 def test_valid_certificate_verified_by_auto(name, cert, policy):
     r = check_certificate(cert, policy, backend="auto", timeout=20)
     assert r.verdict == VERIFIED, [x.describe() for x in r.failures()]
+
+
+def test_answered_by_counts_each_backend():
+    assert answered_by(["ivk", "exact", "ivk", "codac"]) == " (ivk 2, exact 1, codac 1)"
+    assert answered_by([]) == ""
