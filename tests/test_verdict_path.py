@@ -118,7 +118,9 @@ def test_a_codac_segfault_in_recheck_and_check_is_exit_4(bounded, fresh_child, m
                                                          duffing_files, capsys):
     _crash_natural_log(monkeypatch)
     cert = _log_certificate(duffing_files, "x1^2 + x2^2 + log(x1 + 10)")
-    for argv in (["recheck", str(cert)], ["check", "--certificate", str(cert)]):
+    # codac's crash is what is tested: codac named (auto would give the query to ivk)
+    for argv in (["recheck", str(cert), "--backend", "codac"],
+                 ["check", "--certificate", str(cert), "--backend", "codac"]):
         capsys.readouterr()
         code = cli.main(argv)
         cap = capsys.readouterr()
@@ -128,6 +130,7 @@ def test_a_codac_segfault_in_recheck_and_check_is_exit_4(bounded, fresh_child, m
     policy = duffing_files / "duffing_pd.policy.json"
     shipped = json.loads((duffing_files / "duffing_pd.cert.json").read_text())["V"]["text"]
     code = cli.main(["check", str(policy), "--samples", "0", "--searches", "0", "--quiet",
+                     "--backend", "codac",
                      "--lyapunov", f"{shipped} + log(x1 + 10)/1000000000"])  # passes sampling
     cap = capsys.readouterr()
     assert code == 4, (cap.out, cap.err)
@@ -349,7 +352,9 @@ def test_without_upward_rounding_codac_does_not_run(bounded, fresh_child, monkey
     a = codac_backend.CodacBackend(processes=1).solve(_log_query("<=", -1.0), timeout=30)
     assert a.status == UNKNOWN and "libm" in a.reason, a  # never an unsat
     capsys.readouterr()
-    assert cli.main(["recheck", str(duffing_files / "duffing_pd.cert.json")]) == 4
+    # codac named: auto would answer with ivk, which needs round-to-nearest only
+    assert cli.main(["recheck", str(duffing_files / "duffing_pd.cert.json"),
+                     "--backend", "codac"]) == 4
     out = capsys.readouterr().out
     assert "SOLVER FAILURE" in out and "libm" in out and len(out.strip().splitlines()) == 1
     policy = duffing_files / "duffing_pd.policy.json"

@@ -168,7 +168,8 @@ def test_backend_crash_is_a_solver_failure(duffing_problem, monkeypatch):
 
     monkeypatch.setattr(CodacBackend, "_solve", boom)
     with pytest.raises(SolverFailure, match="simulated crash"):
-        check_certificate(_hand_certificate(duffing_problem), _duffing(duffing_problem))
+        check_certificate(_hand_certificate(duffing_problem), _duffing(duffing_problem),
+                          backend="codac")  # auto: tests/test_auto_backend.py
 
 
 # --- certificate files -------------------------------------------------------------------------

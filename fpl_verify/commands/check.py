@@ -15,9 +15,10 @@ HELP = ("falsify, then prove a policy with a Lyapunov certificate (exit 0 VERIFI
 
 def configure(p) -> None:
     p.add_argument("policy", nargs="?", help="policy JSON file (omit to re-check --certificate)")
-    p.add_argument("--backend", default="auto",
+    p.add_argument("--backend", default=None,
                    choices=["auto", "codac", "z3", "cvc5", "dreal", "ivk"],
-                   help="formal backend (default auto: ivk, codac where ivk refuses)")
+                   help="formal backend (default auto: ivk, codac where ivk refuses; with "
+                        "--certificate alone, as recheck chooses)")
     p.add_argument("--delta", type=float, default=1e-3,
                    help="box width of the interval search / dReal's delta (default 1e-3)")
     p.add_argument("--timeout", type=float, default=300.0,
@@ -87,7 +88,8 @@ def run(args) -> int:
             raise BadInput("give a POLICY file, or --certificate FILE to re-check a proof")
         from .recheck import report
 
-        return report([args.certificate], json_out=args.json, confirm=args.confirm)
+        return report([args.certificate], backend=args.backend, json_out=args.json,
+                      confirm=args.confirm)
 
     from pathlib import Path
 
@@ -121,6 +123,7 @@ def run(args) -> int:
 
     if args.method == "reach":
         return _reach(args, policy, out, falsified, say)
+    args.backend = args.backend or "auto"
     say(f"formal verifier: backend {args.backend}, delta {args.delta:g}")
     r = verify(policy, backend=args.backend, delta=args.delta, timeout=args.timeout,
                V=args.lyapunov, rounds=args.rounds, seed=args.seed, log=say)
