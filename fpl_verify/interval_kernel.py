@@ -401,12 +401,21 @@ def _aot_runtime() -> _Runtime | None:
 
     if os.environ.get("FPL_VERIFY_IVK", "").lower() == "jit":
         return None
+    import shutil
+
     path = aot_path()
     if path is None:
         return None
+    failed = path.with_name(path.name.split(".")[0] + ".failed")
     try:
         if not path.is_file():
-            _build_aot(path)
+            if failed.is_file() or not (shutil.which("cc") or shutil.which("gcc")):
+                return None  # it failed here before (the reason is in that file)
+            try:
+                _build_aot(path)
+            except Exception as exc:  # noqa: BLE001 - not again in later processes
+                failed.write_text(f"{type(exc).__name__}: {exc}\n")
+                raise
         return _Runtime(_import_extension(path), "aot")
     except Exception:  # noqa: BLE001 - no compiler, no pycc, a broken file: the JIT
         return None

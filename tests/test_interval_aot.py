@@ -83,3 +83,20 @@ def test_aot_load_imports_no_numba(builds):
 def test_jit_when_forced(monkeypatch):
     monkeypatch.setenv("FPL_VERIFY_IVK", "jit")
     assert K._aot_runtime() is None
+
+
+def test_a_failed_build_is_not_retried(monkeypatch, tmp_path):
+    """A machine where the build fails (no compiler, no pycc) uses the JIT, and later
+    processes do not try again (the failure is recorded beside where the build goes)."""
+    monkeypatch.setenv("FPL_VERIFY_CACHE", str(tmp_path))
+    monkeypatch.delenv("FPL_VERIFY_IVK", raising=False)
+    calls = []
+
+    def broken(path):
+        calls.append(path)
+        raise RuntimeError("no C compiler here")
+
+    monkeypatch.setattr(K, "_build_aot", broken)
+    assert K._aot_runtime() is None and len(calls) == 1
+    assert K._aot_runtime() is None and len(calls) == 1
+    assert "no C compiler" in next(tmp_path.glob("*.failed")).read_text()
