@@ -189,10 +189,15 @@ def start_cost():
     import tempfile
 
     exe = str(Path(sys.executable).with_name("fpl-verify"))
-    load = ("import time; t = time.perf_counter(); from fpl_verify.interval_kernel import "
-            "runtime; import fpl_verify.interval_kernel as K; rt = runtime(); "
-            "rt.probe(1.0, 3.0); import sys; print(rt.kind, time.perf_counter() - t, "
-            "'numba' in sys.modules)")
+    # the kernel loaded (or built) and one search run: the JIT compiles lazily, at a
+    # function's first call; sympy and the backend imported before the clock starts
+    load = ("import sys, time; import sympy as sp; from fpl_verify.solvers import "
+            "Constraint, Query, get_backend; z = sp.Symbol('z'); "
+            "q = Query((z,), (0.0,), (1.0,), (Constraint(z - 2, '>='),)); "
+            "be = get_backend('ivk'); t = time.perf_counter(); "
+            "from fpl_verify.interval_kernel import runtime; rt = runtime(); "
+            "a = be.solve(q); print(rt.kind, time.perf_counter() - t, "
+            "'numba' in sys.modules, a.status)")
     out = {}
     for kind in ("aot", "jit"):
         with tempfile.TemporaryDirectory(prefix="ivk-bench-") as tmp:
