@@ -249,13 +249,11 @@ CAR_POLICY = "benchmarks/car_shrunk/car_shrunk.learned.policy.json"
 def car_verdict():
     """``fpl-verify check`` of the learned car on the shrunk I under the car's own T."""
     exe = str(Path(sys.executable).with_name("fpl-verify"))
-    dt, r = _run([exe, "check", str(ROOT / CAR_POLICY), "--json", "--quiet"], timeout=3600)
-    try:
-        d = json.loads(r.stdout.strip().splitlines()[-1])
-    except (ValueError, IndexError):
-        d = {"verdict": f"exit {r.returncode}", "reason": r.stderr.strip()[-300:]}
-    out = {"verdict": d.get("verdict"), "exit": r.returncode, "seconds": round(dt, 1),
-           "reason": d.get("reason", "")}
+    dt, r = _run([exe, "check", str(ROOT / CAR_POLICY), "--quiet"], timeout=3600)
+    line = r.stdout.strip().splitlines()[-1] if r.stdout.strip() else r.stderr.strip()[-300:]
+    verdict, _, reason = line.partition(":")
+    out = {"verdict": verdict.split(" by ")[0], "exit": r.returncode, "seconds": round(dt, 1),
+           "reason": reason.strip()}
     print(f"  fpl-verify check {CAR_POLICY}: {out['verdict']} in {dt:.1f}s", flush=True)
     return out
 
@@ -270,9 +268,14 @@ def _uptime() -> str:
 def write(results, args):
     lines = ["# Compiled interval kernel (ivk) against codac", "",
              f"Command: `.venv/bin/python benchmarks/interval_kernel.py --budget {args.budget:g}"
-             + (" --no-car-check" if args.no_car_check else "") + "`; "
+             + (" --no-car-check" if args.no_car_check else "")
+             + (" --only-recheck" if args.only_recheck else "")
+             + (" --no-start" if args.no_start else "") + "`; "
              f"{os.cpu_count()} cores, shared by other jobs: `uptime` at the start "
              f"`{results['uptime']}`, at the end `{results['uptime_end']}`. "
+             + (f" The boxes-per-second table and the car's sections are from the previous "
+                f"run (`uptime` then: `{results['kept_uptime']}`)." if "kept_uptime" in results
+                else "") + " "
              f"delta 1e-3, {args.budget:g} s per query and configuration. The default "
              "backend is `auto` (ivk where it accepts the query, codac otherwise).", "",
              "## Boxes per second (decrease pieces, over the level shell)", "",
@@ -355,6 +358,13 @@ def main() -> None:
     z = sp.Symbol("z")
     get_backend("ivk").solve(Query((z,), (0.0,), (1.0,), (Constraint(z - 2, ">="),)))
     results: dict = {"uptime": _uptime(), "rates": []}
+    previous = ROOT / "benchmarks" / "results" / "interval_kernel.json"
+    if args.only_recheck and previous.is_file():  # the other sections kept from the last run
+        old = json.loads(previous.read_text())
+        for key in ("rates", "car", "car_verdict"):
+            if key in old:
+                results[key] = old[key]
+        results["kept_uptime"] = old.get("kept_uptime") or old.get("uptime", "?")
     duffing = (load_certificate(ROOT / "proofs" / "duffing_pd.cert.json"),
                load_policy(ROOT / "proofs" / "duffing_pd.policy.json"))
     car = car_shrunk()
