@@ -138,7 +138,7 @@ def _run(args, env=None, timeout=3600):
 RECHECK_BACKENDS = ("codac", "ivk", "auto")
 
 
-def recheck_rows(repeats=3):
+def recheck_rows(repeats=5):
     """The shipped Lyapunov proof re-checked with each backend: the whole command (a new
     process, warm kernel cache, the default confirmation by simulation), the proof time
     it reports (--confirm -1 --json: loading, obligations, solving), check_certificate
@@ -270,13 +270,17 @@ def write(results, args):
              f"Command: `.venv/bin/python benchmarks/interval_kernel.py --budget {args.budget:g}"
              + (" --no-car-check" if args.no_car_check else "")
              + (" --only-recheck" if args.only_recheck else "")
-             + (" --no-start" if args.no_start else "") + "`; "
+             + (" --no-start" if args.no_start else "")
+             + (" --car-verdict" if args.car_verdict else "") + "`; "
              f"{os.cpu_count()} cores, shared by other jobs: `uptime` at the start "
              f"`{results['uptime']}`, at the end `{results['uptime_end']}`. "
-             + (f" The boxes-per-second table and the car's sections are from the previous "
-                f"run (`uptime` then: `{results['kept_uptime']}`)." if "kept_uptime" in results
-                else "") + " "
-             f"delta 1e-3, {args.budget:g} s per query and configuration. The default "
+             + (" The boxes-per-second table, the car's T = 1000 s section"
+                + ("" if args.car_verdict else " and its check")
+                + (" and the start cost" if args.no_start else "")
+                + f" are from an earlier run (`uptime` then: `{results['kept_uptime']}`)."
+                if "kept_uptime" in results else "") + " "
+             f"delta 1e-3, {results.get('budget', args.budget):g} s per query and configuration "
+             "in the boxes-per-second table. The default "
              "backend is `auto` (ivk where it accepts the query, codac otherwise).", "",
              "## Boxes per second (decrease pieces, over the level shell)", "",
              "| case | query | codac 1 | ivk 1 | ratio 1 core | codac 2 | ivk 2 | ratio 2 | "
@@ -346,6 +350,8 @@ def main() -> None:
     ap.add_argument("--no-start", action="store_true", help="skip the cold-cache builds")
     ap.add_argument("--only-recheck", action="store_true",
                     help="only the shipped proof's recheck (and the start cost)")
+    ap.add_argument("--car-verdict", action="store_true",
+                    help="with --only-recheck: the car's fpl-verify check too")
     args = ap.parse_args()
     import sympy as sp
     from fpl_verify.solvers import Constraint, Query, get_backend
@@ -357,12 +363,13 @@ def main() -> None:
     runtime()  # compiled once (or loaded from the cache) before anything is timed
     z = sp.Symbol("z")
     get_backend("ivk").solve(Query((z,), (0.0,), (1.0,), (Constraint(z - 2, ">="),)))
-    results: dict = {"uptime": _uptime(), "rates": []}
+    results: dict = {"uptime": _uptime(), "rates": [], "budget": args.budget}
     previous = ROOT / "benchmarks" / "results" / "interval_kernel.json"
     if args.only_recheck and previous.is_file():  # the other sections kept from the last run
         old = json.loads(previous.read_text())
-        for key in ("rates", "car", "car_verdict"):
-            if key in old:
+        for key in ("rates", "car", "car_verdict", "budget", "start"):
+            if key in old and (key != "start" or args.no_start) and \
+                    (key != "car_verdict" or not args.car_verdict):
                 results[key] = old[key]
         results["kept_uptime"] = old.get("kept_uptime") or old.get("uptime", "?")
     duffing = (load_certificate(ROOT / "proofs" / "duffing_pd.cert.json"),
@@ -383,6 +390,7 @@ def main() -> None:
         results["start"] = start_cost()
     if not args.no_car_check and not args.only_recheck:
         results["car"] = car_check()
+    if not args.no_car_check and (not args.only_recheck or args.car_verdict):
         results["car_verdict"] = car_verdict()
     results["uptime_end"] = _uptime()
     write(results, args)
