@@ -274,11 +274,8 @@ def write(results, args):
              + (" --car-verdict" if args.car_verdict else "") + "`; "
              f"{os.cpu_count()} cores, shared by other jobs: `uptime` at the start "
              f"`{results['uptime']}`, at the end `{results['uptime_end']}`. "
-             + (" The boxes-per-second table, the car's T = 1000 s section"
-                + ("" if args.car_verdict else " and its check")
-                + (" and the start cost" if args.no_start else "")
-                + f" are from an earlier run (`uptime` then: `{results['kept_uptime']}`)."
-                if "kept_uptime" in results else "") + " "
+             + "".join(f" Section {k!r} kept from an earlier run (`uptime` then: `{u}`)."
+                       for k, u in results.get("kept", {}).items()) + " "
              f"delta 1e-3, {results.get('budget', args.budget):g} s per query and configuration "
              "in the boxes-per-second table. The default "
              "backend is `auto` (ivk where it accepts the query, codac otherwise).", "",
@@ -363,15 +360,20 @@ def main() -> None:
     runtime()  # compiled once (or loaded from the cache) before anything is timed
     z = sp.Symbol("z")
     get_backend("ivk").solve(Query((z,), (0.0,), (1.0,), (Constraint(z - 2, ">="),)))
-    results: dict = {"uptime": _uptime(), "rates": [], "budget": args.budget}
+    results: dict = {"uptime": _uptime(), "rates": [], "budget": args.budget, "kept": {}}
     previous = ROOT / "benchmarks" / "results" / "interval_kernel.json"
     if args.only_recheck and previous.is_file():  # the other sections kept from the last run
         old = json.loads(previous.read_text())
-        for key in ("rates", "car", "car_verdict", "budget", "start"):
+        when = old.get("measured", {})
+        results["kept"] = {}
+        for key in ("rates", "car", "car_verdict", "start"):
             if key in old and (key != "start" or args.no_start) and \
                     (key != "car_verdict" or not args.car_verdict):
                 results[key] = old[key]
-        results["kept_uptime"] = old.get("kept_uptime") or old.get("uptime", "?")
+                results["kept"][key] = when.get(key, old.get("uptime", "?"))
+        results["budget"] = old.get("budget", args.budget)
+    results["measured"] = {k: results["kept"].get(k, results["uptime"])
+                           for k in ("rates", "car", "car_verdict", "start", "recheck")}
     duffing = (load_certificate(ROOT / "proofs" / "duffing_pd.cert.json"),
                load_policy(ROOT / "proofs" / "duffing_pd.policy.json"))
     car = car_shrunk()
