@@ -100,3 +100,21 @@ def test_a_failed_build_is_not_retried(monkeypatch, tmp_path):
     assert K._aot_runtime() is None and len(calls) == 1
     assert K._aot_runtime() is None and len(calls) == 1
     assert "no C compiler" in next(tmp_path.glob("*.failed")).read_text()
+
+
+def test_first_use_says_it_compiles(monkeypatch, tmp_path, capsys):
+    import shutil
+
+    if not (shutil.which("cc") or shutil.which("gcc")):
+        pytest.skip("no C compiler: no ahead-of-time build is attempted here")
+    monkeypatch.setenv("FPL_VERIFY_CACHE", str(tmp_path))
+    monkeypatch.delenv("FPL_VERIFY_IVK", raising=False)
+
+    def stop(outdir, name):
+        raise RuntimeError("stopped by the test")
+
+    monkeypatch.setattr(K, "_compile_aot", stop)
+    assert K._aot_runtime() is None  # the JIT then
+    err = capsys.readouterr().err
+    assert "note: compiling the interval kernel once (about" in err, err
+    assert not list(tmp_path.glob(".ivk-build-*"))  # the build directory is removed
