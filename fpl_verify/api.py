@@ -542,7 +542,7 @@ def learn(problem: Problem | PathLike, *, basis: str | Basis | None = None,
           terms: str | Sequence[str | sp.Expr] | None = None, degree: int | None = None,
           seed: int = 0, max_iterations: int = 200, max_seconds: float = math.inf,
           samples: int = 10**6, searches: int = 8, iterations: int = 1000,
-          lam: float | None = None, verifier: str = "falsifier", backend: str = "codac",
+          lam: float | None = None, verifier: str = "falsifier", backend: str = "auto",
           method: str = "cegis", traces: int = 100, checkpoint: PathLike | None = None,
           resume: bool = False, progress: ProgressArg = False) -> LearnResult:
     """Learn a policy from the problem's MPC demonstrator.
@@ -765,7 +765,7 @@ class Verdict:
         return f"Verdict({self.verdict!r}, {_short(self.reason or self.summary())!r})"
 
 
-def check(policy: Policy | PathLike, *, backend: str = "codac", delta: float = 1e-3,
+def check(policy: Policy | PathLike, *, backend: str = "auto", delta: float = 1e-3,
           timeout: float = 300.0, lyapunov: str | sp.Expr | None = None, samples: int = 10**5,
           searches: int = 8, iterations: int = 1000, rounds: int = 4,
           method: str = "lyapunov", reach_seconds: float = 600.0, reach_step: float = 0.02,

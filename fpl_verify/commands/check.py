@@ -14,8 +14,10 @@ HELP = ("falsify, then prove a policy with a Lyapunov certificate (exit 0 VERIFI
 
 def configure(p) -> None:
     p.add_argument("policy", nargs="?", help="policy JSON file (omit to re-check --certificate)")
-    p.add_argument("--backend", default="codac", choices=["codac", "z3", "cvc5", "dreal", "ivk"],
-                   help="formal backend (default codac)")
+    p.add_argument("--backend", default=None,
+                   choices=["auto", "codac", "z3", "cvc5", "dreal", "ivk"],
+                   help="formal backend (default auto: ivk, codac where ivk refuses; with "
+                        "--certificate alone, as recheck chooses)")
     p.add_argument("--delta", type=float, default=1e-3,
                    help="box width of the interval search / dReal's delta (default 1e-3)")
     p.add_argument("--timeout", type=float, default=300.0,
@@ -76,9 +78,10 @@ def run(args) -> int:
             raise BadInput("give a POLICY file, or --certificate FILE to re-check a proof")
         from .recheck import report
 
-        return report([args.certificate], json_out=args.json, confirm=args.confirm)
+        return report([args.certificate], backend=args.backend, json_out=args.json,
+                      confirm=args.confirm)
     try:
-        v = api.check(args.policy, backend=args.backend, delta=args.delta,
+        v = api.check(args.policy, backend=args.backend or "auto", delta=args.delta,
                       timeout=args.timeout, lyapunov=args.lyapunov, samples=args.samples,
                       searches=args.searches, iterations=args.iterations, rounds=args.rounds,
                       method=args.method, reach_seconds=args.reach_seconds,

@@ -12,8 +12,8 @@ from pathlib import Path
 from ..basis import Policy
 from ..certificate import NOT_VERIFIED, VERIFIED, Certificate, load_certificate, policy_obligations
 from ..errors import BadInput, SolverFailure
+from ..solvers import recheck_backend
 from .scheduling import (
-    DEFAULT_BACKEND,
     DEFAULT_DELTA,
     DEFAULT_TIMEOUT,
     _failure_reason,
@@ -189,7 +189,7 @@ def recheck(path: str | os.PathLike, *, backend: str | None = None, delta: float
                              + ": the proof must be regenerated")
     try:
         checked = check_certificate(
-            cert, policy, backend=backend or cert.backend or DEFAULT_BACKEND,
+            cert, policy, backend=backend or recheck_backend(cert.backend),
             delta=delta or cert.delta or DEFAULT_DELTA,
             timeout=timeout or cert.timeout or DEFAULT_TIMEOUT, workers=workers, split=split,
             obligations=obls)

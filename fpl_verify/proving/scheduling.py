@@ -22,7 +22,7 @@ from ..certificate import (
 from ..errors import SolverFailure
 from ..solvers.query import CANDIDATE, UNKNOWN, UNSAT, Answer, Query
 
-DEFAULT_BACKEND = "codac"
+DEFAULT_BACKEND = "auto"  # ivk where it accepts the query, codac otherwise
 DEFAULT_DELTA = 1e-3
 DEFAULT_TIMEOUT = 300.0
 
@@ -158,7 +158,7 @@ def _work_split(backend: str, obls: Sequence[Obligation], workers: int | None,
 
 WORKER_GRACE = 15.0  # seconds past a query's timeout before its worker counts as stuck
 
-INTERVAL_BACKENDS = ("codac", "dreal", "ivk")  # they take a decrease query over the level shell
+INTERVAL_BACKENDS = ("codac", "dreal", "ivk", "auto")  # they take a decrease query over the level shell
 
 
 def _from_shell(answer: Answer, center: Sequence[float]) -> Answer:
@@ -334,7 +334,8 @@ def _solve_batch(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND, *,
             results[k] = ObligationResult(ob.kind, ob.name, UNKNOWN, backend, seconds,
                                           unknowns[0][1].reason, stats=stats)
         else:
-            results[k] = ObligationResult(ob.kind, ob.name, UNSAT, backend, seconds, stats=stats)
+            results[k] = ObligationResult(ob.kind, ob.name, UNSAT, "+".join(sorted(
+                {a.backend for _, a in pairs})), seconds, stats=stats)
     return [results[k] for k in range(len(obls))]
 
 

@@ -53,6 +53,7 @@ from ..certificate import (
     Certificate,
     ObligationResult,
 )
+from ..solvers.auto_backend import answered_by
 from ..solvers.query import CANDIDATE
 from .analysis import (
     closed_loop_equilibrium,
@@ -136,7 +137,8 @@ class VerificationResult:
     def summary(self) -> str:
         if self.verified:
             c = self.certificate
-            return (f"VERIFIED by {c.backend} (delta {c.delta:g}): {c.kind} V ({c.origin}), "
+            by = answered_by(r.backend for r in c.results) if c.backend == "auto" else ""
+            return (f"VERIFIED by {c.backend}{by} (delta {c.delta:g}): {c.kind} V ({c.origin}), "
                     f"c_in {c.c_in:.4g} < c_out {c.c_out:.4g}, eps {c.eps:.3g}, rate "
                     f"{c.rate:.3g}: every trace from I reaches G within T and never "
                     f"leaves X ({time_note(c)}); "
@@ -205,7 +207,8 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
 
     # The proportional decrease gives a short reach-time bound but costs exact solvers
     # dearly, and codac too past 3 states (measured on the car: 745k boxes against 540k).
-    proportional = backend in ("codac", "dreal") and policy.problem.n <= 3
+    proportional = backend in ("ivk", "auto") or (backend in ("codac", "dreal")
+                                                   and policy.problem.n <= 3)
     center = closed_loop_equilibrium(policy)
     if not is_equilibrium(policy, center):
         say(f"no closed-loop equilibrium found (|f| > 1e-9 at {_fmt(center)}); candidates "
@@ -315,6 +318,14 @@ def verify(policy: Policy, *, backend: str = DEFAULT_BACKEND, delta: float = DEF
             if last.verdict == VERIFIED:
                 return finish(VERIFIED, last, "")
             pool = np.vstack([_grow(pool, last), _slowest(policy, sol[0], center, rng, samples)])
+    if proportional and any("beyond the horizon" in a.reason for a in attempts):
+        from .bound_search import bound_search_attempt  # the bound itself minimised
+
+        checked = bound_search_attempt(policy, center, A_cl, pool, rng, samples, check,
+                                       dropped)
+        last = checked or last
+        if checked is not None and checked.verdict == VERIFIED:
+            return finish(VERIFIED, last, "")
     if last is None:
         reasons = "; ".join(f"{a.origin}: {a.reason}" for a in attempts[-3:])
         return finish(UNKNOWN_VERDICT, None, f"no quadratic certificate candidate survived "
