@@ -652,7 +652,8 @@ def _query_definedness(obls: Sequence[Obligation], proven: set) -> list[Obligati
 
 def _shell(cert: Certificate, xs, V):
     """For a quadratic V = (x - c)' P (x - c): (Vz(z) = V(c + z) as an exact homogeneous
-    quadratic, c as floats, R >= max |z_i| on {Vz = 1} proved in rationals), else None."""
+    quadratic, c as floats, R with R_i >= max |z_i| on {Vz = 1} proved in rationals, per
+    axis), else None."""
     if cert.center is None:
         return None
     zs = private_symbols("z", len(xs), real=True)  # (a file may name a state _z0)
@@ -672,9 +673,10 @@ def _shell(cert: Certificate, xs, V):
     mu = exact_value(0.999 * lam)
     if not (P - mu * sp.eye(n)).is_positive_definite:  # exact: z'Pz >= mu |z|^2
         return None
-    R = math.sqrt(1 / float(mu)) * (1 + 1e-9)
-    while exact_value(R) ** 2 * mu < 1:  # |z_i| <= |z| <= 1/sqrt(mu) <= R
-        R *= 1 + 1e-6
+    # |z_i| <= sqrt((P^-1)_ii) on {z'Pz = 1} (Cauchy-Schwarz in the P inner product):
+    # per axis, from the exact inverse, so that an elongated V gets a box, not a cube
+    Pinv = P.inv(method="LU")
+    R = tuple(_sqrt_bound(Pinv[i, i], up=True) for i in range(n))
     return Vz, tuple(float(c) for c in cs), zs, R, cs
 
 
@@ -713,9 +715,8 @@ def shell_decrease_query(shell, xs, B: Box, piece: Piece, c_in, c_out, eps, rate
     # expanded, so that s cancels in every polynomial term (one occurrence of s per term
     # is what keeps interval evaluation tight)
     cons.append(Constraint(sp.expand(lie / s + margin / s**2), ">"))
-    n = len(zs)
-    lo = (-R,) * n + (_sqrt_bound(c_in, up=False),)
-    hi = (R,) * n + (_sqrt_bound(c_out, up=True),)
+    lo = tuple(-r for r in R) + (_sqrt_bound(c_in, up=False),)
+    hi = tuple(R) + (_sqrt_bound(c_out, up=True),)
     return Query(tuple(zs) + (s,), lo, hi, tuple(cons), name + "[shell]")
 
 

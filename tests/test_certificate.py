@@ -241,3 +241,28 @@ def test_constants_past_the_double_range_inside_the_tool_are_never_unsat(duffing
     assert r.verdict != "VERIFIED"
     free = next(x for x in r.results if x.name == "decrease[u=free]")
     assert free.status != UNSAT, free
+
+
+def test_level_shell_box_is_per_axis_and_encloses_the_ellipsoid(duffing_problem, duffing_policy):
+    """The shell's z-box: |z_i| <= sqrt((P^-1)_ii) on {z'Pz = 1}, per axis (a long thin V
+    gets a box, not the cube of its largest semi-axis), and never smaller than that."""
+    from fractions import Fraction
+
+    P = np.array([[40.0, 11.5], [11.5, 3.5]])  # semi-axes about 0.15 and 3.6
+    cert = _cert(duffing_problem, P=P)
+    ob = next(o for o in policy_obligations(cert, duffing_policy) if o.kind == "decrease")
+    q = ob.shell_query
+    R = [float(h) for h in q.upper[:2]]
+    assert [float(v) for v in q.lower[:2]] == [-r for r in R]
+    Pinv = np.linalg.inv(P)
+    exact_inv = sp.Matrix([[Fraction(v) for v in row] for row in P]).inv()
+    for i in range(2):
+        assert sp.Rational(Fraction(R[i])) ** 2 >= exact_inv[i, i]  # encloses, exactly
+        assert R[i] < np.sqrt(Pinv[i, i]) * (1 + 1e-12)  # and tightly
+    assert R[0] < 0.5 * R[1]  # per axis: not the cube of the largest semi-axis
+    # points on the ellipsoid (the extreme ones included) lie in the box
+    L = np.linalg.cholesky(Pinv)
+    w = np.random.default_rng(0).normal(size=(2000, 2))
+    Z = (w / np.linalg.norm(w, axis=1)[:, None]) @ L.T
+    Z = np.vstack([Z, Pinv / np.sqrt(np.diag(Pinv))[:, None]])  # the maximisers of z_i
+    assert np.all(np.abs(Z) <= np.array(R) * (1 + 1e-12))
