@@ -344,18 +344,21 @@ class _Fail(Exception):
 
 def integrate(loop: ClosedLoop, lo: Sequence[float], hi: Sequence[float], *, goal: Box,
               domain: Box, horizon: float, settings: ReachSettings = ReachSettings(),
-              record: list | None = None) -> Flowpipe:
-    """Enclose every trace from the box [lo, hi] until the enclosure is inside ``goal``
-    (status REACHED) or it fails (left ``domain``, too wide, past ``horizon``).
+              record: list | None = None, target=None) -> Flowpipe:
+    """Enclose every trace from the box [lo, hi] until the enclosure is inside ``target``
+    (a :class:`fpl_verify.proving.flowpipe.Target`, default the box ``goal``; status
+    REACHED) or it fails (left ``domain``, too wide, past ``horizon``).
 
     ``record``, if given, receives one tuple per step: (t, t + h, enclosure of x(t+h)
     as (lo, hi), a priori enclosure over [t, t+h] as (lo, hi), kind) with kind
     "smooth" (a saturation region), "kink" (chord relaxation) or "lipschitz"."""
+    from .proving.flowpipe import Target
     from .solvers.rounding import upward
 
+    target = Target.box(goal) if target is None else target
     t0 = time.perf_counter()
     with upward():
-        return _integrate(loop, lo, hi, goal, domain, horizon, settings, t0, record)
+        return _integrate(loop, lo, hi, target, domain, horizon, settings, t0, record)
 
 
 def _apriori(c, f, X, h, Xd, n):
@@ -382,12 +385,29 @@ def _apriori(c, f, X, h, Xd, n):
     return None
 
 
-def _integrate(loop, lo, hi, goal, domain, horizon, settings, t0, record) -> Flowpipe:
+def _inside(c, target, G, X, C=None, B=None, r=None) -> bool:
+    """Whether the enclosure lies in the target: the box X (codac) inside a box target;
+    for an ellipsoid, X's hull or the Lohner form C + B r (point C, B; interval r)."""
+    if G is not None:
+        return X.is_subset(G)
+    n = X.size()
+    if target.contains_box([X[i].lb() for i in range(n)], [X[i].ub() for i in range(n)]):
+        return True
+    if C is None:
+        return False
+    return target.contains_form([C[i].lb() for i in range(n)], np.array(B),
+                                [r[i].lb() for i in range(n)], [r[i].ub() for i in range(n)])
+
+
+def _integrate(loop, lo, hi, target, domain, horizon, settings, t0, record) -> Flowpipe:
     import scipy.linalg
+
+    from .proving.flowpipe import BOX
 
     c = loop.c
     n = loop.n
-    G, Xd = _box_of(c, goal), _box_of(c, domain)
+    G = _iv(c, target.lo, target.hi) if target.kind == BOX else None
+    Xd = _box_of(c, domain)
     limit = settings.max_width * np.asarray(domain.width, float)
     x0 = _iv(c, lo, hi)
     C = c.IntervalVector([float(v) for v in x0.mid()])
@@ -407,7 +427,7 @@ def _integrate(loop, lo, hi, goal, domain, horizon, settings, t0, record) -> Flo
                         tuple(map(float, hull_hi)), time.perf_counter() - t0)
 
     X = C + Bi * r
-    if X.is_subset(G):
+    if _inside(c, target, G, x0):
         return done(REACHED)
     while True:
         if steps >= settings.max_steps or t >= horizon:
@@ -490,7 +510,7 @@ def _integrate(loop, lo, hi, goal, domain, horizon, settings, t0, record) -> Flo
         width = np.maximum(width, w)
         if np.any(w > limit):
             return done(BLEW_UP)
-        if X.is_subset(G):
+        if _inside(c, target, G, X, C, Q, r):
             return done(REACHED if t <= horizon else HORIZON)
         h = min(settings.step, 1.5 * h)
 
@@ -557,9 +577,10 @@ def choose_split(lo, hi, scale: np.ndarray, pipe: Flowpipe) -> int:
 
 def build_cover(loop: ClosedLoop, I: Box, goal: Box, domain: Box, horizon: float, *,
                 settings: ReachSettings = ReachSettings(), max_leaves: int = 4096,
-                max_seconds: float = 600.0, progress: Callable[[str], None] | None = None
-                ) -> tuple[Cover, str]:
-    """Bisect I until the flowpipe of every leaf reaches G (or a budget runs out).
+                max_seconds: float = 600.0, progress: Callable[[str], None] | None = None,
+                target=None) -> tuple[Cover, str]:
+    """Bisect I until the flowpipe of every leaf reaches the target (default the box
+    ``goal``; a :class:`fpl_verify.proving.flowpipe.Target`) or a budget runs out.
     Returns the cover (failed leaves included, when it did not succeed) and a reason
     ("" on success)."""
     scale = np.maximum(np.asarray(I.width, float), 1e-12)
@@ -573,7 +594,7 @@ def build_cover(loop: ClosedLoop, I: Box, goal: Box, domain: Box, horizon: float
         if time.monotonic() - t0 > max_seconds:
             raise _Fail(f"time budget {max_seconds:g} s spent")
         pipe = integrate(loop, lo, hi, goal=goal, domain=domain, horizon=horizon,
-                         settings=settings)
+                         settings=settings, target=target)
         count[0] += 1
         if pipe.reached:
             tree.append("L")
@@ -640,10 +661,11 @@ def _worker_init(policy, order) -> None:
     _LOOP = ClosedLoop.of(policy, order)
 
 
-def _worker_cover(lo, hi, goal, domain, horizon, settings, max_leaves, deadline):
+def _worker_cover(lo, hi, goal, domain, horizon, settings, max_leaves, deadline, target=None):
     I = Box(tuple(lo), tuple(hi))
     cover, why = build_cover(_LOOP, I, goal, domain, horizon, settings=settings,
-                             max_leaves=max_leaves, max_seconds=max(1.0, deadline - time.time()))
+                             max_leaves=max_leaves, max_seconds=max(1.0, deadline - time.time()),
+                             target=target)
     return cover, why
 
 
@@ -691,6 +713,7 @@ class ReachResult:
     order: int
     seconds: float
     proved_fraction: float = 0.0  # of I's volume, by the leaves proved
+    target: object = None  # the Target every leaf reached (None: the box G)
 
     @property
     def reach_time(self) -> float:
@@ -711,27 +734,34 @@ def time_text(reach_time: float, horizon: float) -> str:
 
 def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
           max_leaves: int = 4096, max_seconds: float = 600.0, workers: int | None = None,
-          progress: Callable[[str], None] | None = None) -> ReachResult:
-    """Search a cover of I whose every leaf's flowpipe reaches G (see the module doc).
+          progress: Callable[[str], None] | None = None, target=None) -> ReachResult:
+    """Search a cover of I whose every leaf's flowpipe reaches the target (default G, a
+    :class:`fpl_verify.proving.flowpipe.Target`; see the module doc). VERIFIED means
+    every trace from I reaches the target within the reach time <= T without leaving X
+    (the property itself only when the target lies in G).
     The integration runs in worker processes (one with ``workers=1``): a crash in codac
     is a SolverFailure, not the end of the caller."""
     import multiprocessing
     import os
 
+    from .proving.flowpipe import Target
+
     t0 = time.monotonic()
     pr = policy.problem
+    target = Target.box(pr.goal_set) if target is None else target
     from .definedness import policy_expressions
 
     reason = (refused_reason(policy_expressions(policy)) or piecewise_reason(policy)
               or divisors_reason(policy))
     if reason is not None:
-        return ReachResult(UNKNOWN, reason, None, settings, order, time.monotonic() - t0)
+        return ReachResult(UNKNOWN, reason, None, settings, order, time.monotonic() - t0,
+                           target=target)
     workers = workers or min(4, os.cpu_count() or 1)
     prefix, parts = presplit(pr.initial_set, 1 if workers == 1 else 4 * workers)
     deadline = time.time() + max_seconds
     per_part = max(1, max_leaves // len(parts))
-    args = [(lo, hi, pr.goal_set, pr.domain, float(pr.horizon), settings, per_part, deadline)
-            for lo, hi in parts]
+    args = [(lo, hi, pr.goal_set, pr.domain, float(pr.horizon), settings, per_part, deadline,
+             target) for lo, hi in parts]
     results = []
     if multiprocessing.current_process().daemon:  # may not start processes: here
         _worker_init(policy, order)
@@ -759,14 +789,14 @@ def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
     seconds = time.monotonic() - t0
     if why:
         return ReachResult(UNKNOWN, f"{why} ({frac:.1%} of I's volume proved)", None,
-                           settings, order, seconds, frac)
+                           settings, order, seconds, frac, target)
     late = [p for p in leaves if not p.time <= float(pr.horizon)]
     if late:  # integrate() stops at T, so this does not happen; never VERIFIED past T
         return ReachResult(NOT_VERIFIED, f"a leaf reaches G only at t = {late[0].time:.6g} s, "
                            f"after the horizon T = {pr.horizon:g} s", None, settings, order,
-                           seconds, frac)
+                           seconds, frac, target)
     return ReachResult(VERIFIED, "", Cover(tuple(tree), tuple(leaves)), settings, order,
-                       seconds, 1.0)
+                       seconds, 1.0, target)
 
 
 def certificate_dict(result: ReachResult, policy, policy_path, cert_path) -> dict:
@@ -776,6 +806,7 @@ def certificate_dict(result: ReachResult, policy, policy_path, cert_path) -> dic
 
     from . import __version__
     from .files import problem_to_dict, provenance, sha256_file, sha256_json
+    from .proving.flowpipe import Target
     from .solvers.rounding import import_codac
 
     assert result.verdict == VERIFIED and result.cover is not None
@@ -788,6 +819,7 @@ def certificate_dict(result: ReachResult, policy, policy_path, cert_path) -> dic
         "problem": {"sha256": sha256_json(problem_to_dict(policy.problem))},
         "states": [s.name for s in policy.problem.states],
         "settings": result.settings.to_json() | {"order": result.order},
+        "target": (result.target or Target.box(policy.problem.goal_set)).to_json(),
         "cover": {"tree": list(result.cover.tree), "leaves": len(result.cover.leaves)},
         "leaves": [{"time": p.time, "steps": p.steps, "seconds": round(p.seconds, 4)}
                    for p in result.cover.leaves],
@@ -799,15 +831,17 @@ def certificate_dict(result: ReachResult, policy, policy_path, cert_path) -> dic
     }
 
 
-def _recheck_leaf(lo, hi, goal, domain, horizon, settings):
+def _recheck_leaf(lo, hi, goal, domain, horizon, settings, target=None):
     return integrate(_LOOP, lo, hi, goal=goal, domain=domain, horizon=horizon,
-                     settings=settings)
+                     settings=settings, target=target)
 
 
 def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *,
-                  workers: int | None = None, timeout: float = 600.0) -> tuple[str, str, float]:
-    """Integrate every leaf of a recorded cover again: (verdict, reason, reach time).
-    Raises SolverFailure when ``timeout`` seconds pass first (no verdict)."""
+                  workers: int | None = None, timeout: float = 600.0,
+                  target=None) -> tuple[str, str, float]:
+    """Integrate every leaf of a recorded cover again into ``target`` (default the box
+    G): (verdict, reason, reach time). Raises SolverFailure when ``timeout`` seconds
+    pass first (no verdict)."""
     import multiprocessing
     import os
 
@@ -821,7 +855,8 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
     if reason is not None:
         return UNKNOWN, reason, 0.0
     boxes = leaves_of(tree, pr.initial_set.lo, pr.initial_set.hi)
-    args = [(lo, hi, pr.goal_set, pr.domain, float(pr.horizon), settings) for lo, hi in boxes]
+    args = [(lo, hi, pr.goal_set, pr.domain, float(pr.horizon), settings, target)
+            for lo, hi in boxes]
     workers = min(workers or min(4, os.cpu_count() or 1), len(args))
     deadline = time.monotonic() + timeout
     late = SolverFailure(f"the reach re-check ran out of time ({timeout:g} s, "

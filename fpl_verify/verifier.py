@@ -1438,6 +1438,7 @@ class ReachCertificateFile:
     settings: object  # reach.ReachSettings
     order: int
     leaves: int
+    target: object = None  # proving.flowpipe.Target; None: the box G (files without one)
 
 
 def load_reach_certificate(path: str | os.PathLike) -> ReachCertificateFile:
@@ -1470,7 +1471,10 @@ def load_reach_certificate(path: str | os.PathLike) -> ReachCertificateFile:
     if len(boxes) > reach.MAX_LEAVES:
         raise BadInput(f"the cover has {len(boxes)} leaves, more than {reach.MAX_LEAVES}",
                        file=name, path="$.cover.tree")
-    return ReachCertificateFile(d, policy, settings, order, len(boxes))
+    from .proving.flowpipe import target_of_file
+
+    target = target_of_file(d, policy.problem, name)
+    return ReachCertificateFile(d, policy, settings, order, len(boxes), target)
 
 
 def recheck_reach(path: str | os.PathLike, *, workers: int | None = None,
@@ -1485,7 +1489,12 @@ def recheck_reach(path: str | os.PathLike, *, workers: int | None = None,
         f = load_reach_certificate(path)
         verdict, reason, t = reach.recheck_cover(f.policy, f.data["cover"]["tree"], f.settings,
                                                  f.order, workers=workers,
-                                                 timeout=timeout or 600.0)
+                                                 timeout=timeout or 600.0, target=f.target)
+        if verdict == VERIFIED and f.target is not None \
+                and not f.target.inside_box(f.policy.problem.goal_set):
+            return RecheckResult(name, "UNKNOWN", time.perf_counter() - t0,
+                                 f"every trace reaches {f.target.describe()}, which is not "
+                                 "proven inside G by this file (a composite proof does that)")
         if verdict == VERIFIED:  # the recomputed time, never the file's reach_time
             reason = reach.time_text(t, f.policy.problem.horizon)
     except BadInput as exc:

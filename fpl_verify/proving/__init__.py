@@ -1,0 +1,1 @@
+"""The proving side: closed-loop analysis, candidates, obligations, certificates, flowpipes, regions of attraction."""
