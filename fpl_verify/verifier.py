@@ -1384,6 +1384,10 @@ def certified_policy(path: str | os.PathLike) -> Policy:
     """The policy a certificate file (Lyapunov or reach) proves, hashes checked."""
     if _format_of(path).startswith("fpl-verify/reach-certificate/"):
         return load_reach_certificate(path).policy
+    if _format_of(path).startswith("fpl-verify/composite/"):
+        from .proving.composite import load_composite
+
+        return load_composite(path).policy
     return load_bound(path)[1]
 
 
@@ -1412,7 +1416,7 @@ def bound_policy(path: str | os.PathLike, policy_path: str | None, policy_sha256
     if not ppath.is_file():
         raise BadInput(f"the policy file {policy_path!r} it proves is missing",
                        file=str(path), path="$.policy.path")
-    how = " --method reach" if method == "reach" else ""
+    how = f" --method {method}" if method != "lyapunov" else ""
     regen = f"the proof must be regenerated (fpl-verify check {ppath}{how} --certificate {path})"
     digest = sha256_file(ppath)
     if policy_sha256 != digest:
@@ -1513,6 +1517,11 @@ def recheck(path: str | os.PathLike, *, backend: str | None = None, delta: float
     name = str(path)
     if _format_of(path).startswith("fpl-verify/reach-certificate/"):
         return recheck_reach(path, workers=workers, timeout=timeout)
+    if _format_of(path).startswith("fpl-verify/composite/"):
+        from .proving.composite import recheck_composite
+
+        return recheck_composite(path, backend=backend, delta=delta, timeout=timeout,
+                                 workers=workers)
     try:
         cert, policy = load_bound(path)
     except BadInput as exc:
@@ -1564,6 +1573,9 @@ def _format_of(path: str | os.PathLike) -> str:
     return f if isinstance(f, str) else ""
 
 
+CERTIFICATE_KINDS = ("certificate", "reach-certificate", "composite")
+
+
 def certificate_files(targets: Sequence[str | os.PathLike]) -> list[Path]:
     """Certificate files among FILES|DIRS (a directory: its *.json files whose format is a
     certificate, recursively)."""
@@ -1578,12 +1590,12 @@ def certificate_files(targets: Sequence[str | os.PathLike]) -> list[Path]:
                     head = f.read_text(errors="replace")[:4096]
                 except OSError:
                     continue
-                if '"fpl-verify/certificate/' in head or '"fpl-verify/reach-certificate/' in head:
+                if any(f'"fpl-verify/{k}/' in head for k in CERTIFICATE_KINDS):
                     out.append(f)
                 else:
                     try:
                         if json.loads(f.read_text()).get("format", "").startswith(
-                                ("fpl-verify/certificate/", "fpl-verify/reach-certificate/")):
+                                tuple(f"fpl-verify/{k}/" for k in CERTIFICATE_KINDS)):
                             out.append(f)
                     except (ValueError, AttributeError, OSError):
                         continue

@@ -34,9 +34,11 @@ def configure(p) -> None:
                    help="falsifier adversarial iterations in total")
     p.add_argument("--rounds", type=int, default=4,
                    help="candidate certificates sent to the backend at most (default 4)")
-    p.add_argument("--method", default="lyapunov", choices=["lyapunov", "reach"],
+    p.add_argument("--method", default="lyapunov", choices=["lyapunov", "reach", "composite"],
                    help="lyapunov: a certificate V proved by --backend (default); reach: "
-                        "validated flowpipes (codac intervals) from a cover of I into G")
+                        "validated flowpipes (codac intervals) from a cover of I into G; "
+                        "composite: a region of attraction around the equilibrium (ivk) and "
+                        "flowpipes from a cover of I into it (budget --reach-seconds)")
     p.add_argument("--reach-seconds", type=float, default=600.0,
                    help="time budget of the reach cover search (default 600)")
     p.add_argument("--reach-step", type=float, default=0.02,
@@ -120,6 +122,8 @@ def run(args) -> int:
 
     if args.method == "reach":
         return _reach(args, policy, out, falsified, say)
+    if args.method == "composite":
+        return _composite(args, policy, out, falsified, say)
     say(f"formal verifier: backend {args.backend}, delta {args.delta:g}")
     r = verify(policy, backend=args.backend, delta=args.delta, timeout=args.timeout,
                V=args.lyapunov, rounds=args.rounds, seed=args.seed, log=say)
@@ -195,6 +199,34 @@ def _reach(args, policy, out: dict, falsified, say) -> int:
         print(json.dumps(out))
     else:
         print(text)
+    return code
+
+
+def _composite(args, policy, out: dict, falsified, say) -> int:
+    """The composite method (fpl_verify.proving.composite): Omega, then flowpipes into it."""
+    from ..errors import EXIT_INCONCLUSIVE, EXIT_OK
+    from ..files import write_json_atomic
+    from ..proving import composite
+
+    r = composite.prove(policy, timeout=args.timeout, seed=args.seed,
+                        max_seconds=args.reach_seconds, max_leaves=args.reach_boxes,
+                        settings=composite.reach.ReachSettings(step=args.reach_step),
+                        workers=args.workers, progress=say)
+    out["composite"] = r.to_json()
+    if r.verdict == "VERIFIED" and _contradicted(args, policy, out, say):
+        return _report_contradiction(args, out)
+    code, verdict, text = EXIT_OK, "VERIFIED", r.summary()
+    if r.verdict == "VERIFIED" and args.certificate:
+        write_json_atomic(args.certificate, composite.composite_dict(
+            r, policy, args.policy, args.certificate))
+        out["certificate"] = args.certificate
+        say(f"certificate written to {args.certificate}")
+    elif r.verdict != "VERIFIED":
+        verdict = "LIKELY CORRECT" if falsified is False else "UNKNOWN"
+        code, text = EXIT_INCONCLUSIVE, f"{verdict}: " + (
+            "the falsifier found no counterexample; " if falsified is False else "") + r.summary()
+    out.update(verdict=verdict, reason=r.reason)
+    print(json.dumps(out) if args.json else text)
     return code
 
 
