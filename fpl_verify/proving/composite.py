@@ -27,6 +27,7 @@ counterexamples).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from collections.abc import Callable
@@ -341,9 +342,12 @@ def prove(policy: Policy, *, backend: str = ROA_BACKEND, delta: float = 1e-3,
           timeout: float = 120.0, seed: int = 0, max_seconds: float = 600.0,
           max_leaves: int = 4096, settings: reach.ReachSettings = DEFAULT_SETTINGS,
           order: int = 4, workers: int | None = None, omega_share: float | None = None,
+          omega=None, roa_options: dict | None = None,
           progress: Callable[[str], None] | None = None) -> CompositeResult:
-    """Omega first (:func:`fpl_verify.proving.roa.find_roa`), then the cover of I into it
-    within T minus Omega's reach time. VERIFIED only as the module docstring says."""
+    """Omega first (:func:`fpl_verify.proving.roa.find_roa`, or ``omega``: a
+    RegionOfAttraction already found for this policy, whose obligations are proved again
+    here; ``roa_options``: more arguments of find_roa), then the cover of I into it within
+    T minus Omega's reach time. VERIFIED only as the module docstring says."""
     from . import roa as roa_mod
 
     say = progress or (lambda s: None)
@@ -355,8 +359,18 @@ def prove(policy: Policy, *, backend: str = ROA_BACKEND, delta: float = 1e-3,
         return CompositeResult(UNKNOWN_VERDICT, reason, seconds=time.monotonic() - t0)
     T = float(pr.horizon)
     share = roa_mod.TIME_SHARE if omega_share is None else omega_share
-    omega = roa_mod.find_roa(policy, backend=backend, delta=delta, timeout=timeout, seed=seed,
-                             max_time=share * T, log=say)
+    if omega is None:
+        omega = roa_mod.find_roa(policy, backend=backend, delta=delta, timeout=timeout,
+                                 seed=seed, max_time=share * T, log=say,
+                                 **(roa_options or {}))
+    elif omega.verified:  # given: proved again for this policy, never trusted
+        again = check_roa(omega.certificate, policy, backend=backend, delta=delta,
+                          timeout=timeout, workers=workers)
+        if roa_verdict(again, policy) != VERIFIED:
+            omega = roa_mod.RegionOfAttraction(roa_verdict(again, policy), None,
+                                               "the given Omega does not hold for this policy")
+        else:
+            omega = dataclasses.replace(omega, certificate=again)
     if not omega.verified:
         return CompositeResult(omega.verdict if omega.verdict != VERIFIED else UNKNOWN_VERDICT,
                                f"no region of attraction proven: {omega.reason}", omega,

@@ -381,8 +381,8 @@ def timed_level(policy: Policy, shape: Shape, limit: float, rng: np.random.Gener
 def find_roa(policy: Policy, *, backend: str = ROA_BACKEND, delta: float = 1e-3,
              timeout: float = 120.0, seed: int = 0, samples: int = 20000, steps: int = 5,
              shapes: int = 2, max_time: float | None = None, proportional: bool = True,
-             workers: int | None = None, log: Callable[[str], None] | None = None,
-             ) -> RegionOfAttraction:
+             workers: int | None = None, scales: Sequence[float] = SDP_SCALES,
+             log: Callable[[str], None] | None = None) -> RegionOfAttraction:
     """A proven Omega, as useful to flowpipes from I as the candidates allow.
 
     For every candidate shape: the sampled bracket (V' < 0 on the annulus samples, the box
@@ -411,7 +411,7 @@ def find_roa(policy: Policy, *, backend: str = ROA_BACKEND, delta: float = 1e-3,
     if not np.all(np.isfinite(A_cl)) or np.max(np.linalg.eigvals(A_cl).real) >= 0:
         return done(UNKNOWN_VERDICT, reason=f"the closed loop's linearisation at "
                     f"{_fmt(center)} is not Hurwitz (or not finite): no quadratic V from it")
-    found = candidate_shapes(policy, center, A_cl, rng, samples, log=say)
+    found = candidate_shapes(policy, center, A_cl, rng, samples, scales, log=say)
     traces = simulate_from_initial(policy, rng)
     ranked = []
     for shape in found:
