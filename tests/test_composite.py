@@ -148,6 +148,18 @@ def test_on_a_budget_the_composite_proof_is_unknown_with_the_fraction_and_the_ce
     assert np.isclose(proved / np.prod(POLICY.problem.initial_set.width), r.fraction)
 
 
+def test_the_loop_verifier_hands_the_unproven_cells_to_the_learner():
+    v = composite.CompositeLoopVerifier(max_seconds=6, workers=1, roa_options=QUICK)
+    out = v(POLICY, seed=0)
+    assert not out.accepted and out.kind == "abstract" and out.traces
+    I = POLICY.problem.initial_set
+    assert all(t.shape == (1, 2) and I.contains(t)[0] for t in out.traces)
+    assert 0 <= out.detail["proved_fraction"] < 1
+    away = dataclasses.replace(POLICY, theta=POLICY.theta * 0.1)  # no Omega: I's states
+    out = v(away, seed=0)
+    assert not out.accepted and out.traces
+
+
 # --- the composite file --------------------------------------------------------------------
 
 

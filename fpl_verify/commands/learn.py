@@ -25,7 +25,9 @@ def configure(p) -> None:
     p.add_argument("--searches", type=int, default=8, help="adversarial searches per candidate")
     p.add_argument("--iterations", type=int, default=1000, help="adversarial iterations in total")
     p.add_argument("--lam", type=float, default=None, help="lambda of U_lambda (default: problem's)")
-    p.add_argument("--verifier", choices=["falsifier", "formal"], default="falsifier")
+    p.add_argument("--verifier", choices=["falsifier", "formal", "composite"],
+                   default="falsifier", help="composite: Omega and flowpipes into it; the "
+                   "unproven cells of I are the witness states (300 s per candidate)")
     p.add_argument("--backend", default="codac", help="formal verifier backend")
     p.add_argument("--method", choices=["cegis", "regression"], default="cegis")
     p.add_argument("--traces", type=int, default=100, help="MPC traces for --method regression")
@@ -89,6 +91,10 @@ def run(args) -> int:
         from ..verifier import FormalLoopVerifier
 
         verifier = FormalLoopVerifier(backend=args.backend, falsifier=falsifier)
+    elif args.verifier == "composite":
+        from ..proving.composite import CompositeLoopVerifier
+
+        verifier = CompositeLoopVerifier(falsifier=falsifier)
     checkpoint = Path(args.checkpoint or f"{args.output}.ckpt.json")
     settings = {"samples": args.samples, "searches": args.searches, "verifier": args.verifier,
                 "lambda": demonstrator.lam}
@@ -122,7 +128,7 @@ def run(args) -> int:
         summary["policy"] = args.output
     # what a SUCCESS established, said once: with the formal verifier the reason is its
     # "VERIFIED by ...: ... within T ... (proves G within ... s, the horizon T is ... s)"
-    success = "SUCCESS" if args.verifier == "formal" else \
+    success = "SUCCESS" if args.verifier in ("formal", "composite") else \
         "SUCCESS: likely correct (the falsifier found no counterexample)"
     verdict = {"SUCCESS": success, "FAIL": "FAIL", "BUDGET": "STOPPED"}[r.outcome]
     if r.outcome == SUCCESS and r.policy is not None:

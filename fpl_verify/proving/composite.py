@@ -216,7 +216,7 @@ def cover_into(policy: Policy, target: Target, *, horizon: float,
             if time.monotonic() > deadline:
                 why = f"time budget {max_seconds:g} s spent"
                 break
-            k, lo, hi = queue.pop(0)
+            k, lo, hi = queue.pop()  # depth first: proven cells early
             why = result(k, lo, hi, _cell(*args(lo, hi)))
     else:
         from ..solvers.workers import WorkerError, WorkerLost, Workers, WorkerTimeout
@@ -227,7 +227,7 @@ def cover_into(policy: Policy, target: Target, *, horizon: float,
                          what="composite worker") as pool:
                 while (queue or flying) and not why:
                     while pool.idle and queue and time.monotonic() < deadline:
-                        k, lo, hi = queue.pop(0)
+                        k, lo, hi = queue.pop()  # depth first
                         flying[k] = (lo, hi)
                         pool.submit(_cell, args(lo, hi), tag=k)
                     if not flying:
@@ -548,3 +548,49 @@ def recheck_composite(path: str | os.PathLike, *, backend: str | None = None,
         return out("REFUSED", str(exc))
     except SolverFailure as exc:
         return out("SOLVER FAILURE", str(exc))
+
+
+# --- in the learning loop -----------------------------------------------------------------------
+
+
+class CompositeLoopVerifier:
+    """The composite proof as the loop's verifier (``fpl-verify learn --verifier
+    composite``): accepts a candidate only when it is VERIFIED; otherwise the centres of the
+    unproven cells of I (the verifier's abstract counterexamples, at most ``cells``) are
+    the states the loop looks for witnesses in, with the falsifier's real traces when it
+    finds any."""
+
+    name = "composite"
+
+    def __init__(self, *, falsifier=None, max_seconds: float = 300.0, cells: int = 20,
+                 workers: int | None = None, roa_options: dict | None = None):
+        self.falsifier, self.max_seconds = falsifier, max_seconds
+        self.cells, self.workers, self.roa_options = cells, workers, roa_options
+
+    def __call__(self, policy: Policy, *, seed: int):
+        from ..loop import VerifierVerdict, _trace_step, trace_at_step
+
+        t0 = time.perf_counter()
+        r = prove(policy, seed=seed % (2**32), max_seconds=self.max_seconds,
+                  workers=self.workers, roa_options=self.roa_options)
+        if r.verdict == VERIFIED:
+            return VerifierVerdict(True, r.summary(), seconds=time.perf_counter() - t0,
+                                   detail={"verdict": r.verdict})
+        states = r.unproven_states(self.cells)
+        if not len(states) and r.omega is not None and not r.omega.verified:
+            # no Omega: I's centre and corners are where the loop looks
+            I = policy.problem.initial_set
+            states = np.vstack([I.center[None], I.corners()[: self.cells - 1]])
+        traces = [np.asarray(p, float)[None, :] for p in states]
+        note = r.summary()
+        if self.falsifier is not None:
+            fv = self.falsifier(policy, seed=seed)
+            if not fv.accepted:
+                problem = policy.problem
+                traces += [trace_at_step(t, _trace_step(problem), problem.mpc.step)
+                           for t in fv.traces]
+                note += f"; falsifier: {fv.summary}"
+        return VerifierVerdict(False, note, tuple(traces), "abstract",
+                               time.perf_counter() - t0,
+                               {"verdict": r.verdict, "proved_fraction": r.fraction,
+                                "abstract_points": len(states)})
