@@ -561,4 +561,6 @@ def load_any(path: str | os.PathLike) -> tuple[str, object]:
         return "certificate", obj
     if isinstance(fmt, str) and fmt.startswith("fpl-verify/reach-certificate/"):
         return "reach certificate", obj
+    if isinstance(fmt, str) and fmt.startswith("fpl-verify/composite/"):
+        return "composite certificate", obj
     raise BadInput(f"unknown format {str(fmt)[:60]!r}", file=str(path), path="$.format")

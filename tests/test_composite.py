@@ -299,6 +299,17 @@ def test_recheck_command_takes_composite_files(proof, capsys):
     assert "VERIFIED" in capsys.readouterr().out
 
 
+def test_validate_reads_a_composite_file_without_proving(proof, capsys):
+    from fpl_verify.cli import main
+
+    _, path, d, _ = proof
+    assert main(["validate", str(path)]) == 0
+    assert f"{len(d['leaves'])} boxes" in capsys.readouterr().out
+    bad = path.with_name("bad.json")
+    bad.write_text(json.dumps(d | {"target": d["target"] | {"level": 1.0}}))
+    assert main(["validate", str(bad)]) == 3
+
+
 @pytest.mark.slow
 def test_check_method_composite_writes_a_certificate_that_rechecks(tmp_path, capsys):
     from fpl_verify.cli import main

@@ -30,6 +30,16 @@ def run(args) -> int:
             print(f"{args.file}: valid reach certificate: a cover of I by {f.leaves} boxes "
                   f"(re-check it with fpl-verify recheck)")
         return 0
+    if kind == "composite certificate":
+        from ..proving.composite import load_composite
+
+        f = load_composite(args.file)
+        leaves = len(f.data["cover"]["tree"]) // 2 + 1
+        summary = {"file": args.file, "kind": kind, "leaves": leaves, "level": f.omega.c_out}
+        print(json.dumps(summary) if args.json else
+              f"{args.file}: valid composite certificate: Omega = {{V <= {f.omega.c_out:.4g}}} "
+              f"and a cover of I by {leaves} boxes (re-check it with fpl-verify recheck)")
+        return 0
     if kind == "certificate":
         from ..certificate import load_certificate
 
