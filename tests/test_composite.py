@@ -105,6 +105,22 @@ def test_omega_must_surround_an_equilibrium_inside_G(omega):
     assert any(r.kind == "goal" and r.status == "candidate" for r in checked.results)
 
 
+def test_an_omega_outside_its_box_proves_nothing_and_is_refused(omega):
+    """Every obligation holds vacuously when the ellipsoid misses B (no face point, no
+    annulus point in B): the composite proof must not take it (centre inside B, checked)."""
+    cert = omega.certificate
+    far = Certificate.quadratic(cert.states, cert.P, (2.5, 2.5), cert.box, cert.c_in * 0.01,
+                                cert.c_out * 0.01, cert.eps, "far", cert.rate)
+    assert not np.any(cert.box.contains(np.array([[2.5, 2.5]])))
+    checked = roa.check_roa(far, POLICY)
+    assert roa.roa_verdict(checked, POLICY) == VERIFIED  # vacuous: why the shape is checked
+    assert "center" in composite.omega_shape_reason(checked)
+    given = roa.RegionOfAttraction(VERIFIED, checked)
+    r = composite.prove(_with_I(POLICY, Box((2.4, 2.4), (2.45, 2.45))), omega=given, workers=1,
+                        max_seconds=5)
+    assert r.verdict != VERIFIED and "center" in r.reason
+
+
 ROA_WRONG = [c for c in WRONG if c[3] in ("wall", "goal", "decrease")]
 
 
