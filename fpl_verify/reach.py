@@ -714,6 +714,9 @@ class ReachResult:
     seconds: float
     proved_fraction: float = 0.0  # of I's volume, by the leaves proved
     target: object = None  # the Target every leaf reached (None: the box G)
+    engine: str = "codac"  # or "taylor<p>" (fpl_verify.proving.flowpipe)
+    splits: tuple = ()  # taylor: per leaf of the cover, its split tree
+    failures: tuple = ()  # taylor, not VERIFIED: (lo, hi, why, hull) of the cells not proved
 
     @property
     def reach_time(self) -> float:
@@ -734,13 +737,25 @@ def time_text(reach_time: float, horizon: float) -> str:
 
 def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
           max_leaves: int = 4096, max_seconds: float = 600.0, workers: int | None = None,
-          progress: Callable[[str], None] | None = None, target=None) -> ReachResult:
+          progress: Callable[[str], None] | None = None, target=None,
+          engine: str = "codac") -> ReachResult:
     """Search a cover of I whose every leaf's flowpipe reaches the target (default G, a
     :class:`fpl_verify.proving.flowpipe.Target`; see the module doc). VERIFIED means
     every trace from I reaches the target within the reach time <= T without leaving X
     (the property itself only when the target lies in G).
     The integration runs in worker processes (one with ``workers=1``): a crash in codac
-    is a SolverFailure, not the end of the caller."""
+    is a SolverFailure, not the end of the caller. ``engine`` "taylor<p>": the compiled
+    validated Taylor engine of order p (:func:`fpl_verify.proving.flowpipe.prove`, its
+    own settings unless ``settings`` is a TaylorSettings)."""
+    if engine != "codac":
+        from .proving import flowpipe
+
+        order = flowpipe.engine_order(engine)
+        st = settings if isinstance(settings, flowpipe.TaylorSettings) \
+            else flowpipe.TaylorSettings(order=order)
+        return flowpipe.prove(policy, settings=st, max_leaves=max_leaves,
+                              max_seconds=max_seconds, workers=workers, progress=progress,
+                              target=target)
     import multiprocessing
     import os
 
@@ -813,6 +828,24 @@ def certificate_dict(result: ReachResult, policy, policy_path, cert_path) -> dic
     rel = os.path.relpath(Path(policy_path).resolve(), Path(cert_path).resolve().parent)
     codac = import_codac()
     version = getattr(getattr(codac, "version", None), "__version__", "") or "unknown"
+    if result.engine != "codac":  # the compiled Taylor engine: its settings and split trees
+        return {
+            "format": REACH_FORMAT,
+            "policy": {"path": rel, "sha256": sha256_file(policy_path)},
+            "problem": {"sha256": sha256_json(problem_to_dict(policy.problem))},
+            "states": [s.name for s in policy.problem.states],
+            "engine": result.engine,
+            "settings": result.settings.to_json(),
+            "target": (result.target or Target.box(policy.problem.goal_set)).to_json(),
+            "cover": {"tree": list(result.cover.tree), "leaves": len(result.cover.leaves)},
+            "leaves": [{"time": p.time, "steps": p.steps, "splits": list(t)}
+                       for p, t in zip(result.cover.leaves, result.splits)],
+            "verdict": VERIFIED,
+            "reach_time": result.reach_time,
+            "seconds": round(result.seconds, 3),
+            "solver": {"backend": "fpl-verify " + result.engine, "version": __version__},
+            "provenance": provenance(tool=f"fpl-verify {__version__}"),
+        }
     return {
         "format": REACH_FORMAT,
         "policy": {"path": rel, "sha256": sha256_file(policy_path)},
@@ -838,10 +871,16 @@ def _recheck_leaf(lo, hi, goal, domain, horizon, settings, target=None):
 
 def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *,
                   workers: int | None = None, timeout: float = 600.0,
-                  target=None) -> tuple[str, str, float]:
+                  target=None, splits=None) -> tuple[str, str, float]:
     """Integrate every leaf of a recorded cover again into ``target`` (default the box
     G): (verdict, reason, reach time). Raises SolverFailure when ``timeout`` seconds
-    pass first (no verdict)."""
+    pass first (no verdict). With TaylorSettings (a file that names its engine): the
+    compiled engine replays the leaves' ``splits`` trees."""
+    from .proving import flowpipe
+
+    if isinstance(settings, flowpipe.TaylorSettings):
+        return flowpipe.recheck(policy, tree, splits or (), settings, target=target,
+                                workers=workers, timeout=timeout)
     import multiprocessing
     import os
 
@@ -899,6 +938,60 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
                 f"[{', '.join(f'{v:.6g}' for v in p.lo)}] .. [{', '.join(f'{v:.6g}' for v in p.hi)}]"
                 f": {p.status} at t = {p.time:.4g}", 0.0)
     return VERIFIED, "", max(p.time for p in pipes)
+
+
+def settings_of_file(d: dict, name: str):
+    """(settings, order) a reach certificate records: TaylorSettings when it names its
+    engine ("taylor<p>"), else the codac engine's ReachSettings; BadInput if malformed."""
+    from .errors import BadInput
+    from .proving import flowpipe
+
+    st = dict(d["settings"])
+    if "engine" in d:
+        try:
+            order = flowpipe.engine_order(d["engine"])
+            s = flowpipe.TaylorSettings.from_json(st)
+        except (ValueError, TypeError) as exc:
+            raise BadInput(f"the engine or its settings are invalid: {exc}", file=name,
+                           path="$.settings") from None
+        if s.order != order:
+            raise BadInput(f"the engine {d['engine']} and settings.order {s.order} differ",
+                           file=name, path="$.settings.order")
+        return s, order
+    order = int(st.pop("order"))
+    if st["kink_step"] > st["step"] or st["min_step"] > st["kink_step"]:
+        raise BadInput("the steps must satisfy min_step <= kink_step <= step", file=name,
+                       path="$.settings")
+    try:
+        return ReachSettings(**st), order
+    except TypeError as exc:
+        raise BadInput(f"settings of another engine without an engine field: {exc}", file=name,
+                       path="$.settings") from None
+
+
+def splits_of_file(d: dict, leaves: int, name: str):
+    """The split tree of every leaf (compiled engine's files; None for the codac engine's),
+    BadInput if missing or malformed."""
+    from .errors import BadInput
+    from .proving import flowpipe
+
+    if "engine" not in d:
+        return None
+    recs = d.get("leaves")
+    if not isinstance(recs, list) or len(recs) != leaves:
+        raise BadInput(f"the file records {len(recs) if isinstance(recs, list) else 'no'} "
+                       f"leaves, the cover has {leaves}", file=name, path="$.leaves")
+    out, total = [], 0
+    for i, r in enumerate(recs):
+        try:
+            out.append(flowpipe.parse_splits(r.get("splits"), f"split tree of leaf {i}"))
+        except (ValueError, TypeError, AttributeError) as exc:
+            raise BadInput(f"{exc}", file=name, path=f"$.leaves[{i}].splits") from None
+        total += len(out[-1])
+        if total > flowpipe.MAX_NODES:
+            raise BadInput(f"the split trees have more than {flowpipe.MAX_NODES} nodes",
+                           file=name, path="$.leaves")
+    return out
 
 
 def _recheck_leaves(chunk):

@@ -1456,12 +1456,7 @@ def load_reach_certificate(path: str | os.PathLike) -> ReachCertificateFile:
     if d["states"] != names:
         raise BadInput(f"the certificate's states {d['states']} are not the problem's "
                        f"{names}", file=name, path="$.states")
-    st = dict(d["settings"])
-    order = int(st.pop("order"))
-    if st["kink_step"] > st["step"] or st["min_step"] > st["kink_step"]:
-        raise BadInput("the steps must satisfy min_step <= kink_step <= step", file=name,
-                       path="$.settings")
-    settings = reach.ReachSettings(**st)
+    settings, order = reach.settings_of_file(d, name)
     I = policy.problem.initial_set
     try:
         boxes = reach.leaves_of(d["cover"]["tree"], I.lo, I.hi)
@@ -1489,7 +1484,9 @@ def recheck_reach(path: str | os.PathLike, *, workers: int | None = None,
         f = load_reach_certificate(path)
         verdict, reason, t = reach.recheck_cover(f.policy, f.data["cover"]["tree"], f.settings,
                                                  f.order, workers=workers,
-                                                 timeout=timeout or 600.0, target=f.target)
+                                                 timeout=timeout or 600.0, target=f.target,
+                                                 splits=reach.splits_of_file(f.data, f.leaves,
+                                                                             name))
         if verdict == VERIFIED and f.target is not None \
                 and not f.target.inside_box(f.policy.problem.goal_set):
             return RecheckResult(name, "UNKNOWN", time.perf_counter() - t0,

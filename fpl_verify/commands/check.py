@@ -41,6 +41,10 @@ def configure(p) -> None:
                    help="time budget of the reach cover search (default 600)")
     p.add_argument("--reach-step", type=float, default=0.02,
                    help="initial integration step of the reach method (default 0.02)")
+    p.add_argument("--reach-engine", default="taylor4",
+                   choices=["taylor3", "taylor4", "taylor5", "taylor6", "codac"],
+                   help="taylor<p>: the compiled validated Taylor integrator of order p "
+                        "(default taylor4); codac: the original engine (with --reach-step)")
     p.add_argument("--reach-boxes", type=int, default=4096,
                    help="most boxes in the reach cover of I (default 4096)")
     p.add_argument("--workers", type=int, default=None,
@@ -166,7 +170,8 @@ def _reach(args, policy, out: dict, falsified, say) -> int:
     say(f"reach: validated flowpipes from a cover of I (step {args.reach_step:g}, budget "
         f"{args.reach_seconds:g} s, at most {args.reach_boxes} boxes)")
     r = reach.prove(policy, settings=settings, max_seconds=args.reach_seconds,
-                    max_leaves=args.reach_boxes, workers=args.workers, progress=say)
+                    max_leaves=args.reach_boxes, workers=args.workers, progress=say,
+                    engine=args.reach_engine)
     out["reach"] = {"verdict": r.verdict, "reason": r.reason, "seconds": round(r.seconds, 3),
                     "proved_fraction": r.proved_fraction,
                     "boxes": len(r.cover.leaves) if r.cover else None,
