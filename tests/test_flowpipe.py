@@ -156,3 +156,209 @@ def test_a_reach_certificate_records_its_target_and_an_ellipsoid_one_is_not_the_
     cert.write_text(json.dumps(out))
     rr = recheck(cert, workers=1)
     assert rr.verdict != "VERIFIED", rr
+
+
+# --- the compiled validated Taylor engine ----------------------------------------------------
+
+from scipy.integrate import solve_ivp  # noqa: E402
+
+from fpl_verify.proving import flowpipe as fp  # noqa: E402
+
+
+def _flow_record(policy, lo, hi, settings=None, horizon=None, target=None):
+    pr = policy.problem
+    st = settings or fp.TaylorSettings()
+    loop = fp.TaylorLoop.of(policy, st.order)
+    sets = fp.Sets.of_boxes([(lo, hi)], st.step)
+    status, kinds, rec = fp.flow(loop, sets, st, target or Target.box(pr.goal_set), pr.domain,
+                                 float(horizon or pr.horizon), may_split=[False], record=4000)
+    r = rec[0]
+    return int(status[0]), kinds[0], r[~np.isnan(r[:, 0])]
+
+
+def _assert_contains(policy, lo, hi, rows, n_points=25, seed=0, tol=1e-9):
+    """DOP853 (rtol 1e-12) traces from random points and the corners of [lo, hi] lie in
+    the enclosure at every step end."""
+    from fpl_verify.verifier import closed_loop_rhs
+
+    f = closed_loop_rhs(policy)
+    n = len(lo)
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    rng = np.random.default_rng(seed)
+    corners = np.array(np.meshgrid(*zip(lo, hi))).reshape(n, -1).T
+    starts = np.vstack([corners, lo + rng.random((n_points, n)) * (hi - lo)])
+    times = rows[:, 0]
+    for x0 in starts:
+        sol = solve_ivp(lambda t, x: f(x[None, :])[0], (0.0, times[-1]), x0, t_eval=times,
+                        method="DOP853", rtol=1e-12, atol=1e-12)
+        xs = sol.y.T
+        assert xs.shape[0] == len(times)
+        below = xs < rows[:, 1:1 + n] - tol
+        above = xs > rows[:, 1 + n:1 + 2 * n] + tol
+        assert not (below.any() or above.any()), (x0, np.argwhere(below | above)[:3])
+
+
+def test_taylor_enclosures_hold_duffing_traces_through_saturation_and_its_kinks(examples_dir):
+    from fpl_verify.files import load_policy
+
+    policy = load_policy(examples_dir.parent / "proofs" / "duffing.policy.json")
+    lo, hi = [-0.9375, 0.25], [-0.875, 0.5]
+    status, kinds, rows = _flow_record(policy, lo, hi)
+    assert status == fp.REACHED and kinds[0] > 0 and kinds[1] > 0, (status, kinds)
+    modes = set(rows[:, -1].astype(int))
+    assert -1 in modes and len(modes) >= 3  # kinks and two saturation modes at least
+    _assert_contains(policy, lo, hi, rows)
+
+
+@pytest.mark.parametrize("name, x, r, horizon", [
+    ("car", [0.6, 0.6, 0.3, 0.05], 0.01, 2.5),
+    ("ducted_fan", [0.4, 0.1, 0.1, 0.1, 0.1], 0.005, 1.0),
+])
+def test_taylor_enclosures_hold_the_learned_policies_traces(examples_dir, name, x, r, horizon):
+    from fpl_verify.files import load_policy
+
+    policy = load_policy(examples_dir / f"{name}.learned.policy.json")
+    x = np.asarray(x)
+    status, kinds, rows = _flow_record(policy, x - r, x + r, horizon=horizon)
+    assert len(rows) >= 5, (status, kinds)
+    _assert_contains(policy, x - r, x + r, rows, n_points=12)
+
+
+def _linear_problem(tmp_path):
+    from fpl_verify.files import load_problem
+
+    d = {"format": "fpl-verify/problem/1", "name": "linear", "states": ["x", "y"],
+         "inputs": ["u"], "dynamics": {"x": "-0.5*x + 2*y", "y": "-2*x - 0.5*y + u"},
+         "domain": {"lo": [-5, -5], "hi": [5, 5]}, "input_box": {"lo": [-100], "hi": [100]},
+         "initial_set": {"lo": [0.5, 0.5], "hi": [1, 1]},
+         "goal_set": {"lo": [-0.05, -0.05], "hi": [0.05, 0.05]}, "horizon": 10,
+         "mpc": {"stage_weights": [1, 1, 1], "terminal_weights": [1, 1], "step": 0.2,
+                 "horizon": 10}, "basis": "affine"}
+    (tmp_path / "linear.json").write_text(json.dumps(d))
+    return load_problem(tmp_path / "linear.json")
+
+
+def test_taylor_enclosures_contain_the_exact_flow_of_a_linear_ode(tmp_path):
+    """x' = A x (u = 0 inside its bounds): the flow is exp(A t), applied to the corners and
+    random points of the start box (a box's image is the parallelepiped of its corners)."""
+    from scipy.linalg import expm
+
+    pr = _linear_problem(tmp_path)
+    policy = Policy(pr, Basis.affine(pr), np.zeros((1, 3)))
+    A = np.array([[-0.5, 2.0], [-2.0, -0.5]])
+    lo, hi = np.array([0.5, 0.5]), np.array([1.0, 1.0])
+    status, kinds, rows = _flow_record(policy, lo, hi)
+    assert status == fp.REACHED and kinds[1] == 0
+    rng = np.random.default_rng(2)
+    pts = np.vstack([np.array(np.meshgrid(*zip(lo, hi))).reshape(2, -1).T,
+                     lo + rng.random((30, 2)) * (hi - lo)])
+    for row in rows:
+        xs = pts @ expm(A * row[0]).T
+        assert np.all(xs >= row[1:3] - 1e-12) and np.all(xs <= row[3:5] + 1e-12), row[0]
+    # and the enclosure is tight: the exact image's hull within a small margin
+    last = rows[-1]
+    xs = pts @ expm(A * last[0]).T
+    assert np.all(last[3:5] - last[1:3] <= (xs.max(0) - xs.min(0)) + 1e-3)
+
+
+def _small_duffing_files(tmp_path, duffing_problem, theta=THETA, I=((0.3, 0.3), (0.4, 0.4))):
+    from pathlib import Path
+
+    from fpl_verify.files import save_policy
+
+    root = Path(__file__).resolve().parents[1]
+    I = Box(*I)
+    problem = dataclasses.replace(duffing_problem, initial_set=I)
+    policy = Policy(problem, Basis.affine(problem), np.asarray(theta, float))
+    d = json.loads((root / "examples" / "duffing.json").read_text())
+    d["initial_set"] = {"lo": list(I.lo), "hi": list(I.hi)}
+    (tmp_path / "duffing.json").write_text(json.dumps(d))
+    pp = tmp_path / "p.policy.json"
+    save_policy(policy, pp, problem_ref=tmp_path / "duffing.json")
+    return policy, pp
+
+
+@pytest.fixture
+def taylor_cert(tmp_path, duffing_problem):
+    from fpl_verify.files import load_policy
+
+    _, pp = _small_duffing_files(tmp_path, duffing_problem, I=((0.0, 0.0), (1.0, 1.0)))
+    policy = load_policy(pp)
+    r = reach.prove(policy, engine="taylor4", workers=1, max_seconds=120, max_leaves=20000)
+    assert r.verdict == reach.VERIFIED, r.reason
+    assert any(t != ["L"] for t in r.splits)  # sets were split in flight
+    cert = tmp_path / "p.reach.json"
+    cert.write_text(json.dumps(reach.certificate_dict(r, policy, pp, cert)))
+    return cert, r
+
+
+def test_a_taylor_reach_certificate_rechecks_and_forgeries_are_recomputed(taylor_cert):
+    from fpl_verify.verifier import recheck
+
+    cert, r = taylor_cert
+    d = json.loads(cert.read_text())
+    assert d["engine"] == "taylor4" and d["settings"]["order"] == 4
+    good = recheck(cert, workers=1)
+    assert good.verdict == "VERIFIED", good.reason
+
+    def forged(edit):
+        e = json.loads(json.dumps(d))
+        edit(e)
+        cert.write_text(json.dumps(e))
+        return recheck(cert, workers=1)
+
+    # forged times: never read; the recomputed time is reported
+    out = forged(lambda e: (e.update(reach_time=0.0), [lv.update(time=0.0) for lv in e["leaves"]]))
+    assert out.verdict == "VERIFIED" and out.reason == good.reason
+    # a split tree replaced by one leaf (no splits): recomputed, not proved
+    out = forged(lambda e: [lv.update(splits=["L"]) for lv in e["leaves"]])
+    assert out.verdict == "NOT VERIFIED", out
+    # a split moved to another step: recomputed (either proved or not, never trusted)
+    def shift(e):
+        for lv in e["leaves"]:
+            if lv["splits"] != ["L"]:
+                lv["splits"][0][0] += 7
+    assert forged(shift).verdict in ("VERIFIED", "NOT VERIFIED")
+    # settings that make every step fail: recomputed, not proved
+    out = forged(lambda e: e["settings"].update(max_width=1e-4, split_width=1e-4))
+    assert out.verdict == "NOT VERIFIED", out
+    for edit in (lambda e: e.update(engine="taylor9"),
+                 lambda e: e["settings"].update(order=5),
+                 lambda e: e["settings"].update(min_step=1.0),
+                 lambda e: e["leaves"][0].update(splits=[[0, 0], "L"]),
+                 lambda e: e["leaves"][0].update(splits=["L", "L"]),
+                 lambda e: e["leaves"].append({"time": 1.0, "steps": 1, "splits": ["L"]}),
+                 lambda e: e.pop("leaves")):
+        out = forged(edit)
+        assert out.verdict == "REFUSED", out
+    # a split along an axis that is not a state: not proved
+    assert forged(lambda e: e["leaves"][0].update(splits=[[0, 5], "L", "L"])).verdict \
+        == "NOT VERIFIED"
+    # without the engine field the codac engine rechecks it (its own settings required)
+    out = forged(lambda e: e.pop("engine"))
+    assert out.verdict == "REFUSED", out
+
+
+@pytest.mark.parametrize("theta", [THETA * np.array([[1, -1, 1]]), THETA * 0.01],
+                         ids=["one-gain-flipped", "gains-scaled-0.01"])
+def test_wrong_policies_are_never_verified_by_the_taylor_engine(duffing_problem, theta):
+    policy = _duffing(duffing_problem)
+    policy = Policy(policy.problem, policy.basis, np.asarray(theta, float))
+    r = reach.prove(policy, engine="taylor4", workers=1, max_seconds=20, max_leaves=2000)
+    assert r.verdict != reach.VERIFIED
+    assert r.reason and r.proved_fraction < 1.0
+
+
+def test_a_policy_that_leaves_x_is_never_reach_verified(tmp_path, duffing_problem):
+    """The flipped policy's traces leave X = [-3, 3]^2 (checked by simulation here):
+    the Taylor engine does not prove it, whatever its budget."""
+    from fpl_verify.verifier import closed_loop_rhs
+
+    theta = THETA * np.array([[1, -1, 1]])
+    policy = Policy(duffing_problem, Basis.affine(duffing_problem), theta)
+    f = closed_loop_rhs(policy)
+    sol = solve_ivp(lambda t, x: f(x[None, :])[0], (0, 10), [1.0, 1.0], rtol=1e-9,
+                    events=lambda t, x: 3.0 - np.max(np.abs(x)))
+    assert sol.t_events[0].size  # it does leave X
+    r = reach.prove(policy, engine="taylor4", workers=1, max_seconds=20, max_leaves=500)
+    assert r.verdict != reach.VERIFIED and r.failures

@@ -181,7 +181,8 @@ def test_reach_certificate_of_a_changed_policy_is_refused(reach_files):
 
 @pytest.mark.parametrize("edit, verdicts", [
     (lambda d: d["cover"].update(tree=d["cover"]["tree"][:-1]), {"REFUSED"}),
-    (lambda d: d["cover"].update(tree=["L"]), {"NOT VERIFIED"}),
+    # (the compiled engine's file then has more split trees than leaves: refused)
+    (lambda d: d["cover"].update(tree=["L"]), {"NOT VERIFIED", "REFUSED"}),
     (lambda d: d["settings"].update(step="big"), {"REFUSED"}),
     (lambda d: d.update(states=["x2", "x1"]), {"REFUSED"}),
 ], ids=["truncated-tree", "one-leaf", "bad-setting", "states-swapped"])

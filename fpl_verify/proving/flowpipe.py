@@ -629,6 +629,7 @@ def search(loop: TaylorLoop, cells, settings: TaylorSettings, target: Target, do
 
 
 CHUNK = 1024  # sets per compiled call
+SLICE = 2000  # steps per set and compiled call in a re-check (the timeout is checked between)
 
 
 def _put(sets: Sets, part: Sets, a: int) -> None:
@@ -697,6 +698,7 @@ def replay(loop: TaylorLoop, cells, trees, settings: TaylorSettings, target: Tar
         parse_splits(t)
     sets = Sets.of_boxes(cells, settings.step)
     live = [(i, trees[i], 0) for i in range(n)]  # (cell, tree, position of the node)
+    done = [0] * n  # steps each live set has taken in its node (runs in slices of SLICE)
     ok = [True] * n
     times = [0.0] * n
     why = [""] * n
@@ -704,9 +706,9 @@ def replay(loop: TaylorLoop, cells, trees, settings: TaylorSettings, target: Tar
         if deadline is not None and time.monotonic() > deadline:
             raise TimeoutError
         budget, may = [], []
-        for _, tree, pos in live:
+        for (_, tree, pos), d in zip(live, done):
             node = tree[pos]
-            budget.append(-1 if node == "L" else node[0])
+            budget.append(SLICE if node == "L" else min(SLICE, node[0] - d))
             may.append(False)
         budget, may = np.array(budget, np.int64), np.array(may)
         status = np.empty(len(live), np.int64)
@@ -718,7 +720,7 @@ def replay(loop: TaylorLoop, cells, trees, settings: TaylorSettings, target: Tar
                                            budget=budget[a:a + len(part)],
                                            may_split=may[a:a + len(part)], threads=threads)[0]
             _put(sets, part, a)
-        parts, nxt = [], []
+        parts, nxt, nxt_done = [], [], []
         for s, (cell, tree, pos) in enumerate(live):
             code = int(status[s])
             if not ok[cell]:
@@ -727,6 +729,11 @@ def replay(loop: TaylorLoop, cells, trees, settings: TaylorSettings, target: Tar
                 times[cell] = max(times[cell], float(sets.T[s]))
                 continue
             node = tree[pos]
+            if code == PAUSED and (node == "L" or done[s] + budget[s] < node[0]):
+                parts.append(sets.take([s]))  # a slice ended: the same node continues
+                nxt.append((cell, tree, pos))
+                nxt_done.append(done[s] + int(budget[s]))
+                continue
             if code == PAUSED and node != "L":
                 k = node[1]
                 if k >= sets.C.shape[1]:
@@ -740,12 +747,15 @@ def replay(loop: TaylorLoop, cells, trees, settings: TaylorSettings, target: Tar
                 second = _subtree_end(tree, pos + 1)
                 parts += [a, b]
                 nxt += [(cell, tree, pos + 1), (cell, tree, second)]
+                nxt_done += [0, 0]
                 continue
             ok[cell] = False
             text = STATUS_TEXT.get(code, "failed") if code != REACHED else "horizon"
             why[cell] = f"{text} at t = {sets.T[s]:.4g}"
-        live = [x for x in nxt if ok[x[0]]]
-        parts = [p for p, x in zip(parts, nxt) if ok[x[0]]]
+        keep = [j for j, x in enumerate(nxt) if ok[x[0]]]
+        live = [nxt[j] for j in keep]
+        done = [nxt_done[j] for j in keep]
+        parts = [parts[j] for j in keep]
         if not live:
             break
         sets = Sets.concat(parts)
