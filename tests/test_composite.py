@@ -326,6 +326,41 @@ def test_validate_reads_a_composite_file_without_proving(proof, capsys):
     assert main(["validate", str(bad)]) == 3
 
 
+@pytest.fixture(scope="module")
+def taylor_proof(omega, tmp_path_factory):
+    """The full duffing I on the compiled Taylor engine (16 cells of I, split trees)."""
+    tmp = tmp_path_factory.mktemp("taylor")
+    shutil.copy(ROOT / "examples" / "duffing.json", tmp / "duffing.json")
+    pp = tmp / "p.policy.json"
+    save_policy(POLICY, pp, problem_ref=tmp / "duffing.json")
+    policy = load_policy(pp)
+    r = composite.prove(policy, omega=omega, engine="taylor4", parts=16, max_seconds=300,
+                        max_leaves=200_000)
+    assert r.verdict == VERIFIED, r.reason
+    assert crosscheck(policy, random_states=100).ok
+    path = tmp / "p.composite.json"
+    d = composite.composite_dict(r, policy, pp, path)
+    path.write_text(json.dumps(d))
+    return tmp, path, d, r
+
+
+def test_a_taylor_engine_composite_file_rechecks_and_forged_split_trees_do_not(taylor_proof):
+    _, path, d, r = taylor_proof
+    assert d["engine"] == "taylor4" and len(d["leaves"]) == 16
+    rr = recheck(path, workers=1)
+    assert rr.verdict == VERIFIED and rr.reason == r.reason, rr
+    deep = [i for i, leaf in enumerate(d["leaves"]) if len(leaf["splits"]) > 1]
+    assert deep  # some cell's set split on its way into Omega
+
+    def unsplit(e):
+        e["leaves"][deep[0]]["splits"] = ["L"]
+
+    assert _forged(taylor_proof, unsplit).verdict == "NOT VERIFIED"
+    assert _forged(taylor_proof, lambda e: e.update(engine="taylor3")).verdict == "REFUSED"
+    assert _forged(taylor_proof, lambda e: e["leaves"].pop()).verdict == "REFUSED"
+    assert _forged(taylor_proof, lambda e: e.pop("engine")).verdict == "REFUSED"
+
+
 @pytest.mark.slow
 def test_check_method_composite_writes_a_certificate_that_rechecks(tmp_path, capsys):
     from fpl_verify.cli import main

@@ -213,10 +213,12 @@ def _composite(args, policy, out: dict, falsified, say) -> int:
     from ..files import write_json_atomic
     from ..proving import composite
 
+    codac = args.reach_engine == "codac"
     r = composite.prove(policy, timeout=args.timeout, seed=args.seed,
-                        max_seconds=args.reach_seconds, max_leaves=args.reach_boxes,
+                        max_seconds=args.reach_seconds,
+                        max_leaves=args.reach_boxes if codac else max(args.reach_boxes, 200_000),
                         settings=composite.reach.ReachSettings(step=args.reach_step),
-                        workers=args.workers, progress=say)
+                        workers=args.workers, engine=args.reach_engine, progress=say)
     out["composite"] = r.to_json()
     if r.verdict == "VERIFIED" and _contradicted(args, policy, out, say):
         return _report_contradiction(args, out)

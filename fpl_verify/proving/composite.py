@@ -113,6 +113,7 @@ class CoverSearch:
     reason: str = ""
     seconds: float = 0.0
     integrations: int = 0
+    splits: tuple = ()  # the compiled engine: per leaf of the tree, its split tree
 
     @property
     def flow_time(self) -> float:
@@ -257,6 +258,27 @@ def cover_into(policy: Policy, target: Target, *, horizon: float,
                        seconds, count[0])
 
 
+def cover_taylor(policy: Policy, target: Target, *, horizon: float, settings,
+                 max_seconds: float = 600.0, max_leaves: int = 200_000,
+                 workers: int | None = None, parts: int = 256,
+                 progress: Callable[[str], None] | None = None) -> CoverSearch:
+    """The cover on the compiled Taylor engine (:func:`fpl_verify.proving.flowpipe.prove`:
+    I bisected into ``parts`` cells, each followed by sets that split where they grow),
+    every flowpipe into ``target`` by ``horizon``."""
+    from . import flowpipe
+
+    short = dataclasses.replace(policy, problem=dataclasses.replace(policy.problem,
+                                                                    horizon=float(horizon)))
+    r = flowpipe.prove(short, settings=settings, max_leaves=max_leaves,
+                       max_seconds=max_seconds, workers=workers, progress=progress,
+                       target=target, parts=parts)
+    if r.verdict != reach.VERIFIED:
+        cells = tuple((lo, hi, why) for lo, hi, why, _ in r.failures)
+        return CoverSearch(False, (), (), cells, r.proved_fraction, r.reason, r.seconds)
+    return CoverSearch(True, r.cover.tree, r.cover.leaves, (), 1.0, "", r.seconds,
+                       len(r.cover.leaves), tuple(r.splits))
+
+
 def _leaf_order(nodes: dict, root: int = 0) -> list[int]:
     out, stack = [], [root]
     while stack:
@@ -342,8 +364,9 @@ def prove(policy: Policy, *, backend: str = ROA_BACKEND, delta: float = 1e-3,
           timeout: float = 120.0, seed: int = 0, max_seconds: float = 600.0,
           max_leaves: int = 4096, settings: reach.ReachSettings = DEFAULT_SETTINGS,
           order: int = 4, workers: int | None = None, omega_share: float | None = None,
-          omega=None, roa_options: dict | None = None,
-          progress: Callable[[str], None] | None = None) -> CompositeResult:
+          omega=None, roa_options: dict | None = None, engine: str = "codac",
+          parts: int = 256, progress: Callable[[str], None] | None = None
+          ) -> CompositeResult:
     """Omega first (:func:`fpl_verify.proving.roa.find_roa`, or ``omega``: a
     RegionOfAttraction already found for this policy, whose obligations are proved again
     here; ``roa_options``: more arguments of find_roa), then the cover of I into it within
@@ -383,9 +406,20 @@ def prove(policy: Policy, *, backend: str = ROA_BACKEND, delta: float = 1e-3,
     t_omega = upward_float(omega_reach_time(cert))
     horizon = T - t_omega  # the flowpipes' own limit (the sum is compared exactly below)
     spent = time.monotonic() - t0
-    cover = cover_into(policy, omega_target(cert), horizon=horizon, settings=settings,
-                       order=order, max_seconds=max(1.0, max_seconds - spent),
-                       max_leaves=max_leaves, workers=workers, progress=say)
+    if engine == "codac":
+        cover = cover_into(policy, omega_target(cert), horizon=horizon, settings=settings,
+                           order=order, max_seconds=max(1.0, max_seconds - spent),
+                           max_leaves=max_leaves, workers=workers, progress=say)
+    else:  # the compiled Taylor engine, its own settings
+        from . import flowpipe
+
+        order = flowpipe.engine_order(engine)
+        settings = settings if isinstance(settings, flowpipe.TaylorSettings) else \
+            flowpipe.TaylorSettings(order=order)
+        cover = cover_taylor(policy, omega_target(cert), horizon=horizon, settings=settings,
+                             max_seconds=max(1.0, max_seconds - spent),
+                             max_leaves=max(max_leaves, 2), workers=workers, parts=parts,
+                             progress=say)
     seconds = time.monotonic() - t0
     if not cover.done:
         cells = cover.unproven[:3]
@@ -433,8 +467,10 @@ def composite_dict(result: CompositeResult, policy: Policy, policy_path, cert_pa
         "target": omega_target(cert).to_json(),
         "settings": result.settings.to_json() | {"order": result.order},
         "cover": {"tree": list(result.cover.tree), "leaves": len(result.cover.leaves)},
-        "leaves": [{"time": p.time, "steps": p.steps, "seconds": round(p.seconds, 4)}
-                   for p in result.cover.leaves],
+        "leaves": [{"time": p.time, "steps": p.steps} | (
+            {"splits": list(t)} if result.cover.splits else {"seconds": round(p.seconds, 4)})
+            for p, t in zip(result.cover.leaves, result.cover.splits or
+                            [()] * len(result.cover.leaves))],
         "omega_reach_time": upward_float(omega_reach_time(cert)),
         "flow_time": result.cover.flow_time,
         "reach_time": upward_float(total_time(result.cover.flow_time, cert)),
@@ -442,7 +478,7 @@ def composite_dict(result: CompositeResult, policy: Policy, policy_path, cert_pa
         "reason": result.reason,
         "seconds": round(result.seconds, 3),
         "provenance": provenance(tool=f"fpl-verify {__version__}"),
-    }
+    } | ({"engine": result.settings.engine} if result.cover.splits else {})
 
 
 @dataclass(frozen=True)
@@ -453,6 +489,7 @@ class CompositeFile:
     settings: reach.ReachSettings
     order: int
     tree: tuple
+    splits: list | None = None  # the compiled engine's split trees, one per leaf
 
 
 def load_composite(path: str | os.PathLike) -> CompositeFile:
@@ -487,12 +524,7 @@ def load_composite(path: str | os.PathLike) -> CompositeFile:
     if "target" in d and d["target"] != omega_target(omega).to_json():
         raise BadInput("the recorded target is not the ellipsoid of Omega's P, center and "
                        "c_out", file=name, path="$.target")
-    st = dict(d["settings"])
-    order = int(st.pop("order"))
-    if st["kink_step"] > st["step"] or st["min_step"] > st["kink_step"]:
-        raise BadInput("the steps must satisfy min_step <= kink_step <= step", file=name,
-                       path="$.settings")
-    settings = reach.ReachSettings(**st)
+    settings, order = reach.settings_of_file(d, name)
     I = policy.problem.initial_set
     try:
         boxes = reach.leaves_of(d["cover"]["tree"], I.lo, I.hi)
@@ -502,7 +534,8 @@ def load_composite(path: str | os.PathLike) -> CompositeFile:
     if len(boxes) > reach.MAX_LEAVES:
         raise BadInput(f"the cover has {len(boxes)} leaves, more than {reach.MAX_LEAVES}",
                        file=name, path="$.cover.tree")
-    return CompositeFile(d, policy, omega, settings, order, tuple(d["cover"]["tree"]))
+    splits = reach.splits_of_file(d, len(boxes), name)
+    return CompositeFile(d, policy, omega, settings, order, tuple(d["cover"]["tree"]), splits)
 
 
 def recheck_composite(path: str | os.PathLike, *, backend: str | None = None,
@@ -538,7 +571,7 @@ def recheck_composite(path: str | os.PathLike, *, backend: str | None = None,
         T = float(policy.problem.horizon)
         v, reason, flow = reach.recheck_cover(policy, f.tree, f.settings, f.order,
                                               workers=workers, timeout=timeout or 600.0,
-                                              target=omega_target(omega))
+                                              target=omega_target(omega), splits=f.splits)
         if v != VERIFIED:
             return out(v, "flowpipes into Omega: " + reason)
         if not within_horizon(flow, omega, T):
