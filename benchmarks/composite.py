@@ -27,17 +27,17 @@ CASES = {
 }
 
 
-def run(name: str, seconds: float, workers: int) -> dict:
+def run(name: str, seconds: float, workers: int, engine: str = "taylor4") -> dict:
     from fpl_verify.files import load_policy
     from fpl_verify.proving import composite
 
     policy = load_policy(CASES[name])
     t0 = time.perf_counter()
     r = composite.prove(policy, max_seconds=seconds, max_leaves=200_000, workers=workers,
-                        progress=lambda s: print(f"  {name}: {s}", flush=True))
+                        engine=engine, progress=lambda s: print(f"  {name}: {s}", flush=True))
     row = {"case": name, "verdict": r.verdict, "reason": r.reason[:300],
            "seconds": round(time.perf_counter() - t0, 1), "proved_fraction": r.fraction,
-           "budget": seconds, "workers": workers}
+           "budget": seconds, "workers": workers, "engine": engine}
     if r.omega is not None:
         row["omega_seconds"] = round(r.omega.seconds, 1)
         if r.omega.verified:
@@ -58,15 +58,16 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=600.0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--only", choices=sorted(CASES), action="append")
+    ap.add_argument("--engine", default="taylor4", help="taylor<p> or codac")
     args = ap.parse_args()
-    rows = [run(k, args.seconds, args.workers) for k in (args.only or CASES)]
+    rows = [run(k, args.seconds, args.workers, args.engine) for k in (args.only or CASES)]
     out = HERE / "results"
     tag = "_".join(args.only) if args.only else ""
-    stem = "composite" + (f"_{tag}" if tag else "")
+    stem = "composite" + (f"_{tag}" if tag else "") + f"_{args.engine}"
     (out / f"{stem}.json").write_text(json.dumps(
         {"machine": platform.platform(), "rows": rows}, indent=1))
     lines = [f"# The composite method ({platform.platform()}, budget {args.seconds:g} s, "
-             f"{args.workers} workers)", "",
+             f"{args.workers} workers, engine {args.engine})", "",
              "| case | Omega level (c_in) | Omega reach time | vol(Omega)/vol(I) | proven "
              "fraction of I | cells | verdict | seconds |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
