@@ -231,6 +231,11 @@ def _save_certificate(v: Verdict, path: Path, policy_file: PathLike | None) -> N
 
         write_json_atomic(path, reach.certificate_dict(proof, v.policy, source, path))
         return
+    if v.method == "composite":
+        from .proving import composite
+
+        write_json_atomic(path, composite.composite_dict(proof, v.policy, source, path))
+        return
     bind_certificate(proof.certificate, source, path, v.policy).save(path)
 
 
@@ -263,6 +268,12 @@ def validate(path: PathLike) -> dict[str, Any]:
         f = load_reach_certificate(path)
         return {"file": str(path), "kind": kind, "leaves": f.leaves,
                 "verdict": f.data.get("verdict")}
+    if kind == "composite certificate":
+        from .proving.composite import load_composite
+
+        c = load_composite(path)
+        return {"file": str(path), "kind": kind, "leaves": len(c.data["cover"]["tree"]) // 2 + 1,
+                "level": c.omega.c_out}
     if kind == "certificate":
         from .certificate import load_certificate
 
@@ -452,7 +463,7 @@ class LearnResult:
             return (f"regression on {rg.get('pairs')} pairs from {rg.get('traces')} MPC traces "
                     f"(RMS residual {rg.get('rms_residual', math.nan):.3g}): {state}: "
                     f"{self.reason}")
-        success = "SUCCESS" if self.verifier == "formal" else \
+        success = "SUCCESS" if self.verifier in ("formal", "composite") else \
             "SUCCESS: likely correct (the falsifier found no counterexample)"
         verdict = {"SUCCESS": success, "FAIL": "FAIL", "BUDGET": "STOPPED"}.get(
             self.outcome, self.outcome)
@@ -566,8 +577,8 @@ def learn(problem: Problem | PathLike, *, basis: str | Basis | None = None,
     prob, problem_file = _as_problem(problem)
     if method not in ("cegis", "regression"):
         raise BadInput(f"method must be 'cegis' or 'regression', got {method!r}")
-    if verifier not in ("falsifier", "formal"):
-        raise BadInput(f"verifier must be 'falsifier' or 'formal', got {verifier!r}")
+    if verifier not in ("falsifier", "formal", "composite"):
+        raise BadInput(f"verifier must be 'falsifier', 'formal' or 'composite', got {verifier!r}")
     b = make_basis(prob, basis, terms, degree)
     say, _ = _reporter(progress)
     demonstrator = Demonstrator(prob, lam=lam)
@@ -581,6 +592,10 @@ def learn(problem: Problem | PathLike, *, basis: str | Basis | None = None,
             from .verifier import FormalLoopVerifier
 
             check_candidate = FormalLoopVerifier(backend=backend, falsifier=falsifier)
+        elif verifier == "composite":
+            from .proving.composite import CompositeLoopVerifier
+
+            check_candidate = CompositeLoopVerifier(falsifier=falsifier)
         settings = {"samples": samples, "searches": searches, "verifier": verifier,
                     "lambda": demonstrator.lam}
         say(f"learning {prob.name}: {b.describe()} basis, K = {prob.m * b.size}, "
@@ -752,6 +767,8 @@ class Verdict:
                                 "proved_fraction": r.proved_fraction,
                                 "boxes": len(r.cover.leaves) if r.cover else None,
                                 "reach_time": r.reach_time}
+            elif self.method == "composite":
+                out["composite"] = self.proof.to_json()  # type: ignore[union-attr]
             else:
                 out["formal"] = self.proof.to_json()  # type: ignore[union-attr]
         if self.confirmation is not None:
@@ -771,12 +788,15 @@ def check(policy: Policy | PathLike, *, backend: str = "auto", delta: float = 1e
           method: str = "lyapunov", reach_seconds: float = 600.0, reach_step: float = 0.02,
           reach_boxes: int = 4096, workers: int | None = None, confirm: int = 200,
           seed: int = 0, certificate: PathLike | None = None,
-          progress: ProgressArg = False) -> Verdict:
+          progress: ProgressArg = False, reach_engine: str = "taylor4") -> Verdict:
     """Falsify, then prove: the falsifier first (``samples`` random states and ``searches``
     adversarial searches; both 0 skip it), then ``method='lyapunov'`` (a certificate V,
     synthesised or the given ``lyapunov`` expression, every obligation proved by
     ``backend`` to width ``delta`` within ``timeout`` s per query, ``rounds`` candidates at
-    most) or ``method='reach'`` (validated flowpipes from a cover of I). A VERIFIED is
+    most), ``method='reach'`` (validated flowpipes from a cover of I into G, integrated by
+    ``reach_engine``: "taylor<p>" or "codac") or ``method='composite'`` (a region of
+    attraction Omega around the equilibrium, and flowpipes from a cover of I into it;
+    budget ``reach_seconds``). A VERIFIED is
     confirmed by an independent simulation from I's corners and ``confirm`` random states
     (-1 skips). With ``certificate`` (a path; the policy given as a file) a VERIFIED writes
     the certificate there.
@@ -821,7 +841,8 @@ def check(policy: Policy | PathLike, *, backend: str = "auto", delta: float = 1e
 
     settings = {"backend": backend, "delta": delta, "timeout": timeout, "lyapunov": lyapunov,
                 "rounds": rounds, "seed": seed, "reach_seconds": reach_seconds,
-                "reach_step": reach_step, "reach_boxes": reach_boxes, "workers": workers}
+                "reach_step": reach_step, "reach_boxes": reach_boxes, "workers": workers,
+                "reach_engine": reach_engine}
     outcome = _PROVERS[method](pol, settings, say)
     base["proof"] = outcome.result
 
@@ -896,7 +917,7 @@ def _prove_reach(policy: Policy, o: Mapping[str, Any], say: Callable[[str], None
         f"{o['reach_seconds']:g} s, at most {o['reach_boxes']} boxes)")
     r = reach.prove(policy, settings=reach.ReachSettings(step=o["reach_step"]),
                     max_seconds=o["reach_seconds"], max_leaves=o["reach_boxes"],
-                    workers=o["workers"], progress=say)
+                    workers=o["workers"], progress=say, engine=o["reach_engine"])
     if r.verdict != reach.VERIFIED:
         why = f"reach {r.verdict}: {r.reason}"
         return _ProofOutcome(r, False, why, why=why)
@@ -907,10 +928,28 @@ def _prove_reach(policy: Policy, o: Mapping[str, Any], say: Callable[[str], None
     return _ProofOutcome(r, True, "", line=lambda: line)
 
 
+def _prove_composite(policy: Policy, o: Mapping[str, Any], say: Callable[[str], None]
+                     ) -> _ProofOutcome:
+    """A region of attraction Omega and flowpipes from a cover of I into it
+    (fpl_verify.proving.composite)."""
+    from .proving import composite
+
+    codac = o["reach_engine"] == "codac"
+    r = composite.prove(policy, timeout=o["timeout"], seed=o["seed"],
+                        max_seconds=o["reach_seconds"],
+                        max_leaves=o["reach_boxes"] if codac else max(o["reach_boxes"], 200_000),
+                        settings=composite.reach.ReachSettings(step=o["reach_step"]),
+                        workers=o["workers"], engine=o["reach_engine"], progress=say)
+    if r.verdict != "VERIFIED":
+        return _ProofOutcome(r, False, r.reason, why=r.summary())
+    return _ProofOutcome(r, True, r.reason, line=r.summary)
+
+
 # check(method=...): each proof method, by name
 _PROVERS: dict[str, Callable[[Policy, Mapping[str, Any], Callable[[str], None]],
                              _ProofOutcome]] = {"lyapunov": _prove_lyapunov,
-                                                "reach": _prove_reach}
+                                                "reach": _prove_reach,
+                                                "composite": _prove_composite}
 
 
 def check_settings(*, delta: float = 1e-3, timeout: float = 300.0, rounds: int = 4,

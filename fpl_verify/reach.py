@@ -344,18 +344,21 @@ class _Fail(Exception):
 
 def integrate(loop: ClosedLoop, lo: Sequence[float], hi: Sequence[float], *, goal: Box,
               domain: Box, horizon: float, settings: ReachSettings = ReachSettings(),
-              record: list | None = None) -> Flowpipe:
-    """Enclose every trace from the box [lo, hi] until the enclosure is inside ``goal``
-    (status REACHED) or it fails (left ``domain``, too wide, past ``horizon``).
+              record: list | None = None, target=None) -> Flowpipe:
+    """Enclose every trace from the box [lo, hi] until the enclosure is inside ``target``
+    (a :class:`fpl_verify.proving.flowpipe.Target`, default the box ``goal``; status
+    REACHED) or it fails (left ``domain``, too wide, past ``horizon``).
 
     ``record``, if given, receives one tuple per step: (t, t + h, enclosure of x(t+h)
     as (lo, hi), a priori enclosure over [t, t+h] as (lo, hi), kind) with kind
     "smooth" (a saturation region), "kink" (chord relaxation) or "lipschitz"."""
+    from .proving.flowpipe import Target
     from .solvers.rounding import upward
 
+    target = Target.box(goal) if target is None else target
     t0 = time.perf_counter()
     with upward():
-        return _integrate(loop, lo, hi, goal, domain, horizon, settings, t0, record)
+        return _integrate(loop, lo, hi, target, domain, horizon, settings, t0, record)
 
 
 def _apriori(c, f, X, h, Xd, n):
@@ -382,12 +385,29 @@ def _apriori(c, f, X, h, Xd, n):
     return None
 
 
-def _integrate(loop, lo, hi, goal, domain, horizon, settings, t0, record) -> Flowpipe:
+def _inside(c, target, G, X, C=None, B=None, r=None) -> bool:
+    """Whether the enclosure lies in the target: the box X (codac) inside a box target;
+    for an ellipsoid, X's hull or the Lohner form C + B r (point C, B; interval r)."""
+    if G is not None:
+        return X.is_subset(G)
+    n = X.size()
+    if target.contains_box([X[i].lb() for i in range(n)], [X[i].ub() for i in range(n)]):
+        return True
+    if C is None:
+        return False
+    return target.contains_form([C[i].lb() for i in range(n)], np.array(B),
+                                [r[i].lb() for i in range(n)], [r[i].ub() for i in range(n)])
+
+
+def _integrate(loop, lo, hi, target, domain, horizon, settings, t0, record) -> Flowpipe:
     import scipy.linalg
+
+    from .proving.flowpipe import BOX
 
     c = loop.c
     n = loop.n
-    G, Xd = _box_of(c, goal), _box_of(c, domain)
+    G = _iv(c, target.lo, target.hi) if target.kind == BOX else None
+    Xd = _box_of(c, domain)
     limit = settings.max_width * np.asarray(domain.width, float)
     x0 = _iv(c, lo, hi)
     C = c.IntervalVector([float(v) for v in x0.mid()])
@@ -407,7 +427,7 @@ def _integrate(loop, lo, hi, goal, domain, horizon, settings, t0, record) -> Flo
                         tuple(map(float, hull_hi)), time.perf_counter() - t0)
 
     X = C + Bi * r
-    if X.is_subset(G):
+    if _inside(c, target, G, x0):
         return done(REACHED)
     while True:
         if steps >= settings.max_steps or t >= horizon:
@@ -490,7 +510,7 @@ def _integrate(loop, lo, hi, goal, domain, horizon, settings, t0, record) -> Flo
         width = np.maximum(width, w)
         if np.any(w > limit):
             return done(BLEW_UP)
-        if X.is_subset(G):
+        if _inside(c, target, G, X, C, Q, r):
             return done(REACHED if t <= horizon else HORIZON)
         h = min(settings.step, 1.5 * h)
 
@@ -557,9 +577,10 @@ def choose_split(lo, hi, scale: np.ndarray, pipe: Flowpipe) -> int:
 
 def build_cover(loop: ClosedLoop, I: Box, goal: Box, domain: Box, horizon: float, *,
                 settings: ReachSettings = ReachSettings(), max_leaves: int = 4096,
-                max_seconds: float = 600.0, progress: Callable[[str], None] | None = None
-                ) -> tuple[Cover, str]:
-    """Bisect I until the flowpipe of every leaf reaches G (or a budget runs out).
+                max_seconds: float = 600.0, progress: Callable[[str], None] | None = None,
+                target=None) -> tuple[Cover, str]:
+    """Bisect I until the flowpipe of every leaf reaches the target (default the box
+    ``goal``; a :class:`fpl_verify.proving.flowpipe.Target`) or a budget runs out.
     Returns the cover (failed leaves included, when it did not succeed) and a reason
     ("" on success)."""
     scale = np.maximum(np.asarray(I.width, float), 1e-12)
@@ -573,7 +594,7 @@ def build_cover(loop: ClosedLoop, I: Box, goal: Box, domain: Box, horizon: float
         if time.monotonic() - t0 > max_seconds:
             raise _Fail(f"time budget {max_seconds:g} s spent")
         pipe = integrate(loop, lo, hi, goal=goal, domain=domain, horizon=horizon,
-                         settings=settings)
+                         settings=settings, target=target)
         count[0] += 1
         if pipe.reached:
             tree.append("L")
@@ -640,10 +661,11 @@ def _worker_init(policy, order) -> None:
     _LOOP = ClosedLoop.of(policy, order)
 
 
-def _worker_cover(lo, hi, goal, domain, horizon, settings, max_leaves, deadline):
+def _worker_cover(lo, hi, goal, domain, horizon, settings, max_leaves, deadline, target=None):
     I = Box(tuple(lo), tuple(hi))
     cover, why = build_cover(_LOOP, I, goal, domain, horizon, settings=settings,
-                             max_leaves=max_leaves, max_seconds=max(1.0, deadline - time.time()))
+                             max_leaves=max_leaves, max_seconds=max(1.0, deadline - time.time()),
+                             target=target)
     return cover, why
 
 
@@ -687,6 +709,10 @@ class ReachResult:
     order: int
     seconds: float
     proved_fraction: float = 0.0  # of I's volume, by the leaves proved
+    target: object = None  # the Target every leaf reached (None: the box G)
+    engine: str = "codac"  # or "taylor<p>" (fpl_verify.proving.flowpipe)
+    splits: tuple = ()  # taylor: per leaf of the cover, its split tree
+    failures: tuple = ()  # taylor, not VERIFIED: (lo, hi, why, hull) of the cells not proved
 
     @property
     def reach_time(self) -> float:
@@ -707,21 +733,40 @@ def time_text(reach_time: float, horizon: float) -> str:
 
 def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
           max_leaves: int = 4096, max_seconds: float = 600.0, workers: int | None = None,
-          progress: Callable[[str], None] | None = None, scheduler: str | None = None
-          ) -> ReachResult:
-    """Search a cover of I whose every leaf's flowpipe reaches G (see the module doc).
+          progress: Callable[[str], None] | None = None, target=None,
+          engine: str = "codac", scheduler: str | None = None) -> ReachResult:
+    """Search a cover of I whose every leaf's flowpipe reaches the target (default G, a
+    :class:`fpl_verify.proving.flowpipe.Target`; see the module doc). VERIFIED means
+    every trace from I reaches the target within the reach time <= T without leaving X
+    (the property itself only when the target lies in G).
     The integration runs in worker processes (one with ``workers=1``), or on the Dask
     scheduler at ``scheduler``: a crash in codac is a SolverFailure, not the end of the
     caller. The cover depends on ``workers`` (I is cut into 4 parts per worker; with a
-    scheduler, default: its workers), not on where the parts run."""
+    scheduler, default: its workers), not on where the parts run. ``engine``
+    "taylor<p>": the compiled validated Taylor engine of order p
+    (:func:`fpl_verify.proving.flowpipe.prove`, its own settings unless ``settings`` is a
+    TaylorSettings; it runs on local processes)."""
+    if engine != "codac":
+        from .proving import flowpipe
+
+        order = flowpipe.engine_order(engine)
+        st = settings if isinstance(settings, flowpipe.TaylorSettings) \
+            else flowpipe.TaylorSettings(order=order)
+        return flowpipe.prove(policy, settings=st, max_leaves=max_leaves,
+                              max_seconds=max_seconds, workers=workers, progress=progress,
+                              target=target)
+    from .proving.flowpipe import Target
+
     t0 = time.monotonic()
     pr = policy.problem
+    target = Target.box(pr.goal_set) if target is None else target
     from .definedness import policy_expressions
 
     reason = (refused_reason(policy_expressions(policy)) or piecewise_reason(policy)
               or divisors_reason(policy))
     if reason is not None:
-        return ReachResult(UNKNOWN, reason, None, settings, order, time.monotonic() - t0)
+        return ReachResult(UNKNOWN, reason, None, settings, order, time.monotonic() - t0,
+                           target=target)
     from .proving.cluster import Setup, cells_executor
 
     with cells_executor(scheduler, workers, setup=Setup(_worker_init, (policy, order)),
@@ -730,7 +775,7 @@ def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
         deadline = time.time() + max_seconds
         per_part = max(1, max_leaves // len(parts))
         args = [(lo, hi, pr.goal_set, pr.domain, float(pr.horizon), settings, per_part,
-                 deadline) for lo, hi in parts]
+                 deadline, target) for lo, hi in parts]
         if progress:
             progress(f"reach: {len(args)} parts of I on {ex.where}")
         results = _cover_parts(ex, args, deadline, t0, progress)
@@ -752,14 +797,14 @@ def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
     seconds = time.monotonic() - t0
     if why:
         return ReachResult(UNKNOWN, f"{why} ({frac:.1%} of I's volume proved)", None,
-                           settings, order, seconds, frac)
+                           settings, order, seconds, frac, target)
     late = [p for p in leaves if not p.time <= float(pr.horizon)]
     if late:  # integrate() stops at T, so this does not happen; never VERIFIED past T
         return ReachResult(NOT_VERIFIED, f"a leaf reaches G only at t = {late[0].time:.6g} s, "
                            f"after the horizon T = {pr.horizon:g} s", None, settings, order,
-                           seconds, frac)
+                           seconds, frac, target)
     return ReachResult(VERIFIED, "", Cover(tuple(tree), tuple(leaves)), settings, order,
-                       seconds, 1.0)
+                       seconds, 1.0, target)
 
 
 def certificate_dict(result: ReachResult, policy, policy_path, cert_path) -> dict:
@@ -769,18 +814,38 @@ def certificate_dict(result: ReachResult, policy, policy_path, cert_path) -> dic
 
     from . import __version__
     from .files import problem_to_dict, provenance, sha256_file, sha256_json
+    from .proving.flowpipe import Target
     from .solvers.rounding import import_codac
 
     assert result.verdict == VERIFIED and result.cover is not None
     rel = os.path.relpath(Path(policy_path).resolve(), Path(cert_path).resolve().parent)
     codac = import_codac()
     version = getattr(getattr(codac, "version", None), "__version__", "") or "unknown"
+    if result.engine != "codac":  # the compiled Taylor engine: its settings and split trees
+        return {
+            "format": REACH_FORMAT,
+            "policy": {"path": rel, "sha256": sha256_file(policy_path)},
+            "problem": {"sha256": sha256_json(problem_to_dict(policy.problem))},
+            "states": [s.name for s in policy.problem.states],
+            "engine": result.engine,
+            "settings": result.settings.to_json(),
+            "target": (result.target or Target.box(policy.problem.goal_set)).to_json(),
+            "cover": {"tree": list(result.cover.tree), "leaves": len(result.cover.leaves)},
+            "leaves": [{"time": p.time, "steps": p.steps, "splits": list(t)}
+                       for p, t in zip(result.cover.leaves, result.splits)],
+            "verdict": VERIFIED,
+            "reach_time": result.reach_time,
+            "seconds": round(result.seconds, 3),
+            "solver": {"backend": "fpl-verify " + result.engine, "version": __version__},
+            "provenance": provenance(tool=f"fpl-verify {__version__}"),
+        }
     return {
         "format": REACH_FORMAT,
         "policy": {"path": rel, "sha256": sha256_file(policy_path)},
         "problem": {"sha256": sha256_json(problem_to_dict(policy.problem))},
         "states": [s.name for s in policy.problem.states],
         "settings": result.settings.to_json() | {"order": result.order},
+        "target": (result.target or Target.box(policy.problem.goal_set)).to_json(),
         "cover": {"tree": list(result.cover.tree), "leaves": len(result.cover.leaves)},
         "leaves": [{"time": p.time, "steps": p.steps, "seconds": round(p.seconds, 4)}
                    for p in result.cover.leaves],
@@ -792,17 +857,25 @@ def certificate_dict(result: ReachResult, policy, policy_path, cert_path) -> dic
     }
 
 
-def _recheck_leaf(lo, hi, goal, domain, horizon, settings):
+def _recheck_leaf(lo, hi, goal, domain, horizon, settings, target=None):
     return integrate(_LOOP, lo, hi, goal=goal, domain=domain, horizon=horizon,
-                     settings=settings)
+                     settings=settings, target=target)
 
 
 def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *,
                   workers: int | None = None, timeout: float = 600.0,
-                  scheduler: str | None = None) -> tuple[str, str, float]:
-    """Integrate every leaf of a recorded cover again: (verdict, reason, reach time), in
-    local processes or on the Dask scheduler at ``scheduler``.
-    Raises SolverFailure when ``timeout`` seconds pass first (no verdict)."""
+                  scheduler: str | None = None, target=None, splits=None
+                  ) -> tuple[str, str, float]:
+    """Integrate every leaf of a recorded cover again into ``target`` (default the box
+    G): (verdict, reason, reach time), in local processes or on the Dask scheduler at
+    ``scheduler``. Raises SolverFailure when ``timeout`` seconds pass first (no verdict).
+    With TaylorSettings (a file that names its engine): the compiled engine replays the
+    leaves' ``splits`` trees (on local processes)."""
+    from .proving import flowpipe
+
+    if isinstance(settings, flowpipe.TaylorSettings):
+        return flowpipe.recheck(policy, tree, splits or (), settings, target=target,
+                                workers=workers, timeout=timeout)
     from .errors import SolverFailure
 
     pr = policy.problem
@@ -813,7 +886,8 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
     if reason is not None:
         return UNKNOWN, reason, 0.0
     boxes = leaves_of(tree, pr.initial_set.lo, pr.initial_set.hi)
-    args = [(lo, hi, pr.goal_set, pr.domain, float(pr.horizon), settings) for lo, hi in boxes]
+    args = [(lo, hi, pr.goal_set, pr.domain, float(pr.horizon), settings, target)
+            for lo, hi in boxes]
     deadline = time.monotonic() + timeout
     late = SolverFailure(f"the reach re-check ran out of time ({timeout:g} s, "
                          f"{len(args)} leaves); give more with --timeout")
@@ -845,6 +919,60 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
                 f"[{', '.join(f'{v:.6g}' for v in p.lo)}] .. [{', '.join(f'{v:.6g}' for v in p.hi)}]"
                 f": {p.status} at t = {p.time:.4g}", 0.0)
     return VERIFIED, "", max(p.time for p in pipes)
+
+
+def settings_of_file(d: dict, name: str):
+    """(settings, order) a reach certificate records: TaylorSettings when it names its
+    engine ("taylor<p>"), else the codac engine's ReachSettings; BadInput if malformed."""
+    from .errors import BadInput
+    from .proving import flowpipe
+
+    st = dict(d["settings"])
+    if "engine" in d:
+        try:
+            order = flowpipe.engine_order(d["engine"])
+            s = flowpipe.TaylorSettings.from_json(st)
+        except (ValueError, TypeError) as exc:
+            raise BadInput(f"the engine or its settings are invalid: {exc}", file=name,
+                           path="$.settings") from None
+        if s.order != order:
+            raise BadInput(f"the engine {d['engine']} and settings.order {s.order} differ",
+                           file=name, path="$.settings.order")
+        return s, order
+    order = int(st.pop("order"))
+    if st["kink_step"] > st["step"] or st["min_step"] > st["kink_step"]:
+        raise BadInput("the steps must satisfy min_step <= kink_step <= step", file=name,
+                       path="$.settings")
+    try:
+        return ReachSettings(**st), order
+    except TypeError as exc:
+        raise BadInput(f"settings of another engine without an engine field: {exc}", file=name,
+                       path="$.settings") from None
+
+
+def splits_of_file(d: dict, leaves: int, name: str):
+    """The split tree of every leaf (compiled engine's files; None for the codac engine's),
+    BadInput if missing or malformed."""
+    from .errors import BadInput
+    from .proving import flowpipe
+
+    if "engine" not in d:
+        return None
+    recs = d.get("leaves")
+    if not isinstance(recs, list) or len(recs) != leaves:
+        raise BadInput(f"the file records {len(recs) if isinstance(recs, list) else 'no'} "
+                       f"leaves, the cover has {leaves}", file=name, path="$.leaves")
+    out, total = [], 0
+    for i, r in enumerate(recs):
+        try:
+            out.append(flowpipe.parse_splits(r.get("splits"), f"split tree of leaf {i}"))
+        except (ValueError, TypeError, AttributeError) as exc:
+            raise BadInput(f"{exc}", file=name, path=f"$.leaves[{i}].splits") from None
+        total += len(out[-1])
+        if total > flowpipe.MAX_NODES:
+            raise BadInput(f"the split trees have more than {flowpipe.MAX_NODES} nodes",
+                           file=name, path="$.leaves")
+    return out
 
 
 def _recheck_leaves(chunk):

@@ -35,13 +35,19 @@ def configure(p) -> None:
                    help="falsifier adversarial iterations in total")
     p.add_argument("--rounds", type=int, default=4,
                    help="candidate certificates sent to the backend at most (default 4)")
-    p.add_argument("--method", default="lyapunov", choices=["lyapunov", "reach"],
+    p.add_argument("--method", default="lyapunov", choices=["lyapunov", "reach", "composite"],
                    help="lyapunov: a certificate V proved by --backend (default); reach: "
-                        "validated flowpipes (codac intervals) from a cover of I into G")
+                        "validated flowpipes (codac intervals) from a cover of I into G; "
+                        "composite: a region of attraction around the equilibrium (ivk) and "
+                        "flowpipes from a cover of I into it (budget --reach-seconds)")
     p.add_argument("--reach-seconds", type=float, default=600.0,
                    help="time budget of the reach cover search (default 600)")
     p.add_argument("--reach-step", type=float, default=0.02,
                    help="initial integration step of the reach method (default 0.02)")
+    p.add_argument("--reach-engine", default="taylor4",
+                   choices=["taylor3", "taylor4", "taylor5", "taylor6", "codac"],
+                   help="taylor<p>: the compiled validated Taylor integrator of order p "
+                        "(default taylor4); codac: the original engine (with --reach-step)")
     p.add_argument("--reach-boxes", type=int, default=4096,
                    help="most boxes in the reach cover of I (default 4096)")
     p.add_argument("--workers", type=int, default=None,
@@ -87,7 +93,7 @@ def run(args) -> int:
                       method=args.method, reach_seconds=args.reach_seconds,
                       reach_step=args.reach_step, reach_boxes=args.reach_boxes,
                       workers=args.workers, confirm=args.confirm, seed=args.seed,
-                      certificate=args.certificate,
+                      certificate=args.certificate, reach_engine=args.reach_engine,
                       progress=not (args.quiet or args.json))
     except (SolverTimeout, InternalError) as exc:  # no verdict: exit 4, said on stdout
         if not isinstance(exc.result, api.Verdict):

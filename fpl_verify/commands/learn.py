@@ -25,7 +25,9 @@ def configure(p) -> None:
     p.add_argument("--searches", type=int, default=8, help="adversarial searches per candidate")
     p.add_argument("--iterations", type=int, default=1000, help="adversarial iterations in total")
     p.add_argument("--lam", type=float, default=None, help="lambda of U_lambda (default: problem's)")
-    p.add_argument("--verifier", choices=["falsifier", "formal"], default="falsifier")
+    p.add_argument("--verifier", choices=["falsifier", "formal", "composite"],
+                   default="falsifier", help="composite: Omega and flowpipes into it; the "
+                   "unproven cells of I are the witness states (300 s per candidate)")
     p.add_argument("--backend", default="auto", help="formal verifier backend (default auto)")
     p.add_argument("--method", choices=["cegis", "regression"], default="cegis")
     p.add_argument("--traces", type=int, default=100, help="MPC traces for --method regression")

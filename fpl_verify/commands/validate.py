@@ -22,6 +22,10 @@ def run(args) -> int:
     elif kind == "reach certificate":
         print(f"{args.file}: valid reach certificate: a cover of I by {summary['leaves']} "
               "boxes (re-check it with fpl-verify recheck)")
+    elif kind == "composite certificate":
+        print(f"{args.file}: valid composite certificate: Omega = {{V <= {summary['level']:.4g}}}"
+              f" and a cover of I by {summary['leaves']} boxes (re-check it with fpl-verify "
+              "recheck)")
     else:
         extra = ""
         if kind != "certificate":

@@ -48,6 +48,10 @@ def certified_policy(path: str | os.PathLike) -> Policy:
     """The policy a certificate file (Lyapunov or reach) proves, hashes checked."""
     if _format_of(path).startswith("fpl-verify/reach-certificate/"):
         return load_reach_certificate(path).policy
+    if _format_of(path).startswith("fpl-verify/composite/"):
+        from .composite import load_composite
+
+        return load_composite(path).policy
     return load_bound(path)[1]
 
 
@@ -76,7 +80,7 @@ def bound_policy(path: str | os.PathLike, policy_path: str | None, policy_sha256
     if not ppath.is_file():
         raise BadInput(f"the policy file {policy_path!r} it proves is missing",
                        file=str(path), path="$.policy.path")
-    how = " --method reach" if method == "reach" else ""
+    how = f" --method {method}" if method != "lyapunov" else ""
     regen = f"the proof must be regenerated (fpl-verify check {ppath}{how} --certificate {path})"
     digest = sha256_file(ppath)
     if policy_sha256 != digest:
@@ -102,6 +106,7 @@ class ReachCertificateFile:
     settings: object  # reach.ReachSettings
     order: int
     leaves: int
+    target: object = None  # proving.flowpipe.Target; None: the box G (files without one)
 
 
 def load_reach_certificate(path: str | os.PathLike) -> ReachCertificateFile:
@@ -119,12 +124,7 @@ def load_reach_certificate(path: str | os.PathLike) -> ReachCertificateFile:
     if d["states"] != names:
         raise BadInput(f"the certificate's states {d['states']} are not the problem's "
                        f"{names}", file=name, path="$.states")
-    st = dict(d["settings"])
-    order = int(st.pop("order"))
-    if st["kink_step"] > st["step"] or st["min_step"] > st["kink_step"]:
-        raise BadInput("the steps must satisfy min_step <= kink_step <= step", file=name,
-                       path="$.settings")
-    settings = reach.ReachSettings(**st)
+    settings, order = reach.settings_of_file(d, name)
     I = policy.problem.initial_set
     try:
         boxes = reach.leaves_of(d["cover"]["tree"], I.lo, I.hi)
@@ -134,7 +134,10 @@ def load_reach_certificate(path: str | os.PathLike) -> ReachCertificateFile:
     if len(boxes) > reach.MAX_LEAVES:
         raise BadInput(f"the cover has {len(boxes)} leaves, more than {reach.MAX_LEAVES}",
                        file=name, path="$.cover.tree")
-    return ReachCertificateFile(d, policy, settings, order, len(boxes))
+    from .flowpipe import target_of_file
+
+    target = target_of_file(d, policy.problem, name)
+    return ReachCertificateFile(d, policy, settings, order, len(boxes), target)
 
 
 def recheck_reach(path: str | os.PathLike, *, workers: int | None = None,
@@ -149,7 +152,14 @@ def recheck_reach(path: str | os.PathLike, *, workers: int | None = None,
         f = load_reach_certificate(path)
         verdict, reason, t = reach.recheck_cover(f.policy, f.data["cover"]["tree"], f.settings,
                                                  f.order, workers=workers,
-                                                 timeout=timeout or 600.0)
+                                                 timeout=timeout or 600.0, target=f.target,
+                                                 splits=reach.splits_of_file(f.data, f.leaves,
+                                                                             name))
+        if verdict == VERIFIED and f.target is not None \
+                and not f.target.inside_box(f.policy.problem.goal_set):
+            return RecheckResult(name, "UNKNOWN", time.perf_counter() - t0,
+                                 f"every trace reaches {f.target.describe()}, which is not "
+                                 "proven inside G by this file (a composite proof does that)")
         if verdict == VERIFIED:  # the recomputed time, never the file's reach_time
             reason = reach.time_text(t, f.policy.problem.horizon)
     except BadInput as exc:
@@ -168,6 +178,11 @@ def recheck(path: str | os.PathLike, *, backend: str | None = None, delta: float
     name = str(path)
     if _format_of(path).startswith("fpl-verify/reach-certificate/"):
         return recheck_reach(path, workers=workers, timeout=timeout)
+    if _format_of(path).startswith("fpl-verify/composite/"):
+        from .composite import recheck_composite
+
+        return recheck_composite(path, backend=backend, delta=delta, timeout=timeout,
+                                 workers=workers)
     try:
         cert, policy = load_bound(path)
     except BadInput as exc:
@@ -213,6 +228,9 @@ def _format_of(path: str | os.PathLike) -> str:
     return f if isinstance(f, str) else ""
 
 
+CERTIFICATE_KINDS = ("certificate", "reach-certificate", "composite")
+
+
 def certificate_files(targets: Sequence[str | os.PathLike]) -> list[Path]:
     """Certificate files among FILES|DIRS (a directory: its *.json files whose format is a
     certificate, recursively)."""
@@ -227,12 +245,12 @@ def certificate_files(targets: Sequence[str | os.PathLike]) -> list[Path]:
                     head = f.read_text(errors="replace")[:4096]
                 except OSError:
                     continue
-                if '"fpl-verify/certificate/' in head or '"fpl-verify/reach-certificate/' in head:
+                if any(f'"fpl-verify/{k}/' in head for k in CERTIFICATE_KINDS):
                     out.append(f)
                 else:
                     try:
                         if json.loads(f.read_text()).get("format", "").startswith(
-                                ("fpl-verify/certificate/", "fpl-verify/reach-certificate/")):
+                                tuple(f"fpl-verify/{k}/" for k in CERTIFICATE_KINDS)):
                             out.append(f)
                     except (ValueError, AttributeError, OSError):
                         continue
