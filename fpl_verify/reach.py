@@ -1,5 +1,13 @@
 """Validated reachability of the closed loop: flowpipes from a cover of I into G.
 
+Two engines: this module's, codac's intervals from Python one box and one step at a time
+(below; a reach certificate without an "engine" field is re-checked by it), and the
+compiled validated Taylor engine "taylor<p>" of :mod:`fpl_verify.proving.flowpipe`
+(numba, batched over many sets, splitting a set in flight where it grows), which
+``check --method reach`` uses by default; :func:`prove` and :func:`recheck_cover`
+dispatch to it. Both stop where the enclosure lies in a
+:class:`fpl_verify.proving.flowpipe.Target` (G by default, or an ellipsoid).
+
 Where no single Lyapunov certificate exists (the car: every trace from the corners of
 I turns past |a| = pi/2, where sin(a) stops growing), reachability is proved directly:
 I is covered by boxes, and from each box a *validated* integrator encloses every

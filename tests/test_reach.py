@@ -179,10 +179,16 @@ def test_reach_certificate_of_a_changed_policy_is_refused(reach_files):
     assert "--method reach --certificate" in r.reason  # the command that regenerates it
 
 
+def _one_leaf(d):
+    """The cover forged to one leaf (for the compiled engine's file: one leaf without splits)."""
+    d["cover"].update(tree=["L"])
+    if "engine" in d:
+        d["leaves"] = [{"time": 0.0, "steps": 0, "splits": ["L"]}]
+
+
 @pytest.mark.parametrize("edit, verdicts", [
     (lambda d: d["cover"].update(tree=d["cover"]["tree"][:-1]), {"REFUSED"}),
-    # (the compiled engine's file then has more split trees than leaves: refused)
-    (lambda d: d["cover"].update(tree=["L"]), {"NOT VERIFIED", "REFUSED"}),
+    (lambda d: _one_leaf(d), {"NOT VERIFIED"}),
     (lambda d: d["settings"].update(step="big"), {"REFUSED"}),
     (lambda d: d.update(states=["x2", "x1"]), {"REFUSED"}),
 ], ids=["truncated-tree", "one-leaf", "bad-setting", "states-swapped"])

@@ -41,10 +41,10 @@ def configure(p) -> None:
                    help="time budget of the reach cover search (default 600)")
     p.add_argument("--reach-step", type=float, default=0.02,
                    help="initial integration step of the reach method (default 0.02)")
-    p.add_argument("--reach-engine", default="taylor4",
+    p.add_argument("--reach-engine", default="taylor3",
                    choices=["taylor3", "taylor4", "taylor5", "taylor6", "codac"],
                    help="taylor<p>: the compiled validated Taylor integrator of order p "
-                        "(default taylor4); codac: the original engine (with --reach-step)")
+                        "(default taylor3); codac: the original engine (with --reach-step)")
     p.add_argument("--reach-boxes", type=int, default=4096,
                    help="most boxes in the reach cover of I (default 4096)")
     p.add_argument("--workers", type=int, default=None,

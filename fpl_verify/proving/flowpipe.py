@@ -260,7 +260,7 @@ class TaylorSettings:
     set wider than max_width fails; tolerance: the step-size control's target width of
     the remainder (relative); growth: the largest step-size increase; max_splits: splits along one path."""
 
-    order: int = 4
+    order: int = 3  # measured: benchmarks/results/reach.md (fewest leaves, fastest on duffing)
     step: float = 0.1
     kink_step: float = 0.002
     min_step: float = 1e-6
