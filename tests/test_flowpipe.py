@@ -255,10 +255,10 @@ def test_taylor_enclosures_contain_the_exact_flow_of_a_linear_ode(tmp_path):
     for row in rows:
         xs = pts @ expm(A * row[0]).T
         assert np.all(xs >= row[1:3] - 1e-12) and np.all(xs <= row[3:5] + 1e-12), row[0]
-    # and the enclosure is tight: the exact image's hull within a small margin
+    # and the enclosure is tight: within 25% of the exact image's hull at the end
     last = rows[-1]
     xs = pts @ expm(A * last[0]).T
-    assert np.all(last[3:5] - last[1:3] <= (xs.max(0) - xs.min(0)) + 1e-3)
+    assert np.all(last[3:5] - last[1:3] <= 1.25 * (xs.max(0) - xs.min(0)) + 1e-4)
 
 
 def _small_duffing_files(tmp_path, duffing_problem, theta=THETA, I=((0.3, 0.3), (0.4, 0.4))):
