@@ -253,7 +253,8 @@ def test_a_lost_reach_worker_is_exit_4_in_one_line(bounded, monkeypatch, duffing
     policy = duffing_files / "duffing_pd.policy.json"
     capsys.readouterr()
     code = cli.main(["check", str(policy), "--method", "reach", "--samples", "0",
-                     "--searches", "0", "--workers", n, "--reach-seconds", "2", "--quiet"])
+                     "--searches", "0", "--workers", n, "--reach-seconds", "2", "--quiet",
+                     "--reach-engine", "codac"])  # the codac engine's worker processes
     cap = capsys.readouterr()
     assert code == 4, (cap.out, cap.err)
     assert len(cap.err.strip().splitlines()) == 1 and "reach" in cap.err, cap.err
