@@ -355,7 +355,8 @@ def test_without_upward_rounding_codac_does_not_run(bounded, fresh_child, monkey
     assert "SOLVER FAILURE" in out and "libm" in out and len(out.strip().splitlines()) == 1
     policy = duffing_files / "duffing_pd.policy.json"
     assert cli.main(["check", str(policy), "--method", "reach", "--samples", "0",
-                     "--searches", "0", "--workers", "1", "--quiet"]) == 4
+                     "--searches", "0", "--workers", "1", "--quiet",
+                     "--reach-engine", "codac"]) == 4
     err = capsys.readouterr().err
     assert "libm" in err and len(err.strip().splitlines()) == 1, err
 

@@ -490,12 +490,21 @@ def flow(loop: TaylorLoop, sets: Sets, settings: TaylorSettings, target: Target,
     st = settings
     if threads:
         numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
-    with to_nearest():
+    try:
+        ctx = to_nearest()
+        ctx.__enter__()
+    except RuntimeError as exc:  # the FPU does not round to nearest: no claim
+        from ..errors import SolverFailure
+
+        raise SolverFailure(f"reach: {exc}") from None
+    try:
         rt.flow_batch(*loop.tape_args(), dlo, dhi, scale, *_target_args(target, n),
                       float(horizon), st.step, st.kink_step, st.min_step, st.split_width,
-                      st.max_width, st.split_growth, st.tolerance, st.growth, st.max_steps, sets.C, sets.B,
-                      sets.Rlo, sets.Rhi, sets.T, sets.H, budget, may_split, status,
+                      st.max_width, st.split_growth, st.tolerance, st.growth, st.max_steps,
+                      sets.C, sets.B, sets.Rlo, sets.Rhi, sets.T, sets.H, budget, may_split, status,
                       sets.nsteps, kinds, rec)
+    finally:
+        ctx.__exit__(None, None, None)
     return status, kinds, rec
 
 
