@@ -788,7 +788,7 @@ def check(policy: Policy | PathLike, *, backend: str = "auto", delta: float = 1e
           method: str = "lyapunov", reach_seconds: float = 600.0, reach_step: float = 0.02,
           reach_boxes: int = 4096, workers: int | None = None, confirm: int = 200,
           seed: int = 0, certificate: PathLike | None = None,
-          progress: ProgressArg = False, reach_engine: str = "taylor4") -> Verdict:
+          progress: ProgressArg = False, reach_engine: str = "taylor3") -> Verdict:
     """Falsify, then prove: the falsifier first (``samples`` random states and ``searches``
     adversarial searches; both 0 skip it), then ``method='lyapunov'`` (a certificate V,
     synthesised or the given ``lyapunov`` expression, every obligation proved by

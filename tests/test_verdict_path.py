@@ -257,7 +257,8 @@ def test_a_lost_reach_worker_is_exit_4_in_one_line(bounded, monkeypatch, duffing
     policy = duffing_files / "duffing_pd.policy.json"
     capsys.readouterr()
     code = cli.main(["check", str(policy), "--method", "reach", "--samples", "0",
-                     "--searches", "0", "--workers", n, "--reach-seconds", "2", "--quiet"])
+                     "--searches", "0", "--workers", n, "--reach-seconds", "2", "--quiet",
+                     "--reach-engine", "codac"])  # the codac engine's worker processes
     cap = capsys.readouterr()
     assert code == 4, (cap.out, cap.err)
     assert len(cap.err.strip().splitlines()) == 1 and "reach" in cap.err, cap.err
@@ -360,7 +361,8 @@ def test_without_upward_rounding_codac_does_not_run(bounded, fresh_child, monkey
     assert "SOLVER FAILURE" in out and "libm" in out and len(out.strip().splitlines()) == 1
     policy = duffing_files / "duffing_pd.policy.json"
     assert cli.main(["check", str(policy), "--method", "reach", "--samples", "0",
-                     "--searches", "0", "--workers", "1", "--quiet"]) == 4
+                     "--searches", "0", "--workers", "1", "--quiet",
+                     "--reach-engine", "codac"]) == 4
     err = capsys.readouterr().err
     assert "libm" in err and len(err.strip().splitlines()) == 1, err
 
