@@ -15,6 +15,12 @@ dV*/dp by the envelope theorem) and the polyhedron of eq. (U-extraction)
 with F the continuous-time dynamics. F is affine in u, F(x, u) = F(x, 0) + B(x) u, so
 U_lambda(x) is one row a.u <= beta plus the 2m rows of the box U.
 
+Independent blocks (e.g. l cars that do not interact): where the dynamics and the MPC
+cost split into blocks of states and inputs that touch no other block (see
+:func:`independent_blocks`), the demonstrator returns one decrease row per block
+instead of the joint row; see :meth:`Demonstrator._decrease_rows` for why that is a
+sound refinement of eq. (U-extraction).
+
 Solvers (measured, benchmarks/demonstrator.py): fatrop is 2-4x faster than ipopt with
 the same optima (V* within 1e-13) on 1 to 4 cars and the ducted fan; sqpmethod+qrqp is
 as fast on one car but slower on the rest and fails more often. Every solve's
@@ -77,9 +83,10 @@ def _fmt(x) -> str:
 class Demonstration:
     """One answer of the demonstrator at a state x (working coordinates).
 
-    Shapes: x (n,), u_star (m,), grad (n,), A (r, m), b (r,) with r = 2m + 1: the
-    decrease row of eq. (U-extraction), scaled to a unit normal, then the box rows
-    ``u <= hi`` and ``-u <= -lo``.
+    Shapes: x (n,), u_star (m,), grad (n,), A (r, m), b (r,) with r = 2m + k: the k
+    decrease rows of eq. (U-extraction) (k = 1: the joint row; one per independent
+    block otherwise, see :meth:`Demonstrator._decrease_rows`), each scaled to a unit
+    normal, then the box rows ``u <= hi`` and ``-u <= -lo``.
     """
 
     x: np.ndarray
@@ -98,6 +105,11 @@ class Demonstration:
         """u (m,) in U_lambda(x), up to ``tol`` on every row."""
         u = np.asarray(u, float).ravel()
         return bool(np.all(self.A @ u <= self.b + tol))
+
+    @property
+    def decrease_rows(self) -> int:
+        """k, the number of decrease rows before the 2m box rows."""
+        return len(self.A) - 2 * len(self.u_star)
 
 
 @dataclass(frozen=True)
@@ -393,15 +405,51 @@ class _SolverPool:
                 self._workers[k] = None
 
 
+def independent_blocks(problem: Problem) -> tuple[tuple[tuple[int, ...], tuple[int, ...]], ...]:
+    """The finest split of the MPC problem into independent blocks: ((states, inputs), ...).
+
+    Two variables are in one block when one equation touches both: equation i (x_i' =
+    F_i) touches x_i and every state and input in F_i. The MPC's cost terms are
+    diagonal (q_i u_i^2, q_i x_i^2, h_i x_i^2: each touches one variable) and U is a box
+    (each bound touches one input), so neither joins blocks. Then the MPC problem of
+    eq. (opt-demonstrator) is a sum of independent problems, one per block. Blocks are
+    listed by their first state (input-only blocks last); one block when nothing splits.
+    """
+    n, m = problem.n, problem.m
+    parent = list(range(n + m))
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    index = {s: i for i, s in enumerate(problem.states)}
+    index.update({s: n + j for j, s in enumerate(problem.inputs)})
+    for i, e in enumerate(problem.f):
+        for s in e.free_symbols:
+            if s in index:
+                parent[find(index[s])] = find(i)
+    groups: dict[int, list[int]] = {}
+    for v in range(n + m):
+        groups.setdefault(find(v), []).append(v)
+    blocks = [(tuple(v for v in g if v < n), tuple(v - n for v in g if v >= n))
+              for g in groups.values()]
+    blocks.sort(key=lambda blk: (blk[0][0] if blk[0] else n + blk[1][0]))
+    return tuple(blocks)
+
+
 class Demonstrator:
     """The MPC demonstrator of a :class:`Problem` (dynamics affine in the inputs).
 
     ``solver``: "auto" (fatrop, then ipopt, then ipopt multi-start), "fatrop", "ipopt"
     or "sqpmethod" (qrqp, eigen-clipped Hessian); each falls back as "auto" does.
+    ``split_blocks``: one decrease row per independent block (the default), or the
+    paper's single joint row (False).
     """
 
     def __init__(self, problem: Problem, *, lam: float | None = None, solver: str = "auto",
-                 timeout: float = 5.0, processes: int | None = None):
+                 timeout: float = 5.0, processes: int | None = None, split_blocks: bool = True):
         if problem.not_input_affine is not None:
             raise BadInput(
                 f"the demonstrator needs dynamics affine in the inputs (so that U_lambda is a "
@@ -419,6 +467,8 @@ class Demonstrator:
         self.timeout = float(timeout)
         self.n, self.m = problem.n, problem.m
         self.N, self.delta = problem.mpc.horizon, problem.mpc.step
+        self.blocks = independent_blocks(problem) if split_blocks else \
+            ((tuple(range(self.n)), tuple(range(self.m))),)
         self._build()
         self._solvers: dict[str, object] = {}
         import os
@@ -658,19 +708,63 @@ class Demonstrator:
                 f"assumption D2 fails at x = {_fmt(x)}{where}: gradV*.F(x, u*) = {vdot:.3g} >= 0"
                 f" (V* = {sol.value:.6g}, solver {sol.solver})", state=x.copy(),
                 status=sol.status, u_star=u_star, value=sol.value, grad=grad, vdot=vdot)
-        # The row a.u <= lambda vdot - c of eq. (U-extraction), scaled to a unit normal.
-        beta = self.lam * vdot - c
-        scale = float(np.linalg.norm(a))
-        if scale > 0:
-            a, beta = a / scale, beta / scale
+        D, beta = self._decrease_rows(x, grad, u_star, a, c, vdot)
         U = self.problem.input_box
-        A = np.vstack([a[None, :], np.eye(m), -np.eye(m)])
-        b = np.concatenate([[beta], U.upper, -U.lower])
+        A = np.vstack([D, np.eye(m), -np.eye(m)])
+        b = np.concatenate([beta, U.upper, -U.lower])
         x = x.copy()
         for arr in (x, u_star, grad, A, b):
             arr.setflags(write=False)
         return Demonstration(x, u_star, sol.value, grad, A, b, self.lam, sol.solver,
                              sol.status, vdot, sol.w)
+
+    def _decrease_rows(self, x, grad, u_star, a, c: float, vdot: float):
+        """The decrease rows (k, m) and right-hand sides (k,) of U_lambda(x), unit normals.
+
+        The joint row of eq. (U-extraction) is gradV*.F(x, u) <= lambda gradV*.F(x, u*),
+        i.e. a.u <= lambda vdot - c. Where the problem splits into independent blocks
+        B_1..B_l (:func:`independent_blocks`), the MPC problem of eq. (opt-demonstrator)
+        is a sum of problems over disjoint variables, so V*(x) = sum_k V*_k(x_k), u* =
+        (u*_1, ..., u*_l) with u*_k the block's own MPC input, grad V* restricted to B_k is
+        grad V*_k, and gradV*.F(x, u) = sum_k gradV*_k.F_k(x_k, u_k) =: sum_k vdot_k(u_k).
+        Block row k is vdot_k(u_k) <= lambda vdot_k(u*_k), i.e. eq. (U-extraction) for the
+        block's own MPC; u* satisfies it with any lambda <= 1 when vdot_k(u*_k) <= 0, and
+        the sum of the block rows is the joint row, so the block rows imply it: a
+        policy compatible with them is compatible in the paper's sense, and the MPC
+        (each block's demonstrator) stays compatible (Theorem 1's premise). A block
+        whose own vdot_k(u*_k) is not negative (its MPC does not decrease its own V*_k
+        here), whose inputs do not enter (a_k = 0: nothing to learn from), or that has
+        no states gets no row of its own; then the joint row is kept as well.
+        """
+        rows, rhs = [], []
+        joint = len(self.blocks) == 1
+        norm_a = float(np.linalg.norm(a))
+        if not joint:
+            f0 = np.array(self._affine(x)[0], float).ravel()
+            for states, inputs in self.blocks:
+                if not states or not inputs:
+                    joint = True
+                    continue
+                ak = np.zeros_like(a)
+                ak[list(inputs)] = a[list(inputs)]
+                # c_k = grad_k . F_k(x_k, 0): the joint c split by the block's states
+                ck = float(grad[list(states)] @ f0[list(states)])
+                vk = ck + float(ak @ u_star)
+                scale = float(np.linalg.norm(ak))
+                if not vk < 0 or not scale > 1e-9 * max(1.0, norm_a):
+                    joint = True
+                    continue
+                rows.append(ak / scale)
+                rhs.append((self.lam * vk - ck) / scale)
+        if joint:
+            beta = self.lam * vdot - c
+            if norm_a > 0:
+                rows.insert(0, a / norm_a)
+                rhs.insert(0, beta / norm_a)
+            else:
+                rows.insert(0, a)
+                rhs.insert(0, beta)
+        return np.array(rows).reshape(-1, self.m), np.array(rhs, float)
 
     def _shift(self, w: np.ndarray) -> np.ndarray:
         """A solution shifted by one stage (the last input and state repeated)."""
@@ -838,4 +932,4 @@ def check_points(problem: Problem, samples: int, seed: int,
 
 
 __all__: Sequence[str] = ("Demonstration", "Demonstrator", "MPCSolution", "MPCTrace",
-                          "NoDecrease", "SolveFailure", "check_points")
+                          "NoDecrease", "SolveFailure", "check_points", "independent_blocks")

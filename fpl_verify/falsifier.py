@@ -325,11 +325,15 @@ def _top(costs: np.ndarray, index: np.ndarray, k: int) -> tuple[np.ndarray, np.n
 def falsify(policy: Policy, *, samples: int = 10**6, searches: int = 8, iterations: int = 1000,
             seed: int = 0, step: float | None = None, horizon: float | None = None,
             progress: bool = False, chunk: int | None = None, backend: str = "auto",
-            face_points: int = FACE_POINTS, boundary: bool = True) -> FalsificationResult:
+            face_points: int = FACE_POINTS, boundary: bool = True,
+            skip=()) -> FalsificationResult:
     """Look for a trace from I that fails to reach G (see the module docstring).
 
     ``boundary=False`` skips phase 1 (the paper's falsifier: random + adversarial only);
-    ``backend`` is 'auto' (numba, else numpy), 'numba' or 'numpy'.
+    ``backend`` is 'auto' (numba, else numpy), 'numba' or 'numpy'. ``skip``: initial
+    states already known to fail (the learning loop's counterexamples that gave no
+    witness); they are simulated as usual but not reported again, the search goes on
+    past them (every phase still runs in full).
     """
     for name, value, low in (("samples", samples, 0), ("searches", searches, 0),
                              ("iterations", iterations, 0), ("face_points", face_points, 0)):
@@ -344,6 +348,12 @@ def falsify(policy: Policy, *, samples: int = 10**6, searches: int = 8, iteratio
         raise BadInput("chunk must be positive")
     problem = policy.problem
     resolve_grid(problem, step, horizon)  # checks step and horizon
+    known = np.asarray(skip, float).reshape(-1, problem.n) if len(skip) else \
+        np.empty((0, problem.n))
+
+    def is_known(x) -> bool:
+        return bool(known.size) and bool(np.any(np.all(known == np.asarray(x, float), axis=1)))
+
     I = problem.initial_set
     t0 = time.perf_counter()
     info = backend_for(policy, backend)
@@ -377,6 +387,8 @@ def falsify(policy: Policy, *, samples: int = 10**6, searches: int = 8, iteratio
     def confirm(X, failed_idx, source):
         """The first candidate that the numpy reference also sees failing (at most 32 tried)."""
         nonlocal disagreements
+        if known.size:
+            failed_idx = [i for i in failed_idx if not is_known(X[i])]
         for i in failed_idx[:32]:
             tr = simulate(policy, X[i], step=step, horizon=horizon)
             if not tr.ok:
@@ -396,6 +408,8 @@ def falsify(policy: Policy, *, samples: int = 10**6, searches: int = 8, iteratio
     with bar:
         # 0. states the step calibration saw failing at every step
         for x0, source in calibration_failures:
+            if is_known(x0):
+                continue
             tr = simulate(policy, x0, step=step, horizon=horizon)
             sims += 1
             if not tr.ok:

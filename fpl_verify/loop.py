@@ -102,18 +102,19 @@ class FalsifierVerifier:
     """The paper's falsifier (random + adversarial simulation) as the loop's verifier."""
 
     name = "falsifier"
+    accepts_skip = True  # __call__ takes skip=: known failing x0 not to report again
 
     def __init__(self, samples: int = 10**6, searches: int = 8, iterations: int = 1000,
                  max_counterexamples: int = 1, progress: bool = False):
         self.samples, self.searches, self.iterations = samples, searches, iterations
         self.progress = progress
 
-    def __call__(self, policy: Policy, *, seed: int) -> VerifierVerdict:
+    def __call__(self, policy: Policy, *, seed: int, skip=()) -> VerifierVerdict:
         from .falsifier import falsify
 
         t0 = time.perf_counter()
         r = falsify(policy, samples=self.samples, searches=self.searches,
-                    iterations=self.iterations, seed=seed, progress=self.progress)
+                    iterations=self.iterations, seed=seed, progress=self.progress, skip=skip)
         seconds = time.perf_counter() - t0
         if not r.found:
             return VerifierVerdict(True, r.summary(), seconds=seconds, detail=r.to_json())
@@ -144,45 +145,70 @@ class LoopResult:
 
 
 def compatibility_rows(A: np.ndarray, b: np.ndarray, m: int, *, u_star: np.ndarray | None = None,
-                       max_relaxed: int = 4, tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+                       max_relaxed: int | None = None, tol: float = 1e-6
+                       ) -> tuple[np.ndarray, np.ndarray]:
     """Rows on the raw policy value r = Theta phi(x) that imply sat_U(r) in U_j (Theorem 1).
 
-    ``A, b`` is U_j = {u : A u <= b} as the demonstrator builds it: one row
-    a.u <= beta of eq. (U-extraction), then the m upper and m lower box rows.
-    The applied input is sat_U(r), not r, so the paper's rows (r in U_j) are
-    needlessly strict where the MPC saturates: if a_i < 0 the row prefers a
-    large u_i and any r_i >= hi_i saturates to the best value hi_i. For the
-    inputs S where u* sits at the preferred bound (at most ``max_relaxed`` of
-    them, the largest |a_i|), we use the exact term a_i sat(r_i) =
-    max(a_i r_i, a_i hi_i) on the half-line r_i >= lo_i (mirrored for a_i > 0),
-    which is convex; the sum of maxima <= beta is the 2^|S| linear rows below.
-    The result R is convex, contains the paper's set, and r in R implies
-    sat(r) in U_j; a witness has sat(r) not in U_j, hence r not in R, so the
-    new rows still cut off the current centre (Theorem 2 still applies).
+    ``A, b`` is U_j = {u : A u <= b} as the demonstrator builds it: k >= 1 decrease rows
+    a_j.u <= beta_j of eq. (U-extraction) (one for the whole system, or one per
+    independent block, see demonstrator.py), then the m upper and m lower box rows;
+    k = len(A) - 2m. The applied input is sat_U(r), not r, so the paper's rows (r in
+    U_j) are needlessly strict where the MPC saturates: if a_ji < 0 the row prefers a
+    large u_i and any r_i >= hi_i saturates to the best value hi_i. For every input i
+    where u* sits at a bound that some row prefers (``max_relaxed``: at most that many,
+    the largest |a_ji| first; None = all), the box row on that side is dropped and, on
+    the half-line r_i >= lo_i (mirrored at lo), each row j uses
+      a_ji sat(r_i) = max(a_ji r_i, a_ji hi_i)  if a_ji < 0 (the row prefers hi_i),
+      a_ji sat(r_i) <= a_ji r_i                 if a_ji >= 0,
+    so the row's left side is a sum of convex maxima (<= beta_j: 2^|S_j| linear rows,
+    S_j the relaxed inputs row j prefers) bounding a_j.sat(r) from above. The result R
+    is convex, contains the paper's set, and r in R implies sat(r) in U_j; a witness
+    has sat(r) not in U_j, hence r not in R, so the new rows still cut off the current
+    centre (Theorem 2 still applies).
     """
     A, b = np.asarray(A, float), np.asarray(b, float)
-    a, beta = A[0], b[0]
-    hi, lo = b[1:1 + m], -b[1 + m:1 + 2 * m]
-    preferred = np.where(a < 0, hi, lo)  # the bound that minimises a_i u_i
-    relaxed: list[int] = []
+    k = len(A) - 2 * m
+    if k < 1:
+        raise ValueError(f"U_j needs a decrease row and 2m box rows, got {len(A)} rows")
+    D, beta = A[:k], b[:k]
+    hi, lo = b[k:k + m], -b[k + m:k + 2 * m]
+    # side[i] = +1: input i relaxed at hi (its upper row dropped), -1 at lo, 0 not relaxed
+    side = np.zeros(m, int)
     if u_star is not None:
-        at_bound = [i for i in range(m) if a[i] != 0 and abs(u_star[i] - preferred[i]) <= tol]
-        relaxed = sorted(sorted(at_bound, key=lambda i: -abs(a[i]))[:max_relaxed])
+        u_star = np.asarray(u_star, float)
+        weight = {}
+        for i in range(m):
+            if abs(u_star[i] - hi[i]) <= tol and np.any(D[:, i] < 0):
+                side_i, w = 1, float(np.max(-D[:, i]))
+            elif abs(u_star[i] - lo[i]) <= tol and np.any(D[:, i] > 0):
+                side_i, w = -1, float(np.max(D[:, i]))
+            else:
+                continue
+            weight[i] = (side_i, w)
+        chosen = sorted(weight, key=lambda i: -weight[i][1])
+        if max_relaxed is not None:
+            chosen = chosen[:max_relaxed]
+        for i in chosen:
+            side[i] = weight[i][0]
+    bound = np.where(side > 0, hi, lo)
     rows, rhs = [], []
-    for mask in itertools.product((False, True), repeat=len(relaxed)):
-        row, r = a.copy(), beta
-        for i, use_bound in zip(relaxed, mask):
-            if use_bound:  # the saturated piece a_i * bound
-                row[i] = 0.0
-                r -= a[i] * preferred[i]
-        rows.append(row)
-        rhs.append(r)
+    for j in range(k):
+        a = D[j]
+        pieces = [i for i in range(m) if side[i] * a[i] < 0]  # relaxed, and row j prefers it
+        for mask in itertools.product((False, True), repeat=len(pieces)):
+            row, r = a.copy(), beta[j]
+            for i, use_bound in zip(pieces, mask):
+                if use_bound:  # the saturated piece a_ji * bound_i
+                    row[i] = 0.0
+                    r -= a[i] * bound[i]
+            rows.append(row)
+            rhs.append(r)
     eye = np.eye(m)
     for i in range(m):
-        if i not in relaxed or a[i] > 0:
+        if side[i] <= 0:
             rows.append(eye[i])
             rhs.append(hi[i])
-        if i not in relaxed or a[i] < 0:
+        if side[i] >= 0:
             rows.append(-eye[i])
             rhs.append(-lo[i])
     return np.array(rows), np.array(rhs)
@@ -204,7 +230,8 @@ def find_witness(policy: Policy, demonstrator, states: np.ndarray, *,
     where the demonstrator fails (solve failure, or D2 violated) are skipped and counted."""
     problem = policy.problem
     goal = problem.goal_set
-    skipped_goal = failures = 0
+    skipped_goal = asked = 0
+    failures: dict[str, int] = {}  # DemonstratorFailure.kind -> count
     last_failure = ""
     for k, x in enumerate(np.asarray(states)[:max_queries]):
         if not np.all(np.isfinite(x)) or not problem.domain.contains(x):
@@ -212,18 +239,39 @@ def find_witness(policy: Policy, demonstrator, states: np.ndarray, *,
         if goal.contains(x, tol=-1e-12):  # interior of G: no demonstration is needed there
             skipped_goal += 1
             continue
+        asked += 1
         try:
             d = demonstrator.query(x)
         except DemonstratorFailure as exc:
-            failures += 1
+            kind = getattr(exc, "kind", "failure")
+            failures[kind] = failures.get(kind, 0) + 1
             last_failure = str(exc)
             continue
         u = policy(x[None, :])[0]
         if not d.contains(u):
             return d, f"witness at step {k} of the trace"
-    note = f"no witness on the trace ({skipped_goal} states in G"
-    note += f", {failures} demonstrator failures: {last_failure})" if failures else ")"
+    note = f"no witness on the trace ({asked} states asked, {skipped_goal} in G"
+    if failures:
+        counts = ", ".join(f"{v} {k}" for k, v in sorted(failures.items()))
+        note += f"; demonstrator failures: {counts}: {last_failure})"
+    else:
+        note += "; the policy is in U_lambda at every one)"
     return None, note
+
+
+def no_witness_cause(notes: Sequence[str]) -> str:
+    """Why counterexamples gave no witness, from find_witness's notes: D2 only when the
+    demonstrator said so (NoDecrease), else the solver, else weak demonstrations."""
+    text = " ".join(notes)
+    if "no_decrease" in text:
+        return ("the demonstrator does not decrease its own V* at states of the failing "
+                "traces (assumption D2 is violated there)")
+    if "solve" in text:
+        return "the MPC did not converge at states of the failing traces"
+    return ("the policy stays in U_lambda(x) at every demonstrated state of the failing "
+            "traces, yet they fail (leave X or miss G within T): the demonstrations at the "
+            "demonstrator's step do not constrain the policy enough there (a smaller lambda "
+            "or MPC step, or a finer trace)")
 
 
 # --- checkpoints -----------------------------------------------------------------------
@@ -341,7 +389,12 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     checkpoint_now()
     template = Policy(problem, basis, np.zeros((m, K)), provenance(seed=seed, method="cegis"))
     policy = None
-    no_witness = 0
+    # Counterexamples without a witness, distinct initial states: the candidate does not
+    # change after one (no new rows), so the falsifier is asked again with them skipped
+    # (it would return the same deterministic corner otherwise).
+    no_witness_x0: list[np.ndarray] = []
+    no_witness_notes: list[str] = []
+    takes_skip = bool(getattr(verifier, "accepts_skip", False))
 
     def result(outcome, reason):
         return LoopResult(outcome, reason, policy, tuple(samples), tuple(iterations),
@@ -367,7 +420,10 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
                                 + (" (empty)" if radius == 0 else ""))
         t_learn = time.perf_counter() - t0
         policy = template.with_theta(cand.theta)
-        verdict = verifier(policy, seed=seed * 100_003 + index)
+        if takes_skip and no_witness_x0:
+            verdict = verifier(policy, seed=seed * 100_003 + index, skip=tuple(no_witness_x0))
+        else:
+            verdict = verifier(policy, seed=seed * 100_003 + index)
         t0 = time.perf_counter()
         if verdict.accepted:
             iterations.append(IterationStats(index, len(samples), learner.rows, cand.radius,
@@ -392,15 +448,24 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
                 break
         t_wit = time.perf_counter() - t0
         if witness is None:
-            no_witness += 1
+            x0 = (verdict.detail or {}).get("x0")
+            if x0 is None and verdict.traces:
+                x0 = verdict.traces[0][0]
+            if x0 is not None and not any(np.array_equal(x0, y) for y in no_witness_x0):
+                no_witness_x0.append(np.asarray(x0, float))
+            no_witness_notes.append(note)
             iterations.append(IterationStats(index, len(samples), learner.rows, cand.radius,
                                              cand.log_volume, t_learn, verdict.seconds, t_wit,
                                              "no-witness", f"{verdict.summary}; {note}"))
             checkpoint_now()
             say(_line(iterations[-1]))
-            if no_witness >= max_no_witness:
-                return result(BUDGET, f"{no_witness} counterexamples without a witness state: "
-                                      "the demonstrator accepts the failing traces (is D2 violated?)")
+            # distinct initial states; a verifier that cannot skip (or repeats itself) is
+            # stopped after a few more
+            distinct = len(no_witness_x0) if takes_skip else len(no_witness_notes)
+            if distinct >= max_no_witness or len(no_witness_notes) >= max_no_witness + 2:
+                return result(BUDGET, f"{distinct} counterexamples (distinct initial states) "
+                                      f"without a witness state: "
+                                      f"{no_witness_cause(no_witness_notes)}")
             continue
         s = Sample.from_demonstration(witness, "abstract" if verdict.kind == "abstract" else "witness")
         samples.append(s)

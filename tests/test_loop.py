@@ -45,6 +45,42 @@ def test_compatibility_rows_are_sound_and_cut_witnesses(m, seed):
     assert np.all(in_R[plain])
 
 
+@settings(max_examples=200, deadline=None)
+@given(st.integers(1, 4), st.integers(1, 3), st.integers(0, 10_000))
+def test_compatibility_rows_with_several_decrease_rows_are_sound(m, k, seed):
+    # k decrease rows (one per independent block, or overlapping ones), every saturated
+    # input relaxed: r in R must still imply sat(r) in U, and R must contain the paper's set
+    rng = np.random.default_rng(seed)
+    lo, hi = -rng.uniform(0.5, 3, m), rng.uniform(0.5, 3, m)
+    D = rng.normal(size=(k, m))
+    D[rng.random((k, m)) < 0.3] = 0.0
+    u_star = np.where(rng.random(m) < 0.7, np.where(D[0] < 0, hi, lo), rng.uniform(lo, hi))
+    beta = D @ u_star + rng.uniform(0, 1, k)
+    A = np.vstack([D, np.eye(m), -np.eye(m)])
+    b = np.concatenate([beta, hi, -lo])
+    R_A, R_b = compatibility_rows(A, b, m, u_star=u_star)
+    R = rng.uniform(lo - 4, hi + 4, size=(4000, m))
+    in_R = np.all(R @ R_A.T <= R_b + 1e-12, axis=1)
+    in_U = np.all(np.clip(R, lo, hi) @ A.T <= b + 1e-9, axis=1)
+    assert np.all(in_U[in_R]), "r in R must imply sat(r) in U"
+    assert np.all(in_R[np.all(R @ A.T <= b + 1e-12, axis=1)])
+
+
+def test_compatibility_rows_relax_every_saturated_input():
+    # 8 inputs, all at the bound the row prefers: all 8 are relaxed (not at most 4), so a
+    # raw output far past each bound is still compatible
+    m = 8
+    a = -np.ones(m)
+    lo, hi = -np.ones(m), np.ones(m)
+    A = np.vstack([a, np.eye(m), -np.eye(m)])
+    b = np.concatenate([[-m + 0.1], hi, -lo])
+    R_A, R_b = compatibility_rows(A, b, m, u_star=hi)
+    far = np.full(m, 5.0)
+    assert np.all(R_A @ far <= R_b + 1e-12)
+    assert len(R_A) == 2**m + m  # 2^8 pieces and the 8 lower box rows
+    assert not np.all(R_A @ np.full(m, 0.9) <= R_b)  # sat(0.9) is not in U
+
+
 def test_compatibility_rows_relax_a_saturated_input():
     # one input, U_lambda = [2.9, 3] inside the box [-3, 3], u* = 3 (saturated)
     A, b = _box_polytope(np.array([-1.0]), -2.9, np.array([-3.0]), np.array([3.0]))
