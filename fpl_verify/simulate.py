@@ -397,109 +397,117 @@ import numba
 import numpy as np
 
 N, M, K = {n}, {m}, {k}
-JIT = dict(inline="always", error_model="numpy", cache={cache})
-
-
-{rhs}
-
-{feat}
-rhs_into = numba.njit(**JIT)(rhs_into)
-feat_into = numba.njit(**JIT)(feat_into)
-
-
-@numba.njit(**JIT)
-def policy_into(x, theta, cols, ulo, uhi, u, phi):
-    # sat_U(Theta phi(x)); row i sums over its non-zero columns cols[i, :] (-1 ends)
-    feat_into(x, phi)
-    for i in range(M):
-        acc = 0.0
-        for j in range(K):
-            c = cols[i, j]
-            if c < 0:
-                break
-            acc += theta[i, c] * phi[c]
-        u[i] = min(max(acc, ulo[i]), uhi[i])
 
 
 @numba.njit(nogil=True, error_model="numpy", cache={cache})
-def kernel(X0, lo, hi, status, stop, cost, theta, cols, ulo, uhi, xlo, xhi, glo, ghi,
+def kernel(X0, lo, hi, status, stop, cost, theta, ulo, uhi, xlo, xhi, glo, ghi,
            qu, qx, hw, h, steps, scale):
     # Runs X0[lo:hi] into status/stop/cost; no GIL, so threads run ranges in parallel.
-    x = np.empty(N)
-    tmp = np.empty(N)
-    u = np.empty(M)
-    k1 = np.empty(N)
-    k2 = np.empty(N)
-    k3 = np.empty(N)
-    d = np.empty(N)
-    phi = np.empty(K)
+    # Every state, stage value and input is a scalar local (x_i, z_i, d_i, u_i), the
+    # sizes and indices literals: no arrays inside the step loop.
+    hh = 0.5 * h
+    h6 = h / 6.0
     for b in range(lo, hi):
-        for i in range(N):
-            x[i] = X0[b, i]
+{load}
         c = 0.0
         st = 1
         for s in range(steps + 1):
-            in_g = True
-            for i in range(N):
-                if not (x[i] >= glo[i] and x[i] <= ghi[i]):  # NaN is in no box
-                    in_g = False
-                    break
-            in_x = True
-            if not in_g:
-                for i in range(N):
-                    if not (x[i] >= xlo[i] and x[i] <= xhi[i]):
-                        in_x = False
-                        break
+            in_g = {in_g}
+            in_x = in_g or ({in_x})
             if in_g or not in_x or s == steps:
-                for i in range(N):
-                    c += hw[i] * x[i] * x[i]  # H(x) where the run stops
+                # H(x) where the run stops
+                {terminal}
                 stop[b] = s
                 st = 0 if in_g else (2 if not in_x else 1)
                 break
             # stage 1, and the running cost Q(u, x) (eq. opt-falsifier)
-            policy_into(x, theta, cols, ulo, uhi, u, phi)
-            q = 0.0
-            for i in range(M):
-                q += qu[i] * u[i] * u[i]
-            for i in range(N):
-                q += qx[i] * x[i] * x[i]
-            c += scale * q
-            rhs_into(x, u, d)
-            for i in range(N):
-                k1[i] = d[i]
-                tmp[i] = x[i] + 0.5 * h * d[i]
-            policy_into(tmp, theta, cols, ulo, uhi, u, phi)
-            rhs_into(tmp, u, d)
-            for i in range(N):
-                k2[i] = d[i]
-                tmp[i] = x[i] + 0.5 * h * d[i]
-            policy_into(tmp, theta, cols, ulo, uhi, u, phi)
-            rhs_into(tmp, u, d)
-            for i in range(N):
-                k3[i] = d[i]
-                tmp[i] = x[i] + h * d[i]
-            policy_into(tmp, theta, cols, ulo, uhi, u, phi)
-            rhs_into(tmp, u, d)
-            for i in range(N):
-                x[i] = x[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + d[i])
+{stage1}
+            c += scale * ({running})
+{k1}
+{stage2}
+{k2}
+{stage3}
+{k3}
+{stage4}
+{update}
         status[b] = st
         cost[b] = c if st == 0 else np.inf
 """
 
 
+def _checked(text: str, allowed: set[str]) -> str:
+    """``text`` printed by sympy from our own trees: only placeholders, math functions,
+    min/max/abs and the given names may appear (no user-chosen name reaches the code)."""
+    for tok in tokenize.generate_tokens(io.StringIO(text).readline):
+        if tok.type == tokenize.NAME and tok.string not in allowed \
+                and not _PLACEHOLDER.match(tok.string):
+            raise ValueError(f"cannot generate code for {tok.string!r}")
+        if tok.type == tokenize.OP and tok.string not in _OPS:
+            raise ValueError(f"unexpected {tok.string!r} in generated code")
+        if tok.type in (tokenize.STRING, tokenize.ERRORTOKEN):
+            raise ValueError("unexpected token in generated code")
+    return text
+
+
+def _stage_lines(problem: Problem, basis: Basis, z: str, indent: str) -> list[str]:
+    """One evaluation of the closed loop at the scalars ``<z>_i``: features p_j, saturated
+    inputs u_i = sat_U(theta phi), derivatives d_i = F_i(z, u) (sympy cse, evalf'd)."""
+    from sympy.printing.pycode import pycode
+
+    allowed = {"math", "min", "max", "abs", "theta", "ulo", "uhi"} | _MATH_NAMES
+    xs = {s: sp.Symbol(f"{z}_{i}") for i, s in enumerate(problem.states)}
+    us = {s: sp.Symbol(f"u_{i}") for i, s in enumerate(problem.inputs)}
+    lines = []
+    feats = [as_expr(e).xreplace(xs).evalf(17) for e in basis.monomials]
+    temps, feats = sp.cse(feats, symbols=sp.numbered_symbols("t_"))
+    lines += [f"{t} = {pycode(e)}" for t, e in temps]
+    lines += [f"p_{j} = {pycode(e)}" for j, e in enumerate(feats)]
+    K = len(feats)
+    for i in range(problem.m):  # the same order of sums as the reference (0 + ... left to right)
+        acc = " + ".join(f"theta[{i}, {j}] * p_{j}" for j in range(K))
+        lines.append(f"u_{i} = min(max({acc}, ulo[{i}]), uhi[{i}])")
+    rhs = [as_expr(e).xreplace({**xs, **us}).evalf(17) for e in problem.f]
+    temps, rhs = sp.cse(rhs, symbols=sp.numbered_symbols("t_"))
+    lines += [f"{t} = {pycode(e)}" for t, e in temps]
+    lines += [f"d_{i} = {pycode(e)}" for i, e in enumerate(rhs)]
+    return [indent + _checked(line, allowed) for line in lines]
+
+
 def kernel_module_source(problem: Problem, basis: Basis, *, cache: bool) -> str:
     """The batch simulator of one (problem, basis) as the text of a Python module.
 
-    The two problem-specific functions come from :func:`generated_source` (token
-    checked: placeholders, math functions, min/max/abs only); the rest is this
-    module's fixed template with the sizes as literals."""
+    The problem-specific lines (features, policy, dynamics) are printed by sympy from
+    our own trees and token checked (placeholders, math functions, min/max/abs, the
+    kernel's own argument names); the rest is this module's fixed template with the
+    sizes and indices as literals."""
     from . import __version__
 
-    rhs = generated_source("rhs_into", [("x", problem.states), ("u", problem.inputs)],
-                           problem.f)
-    feat = generated_source("feat_into", [("x", problem.states)], basis.monomials)
-    return _KERNEL_TEMPLATE.format(version=__version__, n=problem.n, m=problem.m,
-                                   k=basis.size, cache=bool(cache), rhs=rhs, feat=feat)
+    n, m = problem.n, problem.m
+    ind = " " * 12
+    rn = range(n)
+
+    def block(fmt: str) -> str:
+        return "\n".join(ind + fmt.format(i=i) for i in rn)
+
+    def box(lo: str, hi: str) -> str:  # NaN compares false, so a NaN state is in no box
+        return " and ".join(f"x_{i} >= {lo}[{i}] and x_{i} <= {hi}[{i}]" for i in rn)
+
+    return _KERNEL_TEMPLATE.format(
+        version=__version__, n=n, m=m, k=basis.size, cache=bool(cache),
+        load="\n".join(f"        x_{i} = X0[b, {i}]" for i in rn),
+        in_g=box("glo", "ghi"), in_x=box("xlo", "xhi"),
+        terminal="\n".join((ind + "    " if i else "") + f"c += hw[{i}] * x_{i} * x_{i}"
+                           for i in rn),
+        running=" + ".join([f"qu[{i}] * u_{i} * u_{i}" for i in range(m)]
+                           + [f"qx[{i}] * x_{i} * x_{i}" for i in rn]),
+        stage1="\n".join(_stage_lines(problem, basis, "x", ind)),
+        k1=block("k_{i} = d_{i}\n" + ind + "z_{i} = x_{i} + hh * d_{i}"),
+        stage2="\n".join(_stage_lines(problem, basis, "z", ind)),
+        k2=block("k_{i} += 2.0 * d_{i}\n" + ind + "z_{i} = x_{i} + hh * d_{i}"),
+        stage3="\n".join(_stage_lines(problem, basis, "z", ind)),
+        k3=block("k_{i} += 2.0 * d_{i}\n" + ind + "z_{i} = x_{i} + h * d_{i}"),
+        stage4="\n".join(_stage_lines(problem, basis, "z", ind)),
+        update=block("x_{i} = x_{i} + h6 * (k_{i} + d_{i})"))
 
 
 def kernel_cache_dir() -> Path | None:
@@ -632,12 +640,7 @@ class _Kernel:
         status = np.empty(B, np.int8)
         stop = np.empty(B, np.int64)
         cost = np.empty(B)
-        # the non-zero columns of each row, -1 padded: block or sparse policies run faster
-        cols = np.full(theta.shape, -1, np.int64)
-        for i, row in enumerate(theta):
-            nz = np.flatnonzero(row)
-            cols[i, : nz.size] = nz
-        args = (status, stop, cost, theta, cols) + self._args(policy.problem, h, steps)
+        args = (status, stop, cost, theta) + self._args(policy.problem, h, steps)
         threads = _threads()
         # Many more ranges than threads balance the load (traces stop at different times);
         # each state's result depends only on that state, so the answer is thread-independent.
