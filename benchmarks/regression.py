@@ -20,6 +20,21 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 
 
+def latest_arrival(policy, step, samples: int = 10**5) -> float:
+    """The latest time at which a trace from the corners of I or ``samples`` uniform states
+    of I (seed 1) enters G, at the integration step ``step``; inf if one does not."""
+    import numpy as np
+
+    from fpl_verify.simulate import batch_simulate
+
+    I = policy.problem.initial_set
+    X = np.vstack([I.corners(), I.sample(np.random.default_rng(1), samples)])
+    r = batch_simulate(policy, X, step=step)
+    if not np.all(r.reached):
+        return float("inf")
+    return float(r.steps.max() * r.step)
+
+
 def main() -> None:
     from fpl_verify.basis import Basis
     from fpl_verify.demonstrator import Demonstrator
@@ -40,8 +55,12 @@ def main() -> None:
              "policy (as in the loop).",
              f"Command: `.venv/bin/python benchmarks/regression.py --traces {args.traces} "
              f"--samples {args.samples}`", "",
-             "| problem | M traces | pairs | RMS residual | falsified | falsifier | seconds |",
-             "|---|---|---|---|---|---|---|"]
+             "Margin (a policy that is not falsified): over the corners of I and 10^5 "
+             "uniform states of I (seed 1) at the falsifier's step, the latest time a trace "
+             "enters G, against the horizon T.", "",
+             "| problem | M traces | pairs | RMS residual | falsified | margin | falsifier "
+             "| seconds |",
+             "|---|---|---|---|---|---|---|---|"]
     for name in args.problems.split(","):
         problem = load_problem(ROOT / "examples" / f"{name}.json")
         basis = Basis.default(problem)
@@ -52,8 +71,14 @@ def main() -> None:
             fit = fit_regression(problem, basis, demonstrator, traces=M, seed=args.seed)
             verdict = falsifier(fit.policy, seed=args.seed)
             seconds = time.perf_counter() - t0
+            margin = "-"
+            if verdict.accepted:
+                latest = latest_arrival(fit.policy, verdict.detail.get("step"))
+                margin = (f"all reach G by {latest:.2f} s of T = {problem.horizon:g} s "
+                          f"({problem.horizon - latest:.2f} s to spare)")
             row = (f"{name} | {M} | {fit.pairs} | {fit.residual:.3g} | "
-                   f"{'yes' if not verdict.accepted else 'no'} | {verdict.summary} | {seconds:.1f} |")
+                   f"{'yes' if not verdict.accepted else 'no'} | {margin} | {verdict.summary} | "
+                   f"{seconds:.1f} |")
             print(row, flush=True)
             lines.append(row)
     out = Path(args.output)

@@ -7,9 +7,13 @@
 Each row runs the counterexample-guided loop (`fpl_verify.loop.learn`) with
 the MPC demonstrator and the falsifier (10^6 random simulations and 10^3
 adversarial iterations per candidate, as in the paper). Columns: cars, K,
-iterations, witness-generation seconds (demonstrator queries: the initial trace
-and the witness walks), falsification seconds, total seconds, and the paper's
-figures. Rows are written to benchmarks/results/table1.md as they finish.
+iterations, where the time goes (demonstrator: the initial MPC trace; witnesses:
+the demonstrator queries of the witness walks; falsifier; learner: the MVE and
+Chebyshev LPs), total seconds, and the paper's figures. Each learned policy is
+written to benchmarks/results/table1_policies/ and checked by an independent
+`fpl-verify falsify --samples 1000000 --seed 12345` (another process, another seed).
+Rows are written to benchmarks/results/table1.md as they finish, with the load
+average of the machine before and after each row.
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ def run_row(cars: int, kind: str, args) -> dict:
     problem = car.make_problem(cars)
     basis = Basis.affine(problem) if kind == "affine" else Basis.linear(problem)
     demonstrator = Demonstrator(problem)
+    load_before = os.getloadavg()[0]
     verifier = FalsifierVerifier(samples=args.samples, searches=args.searches,
                                  iterations=args.iterations)
     t0 = time.perf_counter()
@@ -52,13 +57,45 @@ def run_row(cars: int, kind: str, args) -> dict:
               report=(lambda msg: print(f"  [{cars}{kind[0]}] {msg}", flush=True))
               if args.verbose else None)
     total = time.perf_counter() - t0
+    demonstrator.close()
+    load_after = os.getloadavg()[0]
     t = r.totals()
-    return {
+    row = {
         "cars": cars, "kind": kind, "K": problem.m * basis.size, "outcome": r.outcome,
         "reason": r.reason, "iterations": len(r.iterations), "demonstrations": len(r.samples),
         "witness_s": t["seconds_witness"] + t["seconds_initial"], "falsify_s": t["seconds_verifier"],
-        "learner_s": t["seconds_learner"], "total_s": total,
+        "learner_s": t["seconds_learner"], "initial_s": t["seconds_initial"],
+        "walks_s": t["seconds_witness"], "total_s": total, "seed": args.seed,
+        "load": [round(load_before, 1), round(load_after, 1)],
+        "no_witness": sum(s.outcome == "no-witness" for s in r.iterations),
     }
+    if r.outcome == "SUCCESS" and r.policy is not None and args.check:
+        row["check"] = independent_check(r.policy, cars, kind, args)
+    return row
+
+
+def independent_check(policy, cars: int, kind: str, args) -> dict:
+    """Save the policy (problem embedded) and run `fpl-verify falsify` on it in a new process."""
+    import subprocess
+
+    from fpl_verify.files import save_policy
+
+    out = HERE / "results" / "table1_policies" / f"car{cars}_{kind}_seed{args.seed}.policy.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_policy(policy, out)
+    exe = Path(sys.executable).with_name("fpl-verify")
+    cmd = [str(exe), "falsify", str(out), "--samples", "1000000", "--seed", "12345", "--json",
+           "--quiet"]
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    seconds = time.perf_counter() - t0
+    try:
+        summary = json.loads(p.stdout)["summary"]
+    except (ValueError, KeyError):
+        summary = (p.stderr or p.stdout).strip().splitlines()[-1:] or ["no output"]
+        summary = summary[0]
+    return {"exit": p.returncode, "summary": summary, "seconds": round(seconds, 1),
+            "file": str(out.relative_to(HERE.parent))}
 
 
 def write_table(rows: list[dict], args, path: Path) -> None:
@@ -68,22 +105,36 @@ def write_table(rows: list[dict], args, path: Path) -> None:
         f"Machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}."
         f" Falsifier per candidate: {args.samples} random simulations (corners and faces of I first),"
         f" {args.searches} adversarial searches, {args.iterations} adversarial iterations;"
-        f" horizon T = 10 s at step 0.05 s. Seed {args.seed}. Paper: a MacBook Pro, up to 4 GHz i7.",
+        f" horizon T = 10 s at step 0.05 s. Seed {args.seed}. Paper: a MacBook Pro, up to 4 GHz i7."
+        f" Load average (1 min) before/after each row: the machine is shared with other"
+        f" engineers; a row measured under load says so there.",
         "Command: `.venv/bin/python benchmarks/table1.py" + (f" {' '.join(sys.argv[1:])}`"
                                                                if sys.argv[1:] else "`"),
         "",
-        "| #cars | K | policy | outcome | #itr | demos | wit. gen. s | fals. s | total s "
-        "| paper #itr | paper wit. s | paper fals. s | paper total s | speed-up |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| #cars | K | policy | outcome | #itr | demos | demonstrator s (initial + witnesses) "
+        "| fals. s | learner s | total s | load before/after "
+        "| paper #itr | paper wit. s | paper fals. s | paper total s | speed-up "
+        "| independent falsify |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         p = PAPER.get((r["cars"], r["K"]), ("-",) * 4)
         speedup = (f"{p[3] / r['total_s']:.0f}x" if p[3] != "-" and r["total_s"] > 0
                    and r["outcome"] == "SUCCESS" else "-")  # only a finished row compares
+        split = (f"{r['witness_s']:.1f} ({r.get('initial_s', 0):.1f} + {r.get('walks_s', 0):.1f})"
+                 if "walks_s" in r else f"{r['witness_s']:.1f}")
+        load = "/".join(f"{v:.1f}" for v in r.get("load", [])) or "-"
+        check = r.get("check")
+        check = ("-" if check is None else
+                 ("survives" if check["exit"] == 0 else f"exit {check['exit']}") +
+                 f" ({check['seconds']:.0f} s)")
         lines.append(
             f"{r['cars']} | {r['K']} | {r['kind']} | {r['outcome']} | {r['iterations']} | "
-            f"{r['demonstrations']} | {r['witness_s']:.1f} | {r['falsify_s']:.1f} | "
-            f"{r['total_s']:.1f} | {p[0]} | {p[1]} | {p[2]} | {p[3]} | {speedup} |")
+            f"{r['demonstrations']} | {split} | {r['falsify_s']:.1f} | "
+            f"{r.get('learner_s', 0):.1f} | {r['total_s']:.1f} | {load} | "
+            f"{p[0]} | {p[1]} | {p[2]} | {p[3]} | {speedup} | {check} |")
+    total = sum(r["total_s"] for r in rows)
+    lines += ["", f"All rows: {total:.0f} s (the paper's: 12404 s)."]
     notes = [r for r in rows if r["outcome"] != "SUCCESS"]
     if notes:
         lines += ["", "Rows that did not succeed:"]
@@ -114,6 +165,8 @@ def main() -> None:
     ap.add_argument("--max-seconds", type=float, default=3600)
     ap.add_argument("--output", default=str(HERE / "results" / "table1.md"))
     ap.add_argument("--verbose", action="store_true")
+    ap.add_argument("--no-check", dest="check", action="store_false",
+                    help="skip the independent `fpl-verify falsify` of each learned policy")
     args = ap.parse_args()
     rows = []
     for spec in args.rows.split(","):

@@ -445,11 +445,14 @@ class Demonstrator:
     ``solver``: "auto" (fatrop, then ipopt, then ipopt multi-start), "fatrop", "ipopt"
     or "sqpmethod" (qrqp, eigen-clipped Hessian); each falls back as "auto" does.
     ``split_blocks``: one decrease row per independent block (the default), or the
-    paper's single joint row (False).
+    paper's single joint row (False); :meth:`query` can ask for either at one state.
+    ``block_lam``: the blocks' lambda (default: lambda; a smaller one keeps the joint
+    row as well, since the block rows then no longer imply it).
     """
 
     def __init__(self, problem: Problem, *, lam: float | None = None, solver: str = "auto",
-                 timeout: float = 5.0, processes: int | None = None, split_blocks: bool = True):
+                 timeout: float = 5.0, processes: int | None = None, split_blocks: bool = True,
+                 block_lam: float | None = None):
         if problem.not_input_affine is not None:
             raise BadInput(
                 f"the demonstrator needs dynamics affine in the inputs (so that U_lambda is a "
@@ -461,14 +464,18 @@ class Demonstrator:
             raise BadInput(f"lambda must lie in (0, 1], got {lam}", path="$.learning.lambda")
         if not (timeout > 0 and math.isfinite(timeout)):
             raise BadInput("the solver timeout must be a positive number of seconds")
+        block_lam = lam if block_lam is None else float(block_lam)
+        if not (0 < block_lam <= lam):
+            raise BadInput(f"the blocks' lambda must lie in (0, lambda = {lam}], got {block_lam}")
         self.problem = problem
         self.lam = lam
+        self.block_lam = block_lam
         self.solver = solver
         self.timeout = float(timeout)
         self.n, self.m = problem.n, problem.m
         self.N, self.delta = problem.mpc.horizon, problem.mpc.step
-        self.blocks = independent_blocks(problem) if split_blocks else \
-            ((tuple(range(self.n)), tuple(range(self.m))),)
+        self.blocks = independent_blocks(problem)
+        self.split_blocks = bool(split_blocks)
         self._build()
         self._solvers: dict[str, object] = {}
         import os
@@ -698,7 +705,7 @@ class Demonstrator:
         c = float(grad @ f0.ravel())
         return c + float(a @ u), a, c
 
-    def _demonstration(self, sol: MPCSolution) -> Demonstration:
+    def _demonstration(self, sol: MPCSolution, split: bool | None = None) -> Demonstration:
         x, m = sol.x, self.m
         u_star, grad = sol.u_star, sol.grad
         vdot, a, c = self._vdot(x, grad, u_star)
@@ -708,7 +715,8 @@ class Demonstrator:
                 f"assumption D2 fails at x = {_fmt(x)}{where}: gradV*.F(x, u*) = {vdot:.3g} >= 0"
                 f" (V* = {sol.value:.6g}, solver {sol.solver})", state=x.copy(),
                 status=sol.status, u_star=u_star, value=sol.value, grad=grad, vdot=vdot)
-        D, beta = self._decrease_rows(x, grad, u_star, a, c, vdot)
+        split = self.split_blocks if split is None else bool(split)
+        D, beta = self._decrease_rows(x, grad, u_star, a, c, vdot, split)
         U = self.problem.input_box
         A = np.vstack([D, np.eye(m), -np.eye(m)])
         b = np.concatenate([beta, U.upper, -U.lower])
@@ -718,7 +726,7 @@ class Demonstrator:
         return Demonstration(x, u_star, sol.value, grad, A, b, self.lam, sol.solver,
                              sol.status, vdot, sol.w)
 
-    def _decrease_rows(self, x, grad, u_star, a, c: float, vdot: float):
+    def _decrease_rows(self, x, grad, u_star, a, c: float, vdot: float, split: bool):
         """The decrease rows (k, m) and right-hand sides (k,) of U_lambda(x), unit normals.
 
         The joint row of eq. (U-extraction) is gradV*.F(x, u) <= lambda gradV*.F(x, u*),
@@ -737,7 +745,7 @@ class Demonstrator:
         no states gets no row of its own; then the joint row is kept as well.
         """
         rows, rhs = [], []
-        joint = len(self.blocks) == 1
+        joint = not split or len(self.blocks) == 1 or self.block_lam < self.lam
         norm_a = float(np.linalg.norm(a))
         if not joint:
             f0 = np.array(self._affine(x)[0], float).ravel()
@@ -755,7 +763,7 @@ class Demonstrator:
                     joint = True
                     continue
                 rows.append(ak / scale)
-                rhs.append((self.lam * vk - ck) / scale)
+                rhs.append((self.block_lam * vk - ck) / scale)
         if joint:
             beta = self.lam * vdot - c
             if norm_a > 0:
@@ -786,7 +794,7 @@ class Demonstrator:
         """The MPC at x (n,): plan, V*(x) and grad V*(x), no D2 check. Raises SolveFailure."""
         return self._solve(self._state(x), self._guess(warm))
 
-    def query(self, x, *, warm=None) -> Demonstration:
+    def query(self, x, *, warm=None, split: bool | None = None) -> Demonstration:
         """u*, V*, grad V* and U_lambda(x) at a state x (n,).
 
         ``warm``: a Demonstration or MPCSolution at the previous state of a run (its plan
@@ -794,7 +802,7 @@ class Demonstrator:
         guess at every stage) if None. Raises :class:`SolveFailure` if the MPC does not
         converge, :class:`NoDecrease` if gradV.F(x, u*) >= 0 (both DemonstratorFailure).
         """
-        return self._demonstration(self.solve(x, warm=warm))
+        return self._demonstration(self.solve(x, warm=warm), split)
 
     def optimal_inputs(self, x) -> tuple[np.ndarray, float]:
         """(u* (m,), V*(x)) without U_lambda (no D2 check): the regression baseline's path."""

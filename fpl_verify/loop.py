@@ -224,10 +224,13 @@ def trace_at_step(states: np.ndarray, trace_step: float, step: float) -> np.ndar
 
 
 def find_witness(policy: Policy, demonstrator, states: np.ndarray, *,
-                 max_queries: int = 200) -> tuple[object | None, str]:
+                 max_queries: int = 200, split: bool | None = None) -> tuple[object | None, str]:
     """The first state along ``states`` where pi(x) is not in U_lambda(x) (paper, witness
     state generation). Returns (Demonstration or None, note). States inside G and states
-    where the demonstrator fails (solve failure, or D2 violated) are skipped and counted."""
+    where the demonstrator fails (solve failure, or D2 violated) are skipped and counted.
+    ``split``: ask for one decrease row per independent block (True), the joint row
+    (False), or the demonstrator's default (None)."""
+    ask = {} if split is None else {"split": split}
     problem = policy.problem
     goal = problem.goal_set
     skipped_goal = asked = 0
@@ -241,7 +244,7 @@ def find_witness(policy: Policy, demonstrator, states: np.ndarray, *,
             continue
         asked += 1
         try:
-            d = demonstrator.query(x)
+            d = demonstrator.query(x, **ask)
         except DemonstratorFailure as exc:
             kind = getattr(exc, "kind", "failure")
             failures[kind] = failures.get(kind, 0) + 1
@@ -334,8 +337,10 @@ def load_checkpoint(path: Path, *, problem, basis: Basis, seed: int):
 # --- the loop --------------------------------------------------------------------------
 
 
-def initial_samples(problem, demonstrator, rng: np.random.Generator) -> list[Sample]:
+def initial_samples(problem, demonstrator, rng: np.random.Generator,
+                    split: bool | None = None) -> list[Sample]:
     """Demonstrations along one MPC trace from a random state of I (the paper's start)."""
+    ask = {} if split is None else {"split": split}
     x0 = problem.initial_set.sample(rng, 1)[0]
     trace = demonstrator.trajectory(x0)
     out = []
@@ -343,7 +348,7 @@ def initial_samples(problem, demonstrator, rng: np.random.Generator) -> list[Sam
         if problem.goal_set.contains(x, tol=-1e-12):
             continue
         try:
-            out.append(Sample.from_demonstration(demonstrator.query(x), "initial-trace"))
+            out.append(Sample.from_demonstration(demonstrator.query(x, **ask), "initial-trace"))
         except DemonstratorFailure:
             continue
     return out
@@ -352,8 +357,22 @@ def initial_samples(problem, demonstrator, rng: np.random.Generator) -> list[Sam
 def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int = 0,
           max_iterations: int = 200, max_seconds: float = math.inf, max_no_witness: int = 3,
           checkpoint: Path | None = None, resume: bool = False, learner_method: str = "native",
-          report: Callable[[str], None] | None = None, settings: dict | None = None) -> LoopResult:
-    """Run the counterexample-guided loop; see the module docstring for the outcomes."""
+          report: Callable[[str], None] | None = None, settings: dict | None = None,
+          block_rows: str = "fallback") -> LoopResult:
+    """Run the counterexample-guided loop; see the module docstring for the outcomes.
+
+    ``block_rows`` (a demonstrator whose problem splits into independent blocks, see
+    demonstrator.independent_blocks): "fallback" (the default) walks a counterexample
+    with the paper's joint decrease row first and, where that finds no witness (the
+    joint V* falls while one block runs away), again with one decrease row per block;
+    "always" uses the block rows everywhere, "never" the joint row only. Each sample's
+    rows contain u* either way (demonstrator.Demonstrator._decrease_rows).
+    """
+    if block_rows not in ("fallback", "always", "never"):
+        raise BadInput(f"block_rows must be fallback, always or never, not {block_rows!r}")
+    blocks = len(getattr(demonstrator, "blocks", ())) > 1
+    first_split = (block_rows == "always") if blocks else None
+    retry_split = blocks and block_rows == "fallback"
     from .learner import Learner, NoCandidate, sample_constraints
 
     say = report or (lambda _msg: None)
@@ -371,7 +390,7 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     else:
         rng = np.random.default_rng(seed)
         t0 = time.perf_counter()
-        samples = initial_samples(problem, demonstrator, rng)
+        samples = initial_samples(problem, demonstrator, rng, first_split)
         seconds_initial = time.perf_counter() - t0
         say(f"initial MPC trace: {len(samples)} demonstrations")
     def add(s: Sample) -> None:
@@ -440,9 +459,15 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
             if verdict.kind != "abstract":
                 h = (verdict.detail or {}).get("step") or _trace_step(problem)
                 walks = [trace_at_step(states, h, problem.mpc.step), states]
-            for walk in walks:
-                witness, note = find_witness(policy, demonstrator, walk)
+            splits = [first_split] + ([True] if retry_split else [])
+            for split in splits:  # joint rows first; then per block (see block_rows)
+                for walk in walks:
+                    witness, note = find_witness(policy, demonstrator, walk, split=split)
+                    if witness is not None:
+                        break
                 if witness is not None:
+                    if split and not first_split:
+                        note += " (one decrease row per block: the joint row found none)"
                     break
             if witness is not None:
                 break

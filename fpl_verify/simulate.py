@@ -145,9 +145,11 @@ def calibrated_step(policy: Policy, *, horizon: float | None = None, samples: in
     h0 = default_step(problem)
 
     def outcomes(h):
-        early = batch_simulate(policy, X, step=h, horizon=(1 - margin) * T, backend=backend)
+        # one run over the lengthened horizon gives both: a run stops at G (or outside X),
+        # so it reached G within the shortened horizon iff it stopped in G by then
         late = batch_simulate(policy, X, step=h, horizon=(1 + margin) * T, backend=backend)
-        return early.reached, late.reached
+        early = late.reached & (late.steps * late.step <= (1 - margin) * T * (1 + 1e-12))
+        return early, late.reached
 
     def changed(a, b) -> int:
         return int(np.sum((a[0] & ~b[1]) | (b[0] & ~a[1])))

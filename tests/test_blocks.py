@@ -79,7 +79,7 @@ def test_two_cars_learn_with_the_one_car_demonstrations():
     with Demonstrator(p2) as d2, Demonstrator(p1) as d1, \
             Demonstrator(p2, split_blocks=False) as dj:
         r = learn(p2, Basis.linear(p2), demonstrator=d2, verifier=_TraceVerifier(starts),
-                  seed=1, max_iterations=4)
+                  seed=1, max_iterations=4, block_rows="always")
         assert len(r.samples) >= 5
         for s in r.samples:
             A, b = np.array(s.A), np.array(s.b)
