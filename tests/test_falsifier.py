@@ -199,3 +199,19 @@ def test_a_search_whose_trust_region_method_crashes_goes_on_with_gradients(car_p
     r = falsify(lqr, samples=50, seed=0, boundary=False, searches=2, iterations=300)
     assert r.found and r.counterexample.source == "adversarial", r.summary()
     assert not simulate(lqr, r.counterexample.x0).ok
+
+
+def test_known_counterexamples_are_skipped_not_reported_again(example, narrow):
+    # with |y| <= 10 two corners of I fail for every input: the first one is reported, then,
+    # skipped, another state is (the learning loop passes the counterexamples that gave no
+    # witness, so the same deterministic corner is not counted again)
+    policy = Policy(narrow, example.basis, example.theta)
+    first = falsify(policy, samples=0, searches=0, seed=0)
+    assert first.found and first.counterexample.source in ("corner", "face", "random")
+    x0 = first.counterexample.x0
+    again = falsify(policy, samples=0, searches=0, seed=0, skip=[x0])
+    assert again.found, again.summary()
+    assert not np.array_equal(again.counterexample.x0, x0)
+    both = falsify(policy, samples=0, searches=0, seed=0, skip=[x0, again.counterexample.x0])
+    assert not both.found or not any(np.array_equal(both.counterexample.x0, y)
+                                     for y in (x0, again.counterexample.x0))

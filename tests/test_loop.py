@@ -165,3 +165,64 @@ def test_sigkill_then_resume(tmp_path, examples_dir):
     first = killed["samples"]
     assert [s["x"] for s in dataset[:len(first)]] == [s["x"] for s in first]
     assert len(dataset) >= len(first)
+
+
+class _AcceptingDemonstrator:
+    """Every input is in U_lambda (the decrease row 0.u <= 1): no witness anywhere."""
+
+    def __init__(self, problem):
+        self.problem = problem
+
+    def _demo(self, x):
+        from types import SimpleNamespace
+
+        m = self.problem.m
+        U = self.problem.input_box
+        A = np.vstack([np.zeros((1, m)), np.eye(m), -np.eye(m)])
+        b = np.concatenate([[1.0], U.upper, -U.lower])
+        return SimpleNamespace(x=np.asarray(x, float), A=A, b=b, u_star=np.zeros(m), value=1.0,
+                               contains=lambda u: True)
+
+    def trajectory(self, x0):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(states=np.asarray(x0, float)[None, :] * np.ones((3, 1)))
+
+    def query(self, x):
+        return self._demo(x)
+
+
+class _FailingVerifier:
+    """Every candidate fails from the first state of I not in ``skip`` (deterministic)."""
+
+    accepts_skip = True
+    name = "test"
+
+    def __init__(self, problem):
+        self.starts = problem.initial_set.corners()
+        self.calls = []
+
+    def __call__(self, policy, *, seed, skip=()):
+        from fpl_verify.loop import VerifierVerdict
+
+        self.calls.append(len(skip))
+        for x0 in self.starts:
+            if not any(np.array_equal(x0, y) for y in skip):
+                trace = np.vstack([x0, x0 * 50.0])  # leaves X at the second state
+                return VerifierVerdict(False, "left X", (trace,), "trace",
+                                       detail={"x0": list(map(float, x0)), "step": 0.05})
+        return VerifierVerdict(True, "nothing left")
+
+
+def test_no_witness_counterexamples_are_distinct_states_and_the_cause_is_named(duffing_problem):
+    from fpl_verify.basis import Basis
+    from fpl_verify.loop import BUDGET, learn
+
+    verifier = _FailingVerifier(duffing_problem)
+    r = learn(duffing_problem, Basis.affine(duffing_problem),
+              demonstrator=_AcceptingDemonstrator(duffing_problem), verifier=verifier, seed=0,
+              max_iterations=20, max_no_witness=3)
+    assert r.outcome == BUDGET
+    assert verifier.calls == [0, 1, 2], "each no-witness state is skipped afterwards"
+    assert "3 counterexamples (distinct initial states)" in r.reason
+    assert "D2" not in r.reason and "stays in U_lambda" in r.reason
