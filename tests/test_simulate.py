@@ -255,3 +255,21 @@ def test_kernels_are_cached_on_disk_and_a_tampered_module_is_rewritten(tmp_path,
     assert k3.ensure() and not k3.on_disk
     status3, _, _ = k3.run(policy, X, *sim.resolve_grid(car_problem, None, None))
     assert np.array_equal(status3, ref[0])
+
+
+def test_the_loop_form_of_the_kernel_agrees_with_the_scalar_form(monkeypatch, car_problem):
+    # past SCALAR_TERMS policy terms the kernel is generated in its loop form: same answers
+    policy = load_policy(Path(__file__).resolve().parents[1] / "examples" /
+                         "car.learned.policy.json")
+    X = car_problem.initial_set.sample(np.random.default_rng(2), 256)
+    grid = sim.resolve_grid(car_problem, None, None)
+    scalar = sim._Kernel(car_problem, policy.basis)
+    assert scalar.ensure()
+    monkeypatch.setattr(sim, "SCALAR_TERMS", 0)
+    monkeypatch.setenv("FPL_VERIFY_CACHE", "")
+    assert "policy_into" in sim.kernel_module_source(car_problem, policy.basis, cache=False)
+    loop = sim._Kernel(car_problem, policy.basis)
+    assert loop.ensure() and not loop.on_disk
+    a, b = scalar.run(policy, X, *grid), loop.run(policy, X, *grid)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    np.testing.assert_allclose(a[2], b[2], rtol=1e-12)
