@@ -54,6 +54,7 @@ def run_row(cars: int, kind: str, args) -> dict:
     t0 = time.perf_counter()
     r = learn(problem, basis, demonstrator=demonstrator, verifier=verifier, seed=args.seed,
               max_iterations=args.max_iter, max_seconds=args.max_seconds,
+              block_rows=args.block_rows,
               report=(lambda msg: print(f"  [{cars}{kind[0]}] {msg}", flush=True))
               if args.verbose else None)
     total = time.perf_counter() - t0
@@ -68,6 +69,7 @@ def run_row(cars: int, kind: str, args) -> dict:
         "walks_s": t["seconds_witness"], "total_s": total, "seed": args.seed,
         "load": [round(load_before, 1), round(load_after, 1)],
         "no_witness": sum(s.outcome == "no-witness" for s in r.iterations),
+        "block_rows": args.block_rows,
     }
     if r.outcome == "SUCCESS" and r.policy is not None and args.check:
         row["check"] = independent_check(r.policy, cars, kind, args)
@@ -111,11 +113,12 @@ def write_table(rows: list[dict], args, path: Path) -> None:
         "Command: `.venv/bin/python benchmarks/table1.py" + (f" {' '.join(sys.argv[1:])}`"
                                                                if sys.argv[1:] else "`"),
         "",
-        "| #cars | K | policy | outcome | #itr | demos | demonstrator s (initial + witnesses) "
+        "| #cars | K | policy | decrease rows | outcome | #itr | demos "
+        "| demonstrator s (initial + witnesses) "
         "| fals. s | learner s | total s | load before/after "
         "| paper #itr | paper wit. s | paper fals. s | paper total s | speed-up "
         "| independent falsify |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         p = PAPER.get((r["cars"], r["K"]), ("-",) * 4)
@@ -129,7 +132,8 @@ def write_table(rows: list[dict], args, path: Path) -> None:
                  ("survives" if check["exit"] == 0 else f"exit {check['exit']}") +
                  f" ({check['seconds']:.0f} s)")
         lines.append(
-            f"{r['cars']} | {r['K']} | {r['kind']} | {r['outcome']} | {r['iterations']} | "
+            f"{r['cars']} | {r['K']} | {r['kind']} | {r.get('block_rows', 'joint (old)')} | "
+            f"{r['outcome']} | {r['iterations']} | "
             f"{r['demonstrations']} | {split} | {r['falsify_s']:.1f} | "
             f"{r.get('learner_s', 0):.1f} | {r['total_s']:.1f} | {load} | "
             f"{p[0]} | {p[1]} | {p[2]} | {p[3]} | {speedup} | {check} |")
@@ -165,6 +169,8 @@ def main() -> None:
     ap.add_argument("--max-seconds", type=float, default=3600)
     ap.add_argument("--output", default=str(HERE / "results" / "table1.md"))
     ap.add_argument("--verbose", action="store_true")
+    ap.add_argument("--block-rows", default="fallback", choices=("fallback", "always", "never"),
+                    help="decrease rows per independent car (see fpl_verify.loop.learn)")
     ap.add_argument("--no-check", dest="check", action="store_false",
                     help="skip the independent `fpl-verify falsify` of each learned policy")
     args = ap.parse_args()

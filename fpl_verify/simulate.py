@@ -139,8 +139,9 @@ def calibrated_step(policy: Policy, *, horizon: float | None = None, samples: in
     problem = policy.problem
     I = problem.initial_set
     rng = np.random.default_rng([seed, 97])
-    corners = I.corners() if problem.n <= 10 else I.sample(rng, 1024)
-    X = np.vstack([corners, I.sample(rng, samples)])
+    corners = I.corners() if problem.n <= 10 else np.empty((0, problem.n))
+    extra = 0 if problem.n <= 10 else 1024  # past 2^10 corners: more random states instead
+    X = np.vstack([corners, I.sample(rng, samples + extra)])
     T = float(problem.horizon if horizon is None else horizon)
     h0 = default_step(problem)
 
