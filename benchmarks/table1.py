@@ -82,7 +82,8 @@ def independent_check(policy, cars: int, kind: str, args) -> dict:
 
     from fpl_verify.files import save_policy
 
-    out = HERE / "results" / "table1_policies" / f"car{cars}_{kind}_seed{args.seed}.policy.json"
+    name = f"car{cars}_{kind}_seed{args.seed}_{args.block_rows}.policy.json"
+    out = HERE / "results" / "table1_policies" / name
     out.parent.mkdir(parents=True, exist_ok=True)
     save_policy(policy, out)
     exe = Path(sys.executable).with_name("fpl-verify")
