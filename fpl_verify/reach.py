@@ -756,7 +756,11 @@ def prove(policy, *, settings: ReachSettings = ReachSettings(), order: int = 4,
     TaylorSettings; it runs on local processes)."""
     if engine != "codac":
         from .proving import flowpipe
+        from .proving.cluster import current_scheduler
 
+        if progress and (scheduler or current_scheduler()):
+            progress(f"note: the {engine} engine runs on this machine's threads; the Dask "
+                     "scheduler is used by the codac engine only (--reach-engine codac)")
         order = flowpipe.engine_order(engine)
         st = settings if isinstance(settings, flowpipe.TaylorSettings) \
             else flowpipe.TaylorSettings(order=order)

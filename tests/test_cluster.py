@@ -116,8 +116,8 @@ def duffing_files(tmp_path):
 
 
 def _check(policy, *extra):
-    return main(["check", str(policy), "--method", "reach", "--samples", "0", "--searches", "0",
-                 "--confirm", "-1", "--quiet", *extra])
+    return main(["check", str(policy), "--method", "reach", "--reach-engine", "codac",
+                 "--samples", "0", "--searches", "0", "--confirm", "-1", "--quiet", *extra])
 
 
 def test_a_raising_or_dying_worker_is_exit_4_in_one_line_and_no_verdict(
@@ -286,8 +286,9 @@ def test_check_and_recheck_take_the_scheduler_to_the_prover(dask_cluster, duffin
     cert = tmp_path / "small.reach.json"
     address = dask_cluster.scheduler_address
     capsys.readouterr()
-    code = main(["check", str(policy), "--method", "reach", "--samples", "0", "--searches", "0",
-                 "--confirm", "-1", "--scheduler", address, "--certificate", str(cert)])
+    code = main(["check", str(policy), "--method", "reach", "--reach-engine", "codac",
+                 "--samples", "0", "--searches", "0", "--confirm", "-1", "--scheduler", address,
+                 "--certificate", str(cert)])
     cap = capsys.readouterr()
     assert code == 0 and "VERIFIED" in cap.out, (cap.out, cap.err)
     assert f"on the Dask scheduler {address}" in cap.err, cap.err
