@@ -40,6 +40,7 @@ def make_problem() -> fpl.Problem:
 
 def main(out_dir: str | Path = ".", progress: bool = False) -> fpl.Verdict:
     out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
     problem = make_problem()
     # learn: the counterexample-guided loop, 10^4 falsifier simulations per candidate
     result = fpl.learn(problem, samples=10**4, searches=2, progress=progress)

@@ -277,9 +277,10 @@ def test_quickstart_learns_checks_simulates_and_plots(tmp_path, capsys):
     spec = importlib.util.spec_from_file_location("quickstart", ROOT / "examples" / "quickstart.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    verdict = module.main(tmp_path)
+    out = tmp_path / "figures"  # a directory that does not exist yet (the script makes it)
+    verdict = module.main(out)
     assert verdict.verdict == "VERIFIED", verdict
     assert verdict.certificate is not None and verdict.confirmation.ok
     for name in ("quickstart_run.png", "quickstart_traces.png", "quickstart.policy.json"):
-        assert (tmp_path / name).stat().st_size > 0
+        assert (out / name).stat().st_size > 0
     assert "Verdict('VERIFIED'" in capsys.readouterr().out
