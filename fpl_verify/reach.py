@@ -933,6 +933,22 @@ def recheck_cover(policy, tree: Sequence, settings: ReachSettings, order: int, *
     return VERIFIED, "", max(p.time for p in pipes)
 
 
+def leaves_of_file(d: dict, I: Box, name: str) -> list:
+    """The leaf boxes of the cover tree a reach or composite file records, BadInput if the
+    tree is malformed or has more than MAX_LEAVES leaves (a re-check must end)."""
+    from .errors import BadInput
+
+    try:
+        boxes = leaves_of(d["cover"]["tree"], I.lo, I.hi)
+    except ValueError as exc:
+        raise BadInput(f"the cover tree is malformed: {exc}", file=name,
+                       path="$.cover.tree") from None
+    if len(boxes) > MAX_LEAVES:
+        raise BadInput(f"the cover has {len(boxes)} leaves, more than {MAX_LEAVES}",
+                       file=name, path="$.cover.tree")
+    return boxes
+
+
 def settings_of_file(d: dict, name: str):
     """(settings, order) a reach certificate records: TaylorSettings when it names its
     engine ("taylor<p>"), else the codac engine's ReachSettings; BadInput if malformed."""

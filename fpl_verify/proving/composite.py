@@ -525,15 +525,7 @@ def load_composite(path: str | os.PathLike) -> CompositeFile:
         raise BadInput("the recorded target is not the ellipsoid of Omega's P, center and "
                        "c_out", file=name, path="$.target")
     settings, order = reach.settings_of_file(d, name)
-    I = policy.problem.initial_set
-    try:
-        boxes = reach.leaves_of(d["cover"]["tree"], I.lo, I.hi)
-    except ValueError as exc:
-        raise BadInput(f"the cover tree is malformed: {exc}", file=name,
-                       path="$.cover.tree") from None
-    if len(boxes) > reach.MAX_LEAVES:
-        raise BadInput(f"the cover has {len(boxes)} leaves, more than {reach.MAX_LEAVES}",
-                       file=name, path="$.cover.tree")
+    boxes = reach.leaves_of_file(d, policy.problem.initial_set, name)
     splits = reach.splits_of_file(d, len(boxes), name)
     return CompositeFile(d, policy, omega, settings, order, tuple(d["cover"]["tree"]), splits)
 
@@ -601,7 +593,8 @@ class CompositeLoopVerifier:
         self.cells, self.workers, self.roa_options = cells, workers, roa_options
 
     def __call__(self, policy: Policy, *, seed: int):
-        from ..loop import VerifierVerdict, _trace_step, trace_at_step
+        from ..loop import VerifierVerdict
+        from .adapter import abstract_verdict
 
         t0 = time.perf_counter()
         r = prove(policy, seed=seed % (2**32), max_seconds=self.max_seconds,
@@ -614,16 +607,6 @@ class CompositeLoopVerifier:
             # no Omega: I's centre and corners are where the loop looks
             I = policy.problem.initial_set
             states = np.vstack([I.center[None], I.corners()[: self.cells - 1]])
-        traces = [np.asarray(p, float)[None, :] for p in states]
-        note = r.summary()
-        if self.falsifier is not None:
-            fv = self.falsifier(policy, seed=seed)
-            if not fv.accepted:
-                problem = policy.problem
-                traces += [trace_at_step(t, _trace_step(problem), problem.mpc.step)
-                           for t in fv.traces]
-                note += f"; falsifier: {fv.summary}"
-        return VerifierVerdict(False, note, tuple(traces), "abstract",
-                               time.perf_counter() - t0,
-                               {"verdict": r.verdict, "proved_fraction": r.fraction,
-                                "abstract_points": len(states)})
+        return abstract_verdict(policy, states, r.summary(), self.falsifier, seed, t0,
+                                {"verdict": r.verdict, "proved_fraction": r.fraction,
+                                 "abstract_points": len(states)})

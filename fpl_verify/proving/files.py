@@ -125,15 +125,7 @@ def load_reach_certificate(path: str | os.PathLike) -> ReachCertificateFile:
         raise BadInput(f"the certificate's states {d['states']} are not the problem's "
                        f"{names}", file=name, path="$.states")
     settings, order = reach.settings_of_file(d, name)
-    I = policy.problem.initial_set
-    try:
-        boxes = reach.leaves_of(d["cover"]["tree"], I.lo, I.hi)
-    except ValueError as exc:
-        raise BadInput(f"the cover tree is malformed: {exc}", file=name,
-                       path="$.cover.tree") from None
-    if len(boxes) > reach.MAX_LEAVES:
-        raise BadInput(f"the cover has {len(boxes)} leaves, more than {reach.MAX_LEAVES}",
-                       file=name, path="$.cover.tree")
+    boxes = reach.leaves_of_file(d, policy.problem.initial_set, name)
     from .flowpipe import target_of_file
 
     target = target_of_file(d, policy.problem, name)
