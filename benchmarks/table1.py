@@ -170,7 +170,8 @@ def main() -> None:
     ap.add_argument("--max-seconds", type=float, default=3600)
     ap.add_argument("--output", default=str(HERE / "results" / "table1.md"))
     ap.add_argument("--verbose", action="store_true")
-    ap.add_argument("--block-rows", default="fallback", choices=("fallback", "always", "never"),
+    ap.add_argument("--block-rows", default="fallback",
+                    choices=("fallback", "always", "never", "adaptive"),
                     help="decrease rows per independent car (see fpl_verify.loop.learn)")
     ap.add_argument("--no-check", dest="check", action="store_false",
                     help="skip the independent `fpl-verify falsify` of each learned policy")

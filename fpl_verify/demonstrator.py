@@ -706,7 +706,7 @@ class Demonstrator:
         return c + float(a @ u), a, c
 
     def _demonstration(self, sol: MPCSolution, split: bool | None = None) -> Demonstration:
-        x, m = sol.x, self.m
+        x = sol.x
         u_star, grad = sol.u_star, sol.grad
         vdot, a, c = self._vdot(x, grad, u_star)
         if not vdot < 0:
@@ -716,15 +716,24 @@ class Demonstrator:
                 f" (V* = {sol.value:.6g}, solver {sol.solver})", state=x.copy(),
                 status=sol.status, u_star=u_star, value=sol.value, grad=grad, vdot=vdot)
         split = self.split_blocks if split is None else bool(split)
-        D, beta = self._decrease_rows(x, grad, u_star, a, c, vdot, split)
-        U = self.problem.input_box
-        A = np.vstack([D, np.eye(m), -np.eye(m)])
-        b = np.concatenate([beta, U.upper, -U.lower])
+        A, b = self._with_box(*self._decrease_rows(x, grad, u_star, a, c, vdot, split))
         x = x.copy()
         for arr in (x, u_star, grad, A, b):
             arr.setflags(write=False)
         return Demonstration(x, u_star, sol.value, grad, A, b, self.lam, sol.solver,
                              sol.status, vdot, sol.w)
+
+    def _with_box(self, D: np.ndarray, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """U_lambda's rows: the decrease rows, then u <= hi and -u <= -lo."""
+        U, m = self.problem.input_box, self.m
+        return (np.vstack([D, np.eye(m), -np.eye(m)]),
+                np.concatenate([beta, U.upper, -U.lower]))
+
+    def joint_rows(self, d: Demonstration) -> tuple[np.ndarray, np.ndarray]:
+        """(A, b) of U_lambda(x) at a demonstration with the paper's joint decrease row
+        (what query(x, split=False) gives, without solving the MPC again)."""
+        vdot, a, c = self._vdot(d.x, d.grad, d.u_star)
+        return self._with_box(*self._decrease_rows(d.x, d.grad, d.u_star, a, c, vdot, False))
 
     def _decrease_rows(self, x, grad, u_star, a, c: float, vdot: float, split: bool):
         """The decrease rows (k, m) and right-hand sides (k,) of U_lambda(x), unit normals.

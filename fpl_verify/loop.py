@@ -22,7 +22,7 @@ import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -33,6 +33,7 @@ from .errors import BadInput, DemonstratorFailure
 from .files import provenance, read_json, sha256_json, write_json_atomic
 
 SUCCESS, FAIL, BUDGET = "SUCCESS", "FAIL", "BUDGET"
+BLOCK_ROWS = ("fallback", "always", "never", "adaptive")  # learn(block_rows=...)
 CHECKPOINT_FORMAT = "fpl-verify/checkpoint/1"
 
 
@@ -46,17 +47,30 @@ class Sample:
     u_star: tuple[float, ...]
     value: float
     source: str  # "initial-trace", "witness", "abstract"
+    # The paper's U_lambda(x) with the joint decrease row, (A, b), where A, b above hold
+    # one decrease row per block (a subset of it); learn(block_rows="adaptive") falls
+    # back to it when the block rows leave Theta empty.
+    joint: tuple[tuple[tuple[float, ...], ...], tuple[float, ...]] | None = None
 
     @classmethod
-    def from_demonstration(cls, d, source: str) -> Sample:
-        return cls(
-            tuple(map(float, d.x)),
-            tuple(tuple(map(float, row)) for row in np.atleast_2d(d.A)),
-            tuple(map(float, d.b)),
-            tuple(map(float, d.u_star)),
-            float(d.value),
-            source,
-        )
+    def from_demonstration(cls, d, source: str, joint=None) -> Sample:
+        def rows(A, b):
+            return (tuple(tuple(map(float, row)) for row in np.atleast_2d(A)),
+                    tuple(map(float, b)))
+
+        A, b = rows(d.A, d.b)
+        if joint is not None:
+            joint = rows(*joint)
+            if joint == (A, b):
+                joint = None
+        return cls(tuple(map(float, d.x)), A, b, tuple(map(float, d.u_star)),
+                   float(d.value), source, joint)
+
+    def relaxed(self) -> Sample:
+        """The same demonstration with the joint row (the block rows dropped)."""
+        if self.joint is None:
+            return self
+        return replace(self, A=self.joint[0], b=self.joint[1], joint=None)
 
     def contains(self, u: np.ndarray, tol: float = 1e-9) -> bool:
         return bool(np.all(np.array(self.A) @ np.asarray(u) <= np.array(self.b) + tol))
@@ -322,14 +336,18 @@ def load_checkpoint(path: Path, *, problem, basis: Basis, seed: int):
                        path="$.seed")
     try:
         samples = [Sample(tuple(s["x"]), tuple(map(tuple, s["A"])), tuple(s["b"]),
-                          tuple(s["u_star"]), float(s["value"]), str(s["source"]))
+                          tuple(s["u_star"]), float(s["value"]), str(s["source"]),
+                          None if s.get("joint") is None else
+                          (tuple(map(tuple, s["joint"][0])), tuple(s["joint"][1])))
                    for s in d["samples"]]
         iterations = [IterationStats(**s) for s in d["iterations"]]
     except (KeyError, TypeError, ValueError) as exc:
         raise BadInput(f"malformed checkpoint ({exc})", file=where, path="$.samples") from None
     n, m = problem.n, problem.m
     for i, s in enumerate(samples):
-        if len(s.x) != n or any(len(r) != m for r in s.A) or len(s.A) != len(s.b):
+        joint = s.joint or (s.A, s.b)
+        if len(s.x) != n or any(len(r) != m for r in s.A + joint[0]) or len(s.A) != len(s.b) \
+                or len(joint[0]) != len(joint[1]):
             raise BadInput("sample has the wrong dimensions", file=where, path=f"$.samples[{i}]")
     return samples, iterations
 
@@ -338,8 +356,9 @@ def load_checkpoint(path: Path, *, problem, basis: Basis, seed: int):
 
 
 def initial_samples(problem, demonstrator, rng: np.random.Generator,
-                    split: bool | None = None) -> list[Sample]:
-    """Demonstrations along one MPC trace from a random state of I (the paper's start)."""
+                    split: bool | None = None, keep_joint: bool = False) -> list[Sample]:
+    """Demonstrations along one MPC trace from a random state of I (the paper's start);
+    ``keep_joint``: each sample also keeps its joint row (learn's block_rows="adaptive")."""
     ask = {} if split is None else {"split": split}
     x0 = problem.initial_set.sample(rng, 1)[0]
     trace = demonstrator.trajectory(x0)
@@ -348,7 +367,9 @@ def initial_samples(problem, demonstrator, rng: np.random.Generator,
         if problem.goal_set.contains(x, tol=-1e-12):
             continue
         try:
-            out.append(Sample.from_demonstration(demonstrator.query(x, **ask), "initial-trace"))
+            d = demonstrator.query(x, **ask)
+            out.append(Sample.from_demonstration(
+                d, "initial-trace", demonstrator.joint_rows(d) if keep_joint else None))
         except DemonstratorFailure:
             continue
     return out
@@ -365,21 +386,29 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     demonstrator.independent_blocks): "fallback" (the default) walks a counterexample
     with the paper's joint decrease row first and, where that finds no witness (the
     joint V* falls while one block runs away), again with one decrease row per block;
-    "always" uses the block rows everywhere, "never" the joint row only. Each sample's
-    rows contain u* either way (demonstrator.Demonstrator._decrease_rows).
+    "always" uses the block rows everywhere, "never" the joint row only. "adaptive" uses
+    the block rows everywhere and keeps each sample's joint row beside them: where the
+    block rows leave no candidate (Theta's Chebyshev radius below delta), every sample
+    taken so far falls back to its joint row and the loop goes on; FAIL then means what
+    it means in the paper (the joint rows alone leave no candidate). Each sample's rows
+    contain u* either way (demonstrator.Demonstrator._decrease_rows).
     """
-    if block_rows not in ("fallback", "always", "never"):
-        raise BadInput(f"block_rows must be fallback, always or never, not {block_rows!r}")
+    if block_rows not in BLOCK_ROWS:
+        raise BadInput(f"block_rows must be one of {', '.join(BLOCK_ROWS)}, not {block_rows!r}")
     blocks = len(getattr(demonstrator, "blocks", ())) > 1
-    first_split = (block_rows == "always") if blocks else None
+    first_split = (block_rows in ("always", "adaptive")) if blocks else None
     retry_split = blocks and block_rows == "fallback"
+    keep_joint = blocks and block_rows == "adaptive"
     from .learner import Learner, NoCandidate, sample_constraints
 
     say = report or (lambda _msg: None)
     t_start = time.perf_counter()
     m, K = problem.m, basis.size
-    learner = Learner(m * K, theta_bound=problem.learning.theta_bound,
-                      min_radius=problem.learning.min_radius, method=learner_method)
+    def new_learner():
+        return Learner(m * K, theta_bound=problem.learning.theta_bound,
+                       min_radius=problem.learning.min_radius, method=learner_method)
+
+    learner = new_learner()
     samples: list[Sample] = []
     iterations: list[IterationStats] = []
     seconds_initial = 0.0
@@ -390,7 +419,7 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     else:
         rng = np.random.default_rng(seed)
         t0 = time.perf_counter()
-        samples = initial_samples(problem, demonstrator, rng, first_split)
+        samples = initial_samples(problem, demonstrator, rng, first_split, keep_joint)
         seconds_initial = time.perf_counter() - t0
         say(f"initial MPC trace: {len(samples)} demonstrations")
     def add(s: Sample) -> None:
@@ -429,6 +458,18 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
         try:
             cand = learner.candidate()
         except NoCandidate as exc:
+            if any(s.joint is not None for s in samples):
+                # block_rows="adaptive": the block rows are a refinement of the paper's
+                # rows, not a requirement; fall back to the joint rows taken so far
+                samples = [s.relaxed() for s in samples]
+                learner = new_learner()
+                for s in samples:
+                    add(s)
+                checkpoint_now()
+                radius = f"{exc.radius:.3g}" if math.isfinite(exc.radius) else "empty"
+                say(f"no candidate under the block rows (Chebyshev radius: {radius}): "
+                    f"{len(samples)} samples fall back to their joint row")
+                continue
             radius = exc.radius if math.isfinite(exc.radius) else 0.0
             iterations.append(IterationStats(index, len(samples), learner.rows, radius,
                                              None, time.perf_counter() - t0, 0.0, 0.0,
@@ -492,7 +533,8 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
                                       f"without a witness state: "
                                       f"{no_witness_cause(no_witness_notes)}")
             continue
-        s = Sample.from_demonstration(witness, "abstract" if verdict.kind == "abstract" else "witness")
+        s = Sample.from_demonstration(witness, "abstract" if verdict.kind == "abstract" else "witness",
+                                      demonstrator.joint_rows(witness) if keep_joint else None)
         samples.append(s)
         add(s)
         iterations.append(IterationStats(index, len(samples), learner.rows, cand.radius,

@@ -105,3 +105,79 @@ def test_two_cars_learn_with_the_one_car_demonstrations():
             in_blocks = np.all(U @ A[:2].T <= b[:2] + 1e-12, axis=1)
             in_joint = U @ qj.A[0] <= qj.b[0] + 1e-9
             assert np.all(in_joint[in_blocks])
+
+
+def test_joint_rows_are_the_unsplit_demonstration():
+    """Demonstrator.joint_rows(d) is exactly U_lambda(x) with the paper's joint row."""
+    import car
+
+    p2 = car.make_problem(2)
+    rng = np.random.default_rng(5)
+    with Demonstrator(p2) as d2, Demonstrator(p2, split_blocks=False) as dj:
+        for x in p2.initial_set.sample(rng, 3):
+            q = d2.query(x)
+            assert q.decrease_rows == 2
+            A, b = d2.joint_rows(q)
+            qj = dj.query(x)
+            np.testing.assert_allclose(A, qj.A, atol=1e-9)
+            np.testing.assert_allclose(b, qj.b, atol=1e-9)
+
+
+class _ContradictoryBlocks:
+    """A fake demonstrator of two blocks (the 2-car problem's shape) whose block rows at x
+    and -x contradict each other for a linear policy (theta_1 . x <= -0.5 and >= 0.5),
+    while their joint rows, (e_1 + e_3) . u <= 1, are met by theta = 0."""
+
+    blocks = (((0, 1, 2, 3), (0, 1)), ((4, 5, 6, 7), (2, 3)))
+
+    def __init__(self, problem):
+        self.problem, self.x = problem, np.full(problem.n, 0.5)
+
+    def trajectory(self, x0):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(states=np.array([self.x, -self.x]))
+
+    def _box(self, D, beta):
+        U, m = self.problem.input_box, self.problem.m
+        return (np.vstack([D, np.eye(m), -np.eye(m)]),
+                np.concatenate([beta, U.upper, -U.lower]))
+
+    def query(self, x, split=None):
+        from types import SimpleNamespace
+
+        e = np.eye(4)
+        D, beta = (np.array([e[0], e[2]]), np.array([-0.5, 0.0])) if split else \
+            (np.array([(e[0] + e[2]) / np.sqrt(2)]), np.array([1 / np.sqrt(2)]))
+        A, b = self._box(D, beta)
+        return SimpleNamespace(x=np.asarray(x, float), A=A, b=b, u_star=np.zeros(4), value=1.0)
+
+    def joint_rows(self, d):
+        return self.query(d.x, split=False).A, self.query(d.x, split=False).b
+
+
+def test_adaptive_block_rows_fall_back_to_the_joint_rows():
+    """block_rows="always" FAILs on contradictory block rows; "adaptive" drops them for
+    the joint rows (a valid Theta of the paper's loop) and goes on to SUCCESS."""
+    import car
+
+    from fpl_verify.basis import Basis
+    from fpl_verify.loop import FAIL, SUCCESS, VerifierVerdict, learn
+
+    p2 = car.make_problem(2)
+    fake = _ContradictoryBlocks(p2)
+
+    def accept(policy, *, seed):
+        return VerifierVerdict(True, "accepted")
+
+    always = learn(p2, Basis.linear(p2), demonstrator=fake, verifier=accept, seed=0,
+                   max_iterations=3, block_rows="always")
+    assert always.outcome == FAIL and "radius" in always.reason
+    notes = []
+    r = learn(p2, Basis.linear(p2), demonstrator=fake, verifier=accept, seed=0,
+              max_iterations=3, block_rows="adaptive", report=notes.append)
+    assert r.outcome == SUCCESS
+    assert any("fall back to their joint row" in n for n in notes)
+    assert all(s.joint is None and len(s.A) == 1 + 2 * 4 for s in r.samples)
+    for s in r.samples:  # the accepted candidate meets every (joint) sample
+        assert s.contains(r.policy(np.array(s.x)[None, :])[0])
