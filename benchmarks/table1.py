@@ -50,7 +50,8 @@ def run_row(cars: int, kind: str, args) -> dict:
     demonstrator = Demonstrator(problem)
     load_before = os.getloadavg()[0]
     verifier = FalsifierVerifier(samples=args.samples, searches=args.searches,
-                                 iterations=args.iterations)
+                                 iterations=args.iterations,
+                                 max_counterexamples=args.counterexamples)
     t0 = time.perf_counter()
     r = learn(problem, basis, demonstrator=demonstrator, verifier=verifier, seed=args.seed,
               max_iterations=args.max_iter, max_seconds=args.max_seconds,
@@ -69,7 +70,7 @@ def run_row(cars: int, kind: str, args) -> dict:
         "walks_s": t["seconds_witness"], "total_s": total, "seed": args.seed,
         "load": [round(load_before, 1), round(load_after, 1)],
         "no_witness": sum(s.outcome == "no-witness" for s in r.iterations),
-        "block_rows": args.block_rows,
+        "block_rows": args.block_rows, "counterexamples": args.counterexamples,
     }
     if r.outcome == "SUCCESS" and r.policy is not None and args.check:
         row["check"] = independent_check(r.policy, cars, kind, args)
@@ -133,7 +134,8 @@ def write_table(rows: list[dict], args, path: Path) -> None:
                  ("survives" if check["exit"] == 0 else f"exit {check['exit']}") +
                  f" ({check['seconds']:.0f} s)")
         lines.append(
-            f"{r['cars']} | {r['K']} | {r['kind']} | {r.get('block_rows', 'joint (old)')} | "
+            f"{r['cars']} | {r['K']} | {r['kind']} | {r.get('block_rows', 'joint (old)')}"
+            f"{', ' + str(r['counterexamples']) + ' cx' if r.get('counterexamples', 1) > 1 else ''} | "
             f"{r['outcome']} | {r['iterations']} | "
             f"{r['demonstrations']} | {split} | {r['falsify_s']:.1f} | "
             f"{r.get('learner_s', 0):.1f} | {r['total_s']:.1f} | {load} | "
@@ -173,6 +175,9 @@ def main() -> None:
     ap.add_argument("--block-rows", default="fallback",
                     choices=("fallback", "always", "never", "adaptive"),
                     help="decrease rows per independent car (see fpl_verify.loop.learn)")
+    ap.add_argument("--counterexamples", type=int, default=1,
+                    help="counterexamples (distinct x0) the falsifier returns per candidate, "
+                         "one witness each")
     ap.add_argument("--no-check", dest="check", action="store_false",
                     help="skip the independent `fpl-verify falsify` of each learned policy")
     args = ap.parse_args()

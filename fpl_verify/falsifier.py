@@ -100,6 +100,14 @@ class FalsificationResult:
     note: str = ""
     phase_seconds: tuple[tuple[str, float], ...] = field(default=())
     step: float | None = None  # the integration step used (calibrated unless given)
+    # further counterexamples (distinct x0) from the chunk of states where the first was
+    # found, when falsify(counterexamples=k > 1) was asked for them
+    more: tuple[Counterexample, ...] = ()
+
+    @property
+    def counterexamples(self) -> tuple[Counterexample, ...]:
+        """Every counterexample found, the first one first."""
+        return () if self.counterexample is None else (self.counterexample,) + self.more
 
     @property
     def found(self) -> bool:
@@ -333,16 +341,19 @@ def falsify(policy: Policy, *, samples: int = 10**6, searches: int = 8, iteratio
             seed: int = 0, step: float | None = None, horizon: float | None = None,
             progress: bool = False, chunk: int | None = None, backend: str = "auto",
             face_points: int = FACE_POINTS, boundary: bool = True,
-            skip=()) -> FalsificationResult:
+            skip=(), counterexamples: int = 1) -> FalsificationResult:
     """Look for a trace from I that fails to reach G (see the module docstring).
 
     ``boundary=False`` skips phase 1 (the paper's falsifier: random + adversarial only);
     ``backend`` is 'auto' (numba, else numpy), 'numba' or 'numpy'. ``skip``: initial
     states already known to fail (the learning loop's counterexamples that gave no
     witness); they are simulated as usual but not reported again, the search goes on
-    past them (every phase still runs in full).
+    past them (every phase still runs in full). ``counterexamples``: report up to this
+    many failing initial states from the batch where the first one is found (the
+    search stops at that batch either way: asking for more never makes it look further).
     """
     for name, value, low in (("samples", samples, 0), ("searches", searches, 0),
+                             ("counterexamples", counterexamples, 1),
                              ("iterations", iterations, 0), ("face_points", face_points, 0)):
         if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low:
             raise BadInput(f"{name} must be a non-negative integer, got {value!r}")
@@ -392,35 +403,48 @@ def falsify(policy: Policy, *, samples: int = 10**6, searches: int = 8, iteratio
         return r
 
     def confirm(X, failed_idx, source):
-        """The first candidate that the numpy reference also sees failing (at most 32 tried)."""
+        """The first ``counterexamples`` candidates (distinct x0) that the numpy reference
+        also sees failing (at most 32 + counterexamples tried), in order; None if none."""
         nonlocal disagreements
         if known.size:
             failed_idx = [i for i in failed_idx if not is_known(X[i])]
-        for i in failed_idx[:32]:
+        found: list[Counterexample] = []
+        for i in failed_idx[:32 + counterexamples - 1]:
+            if any(np.array_equal(X[i], c.x0) for c in found):
+                continue
             tr = simulate(policy, X[i], step=step, horizon=horizon)
             if not tr.ok:
-                return Counterexample(np.array(X[i], float), tr, tr.reason, source)
-            disagreements += 1  # a borderline trace: the two integrators round differently
-        return None
+                found.append(Counterexample(np.array(X[i], float), tr, tr.reason, source))
+                if len(found) == counterexamples:
+                    break
+            else:
+                disagreements += 1  # a borderline trace: the two integrators round differently
+        return found or None
 
     def result(cx):
         if disagreements:
             notes.append(f"{disagreements} borderline trace(s) failed in the batch simulator "
                          "but not in the reference and were not reported")
-        return FalsificationResult(cx, sims, searches_done, time.perf_counter() - t0, int(seed),
-                                   iterations_used, info.name, compile_seconds, steps_taken,
-                                   "; ".join(notes), tuple(phases), step)
+        first, more = (cx[0], tuple(cx[1:])) if isinstance(cx, list) else (cx, ())
+        return FalsificationResult(first, sims, searches_done, time.perf_counter() - t0,
+                                   int(seed), iterations_used, info.name, compile_seconds,
+                                   steps_taken, "; ".join(notes), tuple(phases), step, more)
 
     bar = Progress(total, "falsify", enabled=progress)
     with bar:
         # 0. states the step calibration saw failing at every step
+        early: list[Counterexample] = []
         for x0, source in calibration_failures:
-            if is_known(x0):
+            if is_known(x0) or any(np.array_equal(x0, c.x0) for c in early):
                 continue
             tr = simulate(policy, x0, step=step, horizon=horizon)
             sims += 1
             if not tr.ok:
-                return result(Counterexample(np.array(x0, float), tr, tr.reason, source))
+                early.append(Counterexample(np.array(x0, float), tr, tr.reason, source))
+                if len(early) == counterexamples:
+                    break
+        if early:
+            return result(early)
         # 1. corners and faces of I
         pool_cost, pool_x = [], []
         for source, X in (("corner", corners), ("face", faces)):

@@ -122,20 +122,25 @@ class FalsifierVerifier:
                  max_counterexamples: int = 1, progress: bool = False):
         self.samples, self.searches, self.iterations = samples, searches, iterations
         self.progress = progress
+        self.max_counterexamples = max_counterexamples
 
     def __call__(self, policy: Policy, *, seed: int, skip=()) -> VerifierVerdict:
         from .falsifier import falsify
 
         t0 = time.perf_counter()
         r = falsify(policy, samples=self.samples, searches=self.searches,
-                    iterations=self.iterations, seed=seed, progress=self.progress, skip=skip)
+                    iterations=self.iterations, seed=seed, progress=self.progress, skip=skip,
+                    counterexamples=self.max_counterexamples)
         seconds = time.perf_counter() - t0
         if not r.found:
             return VerifierVerdict(True, r.summary(), seconds=seconds, detail=r.to_json())
         cx = r.counterexample
-        return VerifierVerdict(False, r.summary(), (np.asarray(cx.trace.states),), "trace", seconds,
+        return VerifierVerdict(False, r.summary(),
+                               tuple(np.asarray(c.trace.states) for c in r.counterexamples),
+                               "trace", seconds,
                                {"x0": [float(v) for v in cx.x0], "reason": cx.reason,
-                                "source": cx.source, "step": r.step})
+                                "source": cx.source, "step": r.step,
+                                "x0s": [[float(v) for v in c.x0] for c in r.counterexamples]})
 
 
 @dataclass(frozen=True)
@@ -492,6 +497,8 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
             checkpoint_now()
             say(_line(iterations[-1]))
             return result(SUCCESS, verdict.summary)
+        # one witness per counterexample trace (the falsifier may return several)
+        found: list[tuple[object, str]] = []
         witness, note = None, "no states"
         for states in verdict.traces:
             # Walk at the demonstrator's step first; if that finds nothing, every
@@ -511,9 +518,9 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
                         note += " (one decrease row per block: the joint row found none)"
                     break
             if witness is not None:
-                break
+                found.append((witness, note))
         t_wit = time.perf_counter() - t0
-        if witness is None:
+        if not found:
             x0 = (verdict.detail or {}).get("x0")
             if x0 is None and verdict.traces:
                 x0 = verdict.traces[0][0]
@@ -533,10 +540,14 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
                                       f"without a witness state: "
                                       f"{no_witness_cause(no_witness_notes)}")
             continue
-        s = Sample.from_demonstration(witness, "abstract" if verdict.kind == "abstract" else "witness",
-                                      demonstrator.joint_rows(witness) if keep_joint else None)
-        samples.append(s)
-        add(s)
+        for witness, _ in found:
+            s = Sample.from_demonstration(
+                witness, "abstract" if verdict.kind == "abstract" else "witness",
+                demonstrator.joint_rows(witness) if keep_joint else None)
+            samples.append(s)
+            add(s)
+        note = found[0][1] + (f" (and {len(found) - 1} more witnesses, one per counterexample)"
+                              if len(found) > 1 else "")
         iterations.append(IterationStats(index, len(samples), learner.rows, cand.radius,
                                          cand.log_volume, t_learn, verdict.seconds, t_wit,
                                          "counterexample", f"{verdict.summary}; {note}"))

@@ -215,3 +215,21 @@ def test_known_counterexamples_are_skipped_not_reported_again(example, narrow):
     both = falsify(policy, samples=0, searches=0, seed=0, skip=[x0, again.counterexample.x0])
     assert not both.found or not any(np.array_equal(both.counterexample.x0, y)
                                      for y in (x0, again.counterexample.x0))
+
+
+def test_several_counterexamples_come_from_the_same_batch(flipped):
+    """counterexamples=k: the first is the one k=1 reports; the others are distinct
+    failing initial states of I that the reference simulator replays as failures."""
+    one = falsify(flipped, samples=2000, searches=0, seed=4)
+    many = falsify(flipped, samples=2000, searches=0, seed=4, counterexamples=5)
+    assert one.found and len(one.counterexamples) == 1 and one.more == ()
+    assert np.array_equal(many.counterexample.x0, one.counterexample.x0)
+    assert 2 <= len(many.counterexamples) <= 5
+    x0s = [tuple(c.x0) for c in many.counterexamples]
+    assert len(set(x0s)) == len(x0s)
+    for c in many.counterexamples:
+        assert c.source == many.counterexample.source
+        assert flipped.problem.initial_set.contains(c.x0)
+        assert not simulate(flipped, c.x0, step=many.step).ok
+    with pytest.raises(BadInput):
+        falsify(flipped, samples=10, searches=0, counterexamples=0)
