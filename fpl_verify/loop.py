@@ -392,18 +392,19 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     with the paper's joint decrease row first and, where that finds no witness (the
     joint V* falls while one block runs away), again with one decrease row per block;
     "always" uses the block rows everywhere, "never" the joint row only. "adaptive" uses
-    the block rows everywhere and keeps each sample's joint row beside them: where the
-    block rows leave no candidate (Theta's Chebyshev radius below delta), every sample
-    taken so far falls back to its joint row and the loop goes on; FAIL then means what
-    it means in the paper (the joint rows alone leave no candidate). Each sample's rows
-    contain u* either way (demonstrator.Demonstrator._decrease_rows).
+    the block rows everywhere. Under "fallback" and "adaptive" a sample with block rows
+    keeps its joint row beside them: where the block rows leave no candidate (Theta's
+    Chebyshev radius below delta), every sample taken so far falls back to its joint
+    row and the loop goes on; FAIL then means what it means in the paper (the joint rows
+    alone leave no candidate). Each sample's rows contain u* either way
+    (demonstrator.Demonstrator._decrease_rows).
     """
     if block_rows not in BLOCK_ROWS:
         raise BadInput(f"block_rows must be one of {', '.join(BLOCK_ROWS)}, not {block_rows!r}")
     blocks = len(getattr(demonstrator, "blocks", ())) > 1
     first_split = (block_rows in ("always", "adaptive")) if blocks else None
     retry_split = blocks and block_rows == "fallback"
-    keep_joint = blocks and block_rows == "adaptive"
+    keep_joint = blocks and block_rows in ("fallback", "adaptive")
     from .learner import Learner, NoCandidate, sample_constraints
 
     say = report or (lambda _msg: None)
