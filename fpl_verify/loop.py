@@ -22,7 +22,7 @@ import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Protocol
 
@@ -34,6 +34,9 @@ from .files import provenance, read_json, sha256_json, write_json_atomic
 
 SUCCESS, FAIL, BUDGET = "SUCCESS", "FAIL", "BUDGET"
 BLOCK_ROWS = ("fallback", "always", "never", "adaptive")  # learn(block_rows=...)
+# learn's relaxation levels of a sample's rows on theta, loosest last (see learn)
+RELAXATION = ("as demonstrated", "the joint decrease row where a sample has block rows",
+              "every input relaxed at the bound its decrease rows prefer")
 CHECKPOINT_FORMAT = "fpl-verify/checkpoint/1"
 
 
@@ -48,8 +51,7 @@ class Sample:
     value: float
     source: str  # "initial-trace", "witness", "abstract"
     # The paper's U_lambda(x) with the joint decrease row, (A, b), where A, b above hold
-    # one decrease row per block (a subset of it); learn(block_rows="adaptive") falls
-    # back to it when the block rows leave Theta empty.
+    # one decrease row per block (a subset of it): learn's relaxation level 1 uses it.
     joint: tuple[tuple[tuple[float, ...], ...], tuple[float, ...]] | None = None
 
     @classmethod
@@ -65,12 +67,6 @@ class Sample:
                 joint = None
         return cls(tuple(map(float, d.x)), A, b, tuple(map(float, d.u_star)),
                    float(d.value), source, joint)
-
-    def relaxed(self) -> Sample:
-        """The same demonstration with the joint row (the block rows dropped)."""
-        if self.joint is None:
-            return self
-        return replace(self, A=self.joint[0], b=self.joint[1], joint=None)
 
     def contains(self, u: np.ndarray, tol: float = 1e-9) -> bool:
         return bool(np.all(np.array(self.A) @ np.asarray(u) <= np.array(self.b) + tol))
@@ -164,8 +160,8 @@ class LoopResult:
 
 
 def compatibility_rows(A: np.ndarray, b: np.ndarray, m: int, *, u_star: np.ndarray | None = None,
-                       max_relaxed: int | None = None, tol: float = 1e-6
-                       ) -> tuple[np.ndarray, np.ndarray]:
+                       max_relaxed: int | None = None, tol: float = 1e-6,
+                       relax: str = "bound") -> tuple[np.ndarray, np.ndarray]:
     """Rows on the raw policy value r = Theta phi(x) that imply sat_U(r) in U_j (Theorem 1).
 
     ``A, b`` is U_j = {u : A u <= b} as the demonstrator builds it: k >= 1 decrease rows
@@ -184,7 +180,14 @@ def compatibility_rows(A: np.ndarray, b: np.ndarray, m: int, *, u_star: np.ndarr
     is convex, contains the paper's set, and r in R implies sat(r) in U_j; a witness
     has sat(r) not in U_j, hence r not in R, so the new rows still cut off the current
     centre (Theorem 2 still applies).
+
+    ``relax="preferred"`` relaxes every input whose decrease rows all prefer the same
+    side (all a_ji <= 0, some < 0: hi; or mirrored: lo), wherever u* is: the argument
+    above does not use u*, so R is again convex, contains the set of relax="bound" and
+    implies sat(r) in U_j; it is larger (weaker cuts, fewer contradictions).
     """
+    if relax not in ("bound", "preferred"):
+        raise ValueError(f"relax must be 'bound' or 'preferred', not {relax!r}")
     A, b = np.asarray(A, float), np.asarray(b, float)
     k = len(A) - 2 * m
     if k < 1:
@@ -193,10 +196,16 @@ def compatibility_rows(A: np.ndarray, b: np.ndarray, m: int, *, u_star: np.ndarr
     hi, lo = b[k:k + m], -b[k + m:k + 2 * m]
     # side[i] = +1: input i relaxed at hi (its upper row dropped), -1 at lo, 0 not relaxed
     side = np.zeros(m, int)
-    if u_star is not None:
-        u_star = np.asarray(u_star, float)
+    if u_star is not None or relax == "preferred":
+        u_star = None if u_star is None else np.asarray(u_star, float)
         weight = {}
         for i in range(m):
+            col = D[:, i]
+            if relax == "preferred" and np.any(col != 0) and (np.all(col <= 0) or np.all(col >= 0)):
+                weight[i] = (1, float(np.max(-col))) if np.any(col < 0) else (-1, float(np.max(col)))
+                continue
+            if u_star is None:
+                continue
             if abs(u_star[i] - hi[i]) <= tol and np.any(D[:, i] < 0):
                 side_i, w = 1, float(np.max(-D[:, i]))
             elif abs(u_star[i] - lo[i]) <= tol and np.any(D[:, i] > 0):
@@ -313,7 +322,7 @@ def _basis_key(basis: Basis) -> dict:
 
 
 def save_checkpoint(path: Path, *, problem, basis: Basis, seed: int, samples: Sequence[Sample],
-                    iterations: Sequence[IterationStats], settings: dict) -> None:
+                    iterations: Sequence[IterationStats], settings: dict, level: int = 0) -> None:
     write_json_atomic(path, {
         "format": CHECKPOINT_FORMAT,
         "problem_sha256": _problem_hash(problem),
@@ -321,6 +330,7 @@ def save_checkpoint(path: Path, *, problem, basis: Basis, seed: int, samples: Se
         "seed": seed,
         "settings": settings,
         "samples": [asdict(s) for s in samples],
+        "relaxation_level": level,
         "iterations": [asdict(s) for s in iterations],
         "provenance": provenance(),
     })
@@ -346,6 +356,9 @@ def load_checkpoint(path: Path, *, problem, basis: Basis, seed: int):
                           (tuple(map(tuple, s["joint"][0])), tuple(s["joint"][1])))
                    for s in d["samples"]]
         iterations = [IterationStats(**s) for s in d["iterations"]]
+        level = d.get("relaxation_level", 0)
+        if isinstance(level, bool) or level not in range(len(RELAXATION)):
+            raise ValueError(f"relaxation level {level!r}")
     except (KeyError, TypeError, ValueError) as exc:
         raise BadInput(f"malformed checkpoint ({exc})", file=where, path="$.samples") from None
     n, m = problem.n, problem.m
@@ -354,7 +367,7 @@ def load_checkpoint(path: Path, *, problem, basis: Basis, seed: int):
         if len(s.x) != n or any(len(r) != m for r in s.A + joint[0]) or len(s.A) != len(s.b) \
                 or len(joint[0]) != len(joint[1]):
             raise BadInput("sample has the wrong dimensions", file=where, path=f"$.samples[{i}]")
-    return samples, iterations
+    return samples, iterations, level
 
 
 # --- the loop --------------------------------------------------------------------------
@@ -384,7 +397,7 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
           max_iterations: int = 200, max_seconds: float = math.inf, max_no_witness: int = 3,
           checkpoint: Path | None = None, resume: bool = False, learner_method: str = "native",
           report: Callable[[str], None] | None = None, settings: dict | None = None,
-          block_rows: str = "fallback") -> LoopResult:
+          block_rows: str = "fallback", escalate: bool = True) -> LoopResult:
     """Run the counterexample-guided loop; see the module docstring for the outcomes.
 
     ``block_rows`` (a demonstrator whose problem splits into independent blocks, see
@@ -392,19 +405,23 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     with the paper's joint decrease row first and, where that finds no witness (the
     joint V* falls while one block runs away), again with one decrease row per block;
     "always" uses the block rows everywhere, "never" the joint row only. "adaptive" uses
-    the block rows everywhere. Under "fallback" and "adaptive" a sample with block rows
-    keeps its joint row beside them: where the block rows leave no candidate (Theta's
-    Chebyshev radius below delta), every sample taken so far falls back to its joint
-    row and the loop goes on; FAIL then means what it means in the paper (the joint rows
-    alone leave no candidate). Each sample's rows contain u* either way
+    the block rows everywhere. Each sample's rows contain u* either way
     (demonstrator.Demonstrator._decrease_rows).
+
+    ``escalate``: where Theta has no candidate (its Chebyshev radius is below delta),
+    rebuild it from every sample at the next relaxation level (RELAXATION) and go on,
+    rather than FAIL at once. Each level's rows on theta contain the level before's and
+    still imply sat_U(pi(x_j)) in U_lambda(x_j) (Theorem 1), so every candidate is still
+    compatible with every demonstration, and a witness still cuts off the candidate
+    (Theorem 2); FAIL then means no candidate even at the loosest level.
     """
     if block_rows not in BLOCK_ROWS:
         raise BadInput(f"block_rows must be one of {', '.join(BLOCK_ROWS)}, not {block_rows!r}")
     blocks = len(getattr(demonstrator, "blocks", ())) > 1
     first_split = (block_rows in ("always", "adaptive")) if blocks else None
     retry_split = blocks and block_rows == "fallback"
-    keep_joint = blocks and block_rows in ("fallback", "adaptive")
+    keep_joint = blocks and block_rows in ("fallback", "adaptive", "always")
+    level = 0  # index into RELAXATION
     from .learner import Learner, NoCandidate, sample_constraints
 
     say = report or (lambda _msg: None)
@@ -419,8 +436,8 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     iterations: list[IterationStats] = []
     seconds_initial = 0.0
     if resume and checkpoint is not None and Path(checkpoint).exists():
-        samples, iterations = load_checkpoint(Path(checkpoint), problem=problem, basis=basis,
-                                              seed=seed)
+        samples, iterations, level = load_checkpoint(Path(checkpoint), problem=problem,
+                                                     basis=basis, seed=seed)
         say(f"resumed from {checkpoint}: {len(samples)} samples, {len(iterations)} iterations")
     else:
         rng = np.random.default_rng(seed)
@@ -429,7 +446,9 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
         seconds_initial = time.perf_counter() - t0
         say(f"initial MPC trace: {len(samples)} demonstrations")
     def add(s: Sample) -> None:
-        A, b = compatibility_rows(np.array(s.A), np.array(s.b), m, u_star=np.array(s.u_star))
+        A, b = (s.joint or (s.A, s.b)) if level >= 1 else (s.A, s.b)
+        A, b = compatibility_rows(np.array(A), np.array(b), m, u_star=np.array(s.u_star),
+                                  relax="preferred" if level >= 2 else "bound")
         learner.add(*sample_constraints(A, b, basis.block_features(np.array(s.x), m)))
 
     for s in samples:
@@ -438,7 +457,8 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     def checkpoint_now():
         if checkpoint is not None:
             save_checkpoint(Path(checkpoint), problem=problem, basis=basis, seed=seed,
-                            samples=samples, iterations=iterations, settings=settings or {})
+                            samples=samples, iterations=iterations, settings=settings or {},
+                            level=level)
 
     checkpoint_now()
     template = Policy(problem, basis, np.zeros((m, K)), provenance(seed=seed, method="cegis"))
@@ -464,17 +484,18 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
         try:
             cand = learner.candidate()
         except NoCandidate as exc:
-            if any(s.joint is not None for s in samples):
-                # block_rows="adaptive": the block rows are a refinement of the paper's
-                # rows, not a requirement; fall back to the joint rows taken so far
-                samples = [s.relaxed() for s in samples]
+            up = [k for k in range(level + 1, len(RELAXATION))
+                  if k != 1 or any(s.joint is not None for s in samples)]
+            if escalate and up:
+                radius = f"{exc.radius:.3g}" if math.isfinite(exc.radius) else "empty"
+                say(f"no candidate at relaxation level {level} ({RELAXATION[level]}; Chebyshev "
+                    f"radius: {radius}): Theta rebuilt from the {len(samples)} samples at "
+                    f"level {up[0]} ({RELAXATION[up[0]]})")
+                level = up[0]
                 learner = new_learner()
                 for s in samples:
                     add(s)
                 checkpoint_now()
-                radius = f"{exc.radius:.3g}" if math.isfinite(exc.radius) else "empty"
-                say(f"no candidate under the block rows (Chebyshev radius: {radius}): "
-                    f"{len(samples)} samples fall back to their joint row")
                 continue
             radius = exc.radius if math.isfinite(exc.radius) else 0.0
             iterations.append(IterationStats(index, len(samples), learner.rows, radius,
@@ -483,7 +504,9 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
             checkpoint_now()
             return result(FAIL, f"no candidate: the Chebyshev radius of Theta_{index - 1} is "
                                 f"{radius:.3g} < delta = {problem.learning.min_radius:g}"
-                                + (" (empty)" if radius == 0 else ""))
+                                + (" (empty)" if radius == 0 else "")
+                                + (f" at relaxation level {level} ({RELAXATION[level]})"
+                                   if level else ""))
         t_learn = time.perf_counter() - t0
         policy = template.with_theta(cand.theta)
         if takes_skip and no_witness_x0:

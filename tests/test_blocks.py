@@ -156,9 +156,9 @@ class _ContradictoryBlocks:
         return self.query(d.x, split=False).A, self.query(d.x, split=False).b
 
 
-def test_adaptive_block_rows_fall_back_to_the_joint_rows():
-    """block_rows="always" FAILs on contradictory block rows; "adaptive" drops them for
-    the joint rows (a valid Theta of the paper's loop) and goes on to SUCCESS."""
+def test_block_rows_that_empty_theta_escalate_to_the_joint_rows():
+    """Without escalation the contradictory block rows FAIL; with it (the default) Theta
+    is rebuilt from the joint rows (the paper's rows) and the loop goes on to SUCCESS."""
     import car
 
     from fpl_verify.basis import Basis
@@ -170,14 +170,16 @@ def test_adaptive_block_rows_fall_back_to_the_joint_rows():
     def accept(policy, *, seed):
         return VerifierVerdict(True, "accepted")
 
-    always = learn(p2, Basis.linear(p2), demonstrator=fake, verifier=accept, seed=0,
-                   max_iterations=3, block_rows="always")
-    assert always.outcome == FAIL and "radius" in always.reason
-    notes = []
-    r = learn(p2, Basis.linear(p2), demonstrator=fake, verifier=accept, seed=0,
-              max_iterations=3, block_rows="adaptive", report=notes.append)
-    assert r.outcome == SUCCESS
-    assert any("fall back to their joint row" in n for n in notes)
-    assert all(s.joint is None and len(s.A) == 1 + 2 * 4 for s in r.samples)
-    for s in r.samples:  # the accepted candidate meets every (joint) sample
-        assert s.contains(r.policy(np.array(s.x)[None, :])[0])
+    for rows in ("always", "adaptive"):
+        stuck = learn(p2, Basis.linear(p2), demonstrator=fake, verifier=accept, seed=0,
+                      max_iterations=3, block_rows=rows, escalate=False)
+        assert stuck.outcome == FAIL and "radius" in stuck.reason
+        notes = []
+        r = learn(p2, Basis.linear(p2), demonstrator=fake, verifier=accept, seed=0,
+                  max_iterations=3, block_rows=rows, report=notes.append)
+        assert r.outcome == SUCCESS, r.reason
+        assert any("at level 1" in n for n in notes), notes
+        for s in r.samples:  # the accepted candidate meets every sample's joint rows
+            assert s.joint is not None and len(s.A) == 2 + 2 * 4
+            u = r.policy(np.array(s.x)[None, :])[0]
+            assert np.all(np.array(s.joint[0]) @ u <= np.array(s.joint[1]) + 1e-9)

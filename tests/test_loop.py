@@ -66,6 +66,49 @@ def test_compatibility_rows_with_several_decrease_rows_are_sound(m, k, seed):
     assert np.all(in_R[np.all(R @ A.T <= b + 1e-12, axis=1)])
 
 
+@settings(max_examples=200, deadline=None)
+@given(st.integers(1, 4), st.integers(1, 3), st.integers(0, 10_000))
+def test_relaxing_every_input_at_its_preferred_bound_is_sound(m, k, seed):
+    # relax="preferred" (learn's last relaxation level): r in R still implies sat(r) in U,
+    # and R contains relax="bound"'s set, whatever u* is
+    rng = np.random.default_rng(seed)
+    lo, hi = -rng.uniform(0.5, 3, m), rng.uniform(0.5, 3, m)
+    D = rng.normal(size=(k, m))
+    D[rng.random((k, m)) < 0.3] = 0.0
+    if rng.random() < 0.5:  # rows agreeing in sign per input (block rows, or one row)
+        D = np.abs(D) * np.sign(rng.normal(size=m))
+    u_star = np.where(rng.random(m) < 0.3, np.where(D[0] < 0, hi, lo), rng.uniform(lo, hi))
+    beta = D @ u_star + rng.uniform(0, 1, k)
+    A = np.vstack([D, np.eye(m), -np.eye(m)])
+    b = np.concatenate([beta, hi, -lo])
+    R_A, R_b = compatibility_rows(A, b, m, u_star=u_star, relax="preferred")
+    B_A, B_b = compatibility_rows(A, b, m, u_star=u_star)
+    R = rng.uniform(lo - 4, hi + 4, size=(4000, m))
+    in_R = np.all(R @ R_A.T <= R_b + 1e-12, axis=1)
+    in_U = np.all(np.clip(R, lo, hi) @ A.T <= b + 1e-9, axis=1)
+    assert np.all(in_U[in_R]), "r in R must imply sat(r) in U"
+    assert np.all(in_R[np.all(R @ B_A.T <= B_b + 1e-12, axis=1)])
+
+
+def test_preferred_relaxation_reaches_past_an_interior_optimum():
+    # u* inside the box, the row prefers hi: relax="bound" keeps r <= hi, "preferred" lets
+    # r go past hi (sat(r) = hi is in U); a mixed-sign column is never relaxed
+    A, b = _box_polytope(np.array([-1.0]), 0.5, np.array([-1.0]), np.array([1.0]))
+    u_star = np.array([0.2])
+    bound = compatibility_rows(A, b, 1, u_star=u_star)
+    pref = compatibility_rows(A, b, 1, u_star=u_star, relax="preferred")
+    assert not np.all(bound[0] @ [3.0] <= bound[1])
+    assert np.all(pref[0] @ [3.0] <= pref[1])
+    assert not np.all(pref[0] @ [-0.6] <= pref[1])  # sat(-0.6) = -0.6 violates -u <= 0.5
+    D = np.array([[-1.0], [1.0]])
+    A2 = np.vstack([D, [[1.0]], [[-1.0]]])
+    b2 = np.array([0.5, 0.5, 1.0, 1.0])
+    mixed = compatibility_rows(A2, b2, 1, u_star=u_star, relax="preferred")
+    assert not np.all(mixed[0] @ [3.0] <= mixed[1])
+    with pytest.raises(ValueError):
+        compatibility_rows(A, b, 1, relax="everything")
+
+
 def test_compatibility_rows_relax_every_saturated_input():
     # 8 inputs, all at the bound the row prefers: all 8 are relaxed (not at most 4), so a
     # raw output far past each bound is still compatible
