@@ -42,16 +42,45 @@ DOMAIN = ([-2.4, -1.5, -0.2, -1.5], [2.4, 1.5, 0.2, 1.5])
 INITIAL = ([-0.05] * 4, [0.05] * 4)
 GOAL = ([-0.03] * 4, [0.03] * 4)
 HORIZON = 10.0
-STAGE = [0.1, 1.0, 1.0, 10.0, 1.0]  # Q' over [F x v theta omega]
-TERMINAL = [10.0, 10.0, 100.0, 10.0]  # H'
+# The demonstrator's cost, designed so that the learned loop regulates the cart, not only
+# the pole. Q' over [F x v theta omega]: the cart's position and velocity weigh 100 (with
+# weight 1 on x and v, the first version's learned loop kept a slow, lightly damped cart
+# mode, eigenvalues -0.239 +- 0.95i, and no Lyapunov proof fitted in T). H': the diagonal
+# of the discrete Riccati solution of the linearised plant at the MPC step (RK4, 0.1 s)
+# under these stage weights, rounded (riccati_terminal() recomputes it; the file format
+# takes a diagonal H'), so that the 2 s horizon's tail is priced as the infinite one.
+STAGE = [1.0, 100.0, 100.0, 10.0, 1.0]
+TERMINAL = [1690.0, 1182.0, 11702.0, 791.0]
 MPC_STEP, MPC_STEPS = 0.1, 20
-LEARNING = LearningSettings(lam=0.5, theta_bound=200.0, min_radius=1e-4)
+# Theta_0 = [-60, 60]^4: no gain beyond what the force limit can serve over X (60 N/rad
+# saturates 10 N at 0.17 rad, inside X's 0.2 rad); with 200 the learner's centre drifted
+# to angle gains of 110-140 N/rad and a stiff loop (poles near -20/s).
+LEARNING = LearningSettings(lam=0.5, theta_bound=60.0, min_radius=1e-4)
 DESCRIPTION = (
     "Cart-pole around upright (Barto et al. 1983, Florian 2007, frictionless; mc = 1 kg, "
     "mp = 0.1 kg, half-length l = 0.5 m, g = 9.8). State [x, v, theta, omega]: cart "
     "position, cart velocity, pole angle from upright (positive towards +x), angular "
-    f"velocity. Input F: force on the cart, |F| <= {FMAX:g} N."
+    f"velocity. Input F: force on the cart, |F| <= {FMAX:g} N. The MPC cost weighs the "
+    "cart's position and velocity (100) above the pole's angle (10) so that the learned "
+    "loop damps the cart too; its terminal cost is the diagonal of the linearised plant's "
+    "discrete Riccati solution."
 )
+
+
+def riccati_terminal() -> list[float]:
+    """diag of the discrete Riccati solution for the RK4 step of the plant linearised at
+    upright (step MPC_STEP, stage weights STAGE): what TERMINAL rounds."""
+    import numpy as np
+    import scipy.linalg as sl
+
+    A, B = make_problem().linearization()
+    A, B = np.array(A, float), np.array(B, float)
+    M = A * MPC_STEP
+    eye = np.eye(len(A))
+    Ad = eye + M + M @ M / 2 + M @ M @ M / 6 + M @ M @ M @ M / 24
+    Bd = (eye + M / 2 + M @ M / 6 + M @ M @ M / 24) @ B * MPC_STEP
+    P = sl.solve_discrete_are(Ad, Bd, np.diag(STAGE[1:]), np.diag(STAGE[:1]))
+    return [float(v) for v in np.diag(P)]
 
 
 def _symbols():

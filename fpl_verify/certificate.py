@@ -197,6 +197,8 @@ class Obligation:
     # backends; a point (z, s) of it is the state center + s z
     shell_query: Query | None = None
     shell_center: tuple[float, ...] | None = None
+    # its whitening (z = L u, L as rows of floats), None when u = z (see _shell)
+    shell_map: tuple[tuple[float, ...], ...] | None = None
     # a definedness obligation of a level-shell query: needed only where the shell
     # query is asked (interval backends)
     for_shell: bool = False
@@ -616,7 +618,8 @@ def obligations(cert: Certificate, problem: Problem, f: Sequence[sp.Expr] | Sequ
         sq = shell_decrease_query(shell, xs, B, piece, c_in, c_out, eps, rate, name) \
             if shell is not None else None
         out.append(Obligation("decrease", name, q, shell_query=sq,
-                              shell_center=shell[1] if sq is not None else None))
+                              shell_center=shell[1] if sq is not None else None,
+                              shell_map=_float_map(shell[5]) if sq is not None else None))
     out.append(time_obligation(cert, problem))  # the bound those four give, against T
     return defined + _query_definedness(out, {c.key for c in rests_on}) + out
 
@@ -650,10 +653,20 @@ def _query_definedness(obls: Sequence[Obligation], proven: set) -> list[Obligati
     return out
 
 
+WHITEN_FROM = 3  # states: from this many on, the level shell is asked in whitened coordinates
+
+
 def _shell(cert: Certificate, xs, V):
     """For a quadratic V = (x - c)' P (x - c): (Vz(z) = V(c + z) as an exact homogeneous
-    quadratic, c as floats, R with R_i >= max |z_i| on {Vz = 1} proved in rationals, per
-    axis), else None."""
+    quadratic, c as floats, zs, R with R_i >= max |u_i| on the shell, per axis, proved in
+    rationals, c exact, L), else None.
+
+    The shell's own variables u are z = L u with L an exact rational lower-triangular
+    matrix (a short-digit Cholesky factor of P^-1, so that Vz(L u) is close to |u|^2:
+    the shell is nearly a sphere) from ``WHITEN_FROM`` states on, and L = None (u = z)
+    below. Any nonsingular L gives the same set of states; whitening only makes
+    interval boxes fit the shell (a 4-state cart-pole's free piece, linearised plant:
+    11.6 M boxes in z, 139 k in u)."""
     if cert.center is None:
         return None
     zs = private_symbols("z", len(xs), real=True)  # (a file may name a state _z0)
@@ -673,11 +686,35 @@ def _shell(cert: Certificate, xs, V):
     mu = exact_value(0.999 * lam)
     if not (P - mu * sp.eye(n)).is_positive_definite:  # exact: z'Pz >= mu |z|^2
         return None
-    # |z_i| <= sqrt((P^-1)_ii) on {z'Pz = 1} (Cauchy-Schwarz in the P inner product):
+    L = _whitening(P) if n >= WHITEN_FROM else None
+    M = P if L is None else L.T * P * L  # exact rationals: u'Mu = Vz(L u)
+    # |u_i| <= sqrt((M^-1)_ii) on {u'Mu = 1} (Cauchy-Schwarz in the M inner product):
     # per axis, from the exact inverse, so that an elongated V gets a box, not a cube
-    Pinv = P.inv(method="LU")
-    R = tuple(_sqrt_bound(Pinv[i, i], up=True) for i in range(n))
-    return Vz, tuple(float(c) for c in cs), zs, R, cs
+    Minv = M.inv(method="LU")
+    R = tuple(_sqrt_bound(Minv[i, i], up=True) for i in range(n))
+    return Vz, tuple(float(c) for c in cs), zs, R, cs, L
+
+
+def _whitening(P: sp.Matrix) -> sp.Matrix | None:
+    """An exact lower-triangular L with short dyadic entries, L L' close to P^-1 (so
+    L' P L is close to the identity), or None when rounding made it singular."""
+    from .proving.levels import round_sig
+
+    Pf = np.array(P.tolist(), dtype=float)
+    try:
+        Lf = np.linalg.cholesky(np.linalg.inv(Pf))
+    except np.linalg.LinAlgError:
+        return None
+    n = len(Pf)
+    L = sp.Matrix(n, n, lambda i, j: exact_value(round_sig(float(Lf[i, j]), 4))
+                  if i >= j else sp.Integer(0))
+    if any(L[i, i] == 0 for i in range(n)):
+        return None
+    return L
+
+
+def _float_map(L) -> tuple[tuple[float, ...], ...] | None:
+    return None if L is None else tuple(tuple(float(v) for v in L.row(i)) for i in range(L.rows))
 
 
 def _sqrt_bound(q: sp.Rational, up: bool) -> float:
@@ -700,15 +737,24 @@ def shell_decrease_query(shell, xs, B: Box, piece: Piece, c_in, c_out, eps, rate
     of states, an exact reparametrisation; but near the inner level this function is
     about -z' Q z, bounded away from 0, where V' itself shrinks like s^2: interval
     branch-and-contract then needs boxes of a fixed size instead of ever smaller ones
-    (the triple integrator: 283 boxes instead of 26,599)."""
-    Vz, _, zs, R, cs = shell
+    (the triple integrator: 283 boxes instead of 26,599). With a whitening L (see
+    :func:`_shell`) z = L u, u the query's variables: the same states again."""
+    Vz, _, zs, R, cs, L = shell
+    n = len(zs)
     (s,) = private_symbols("s", 1, positive=True)
-    at = {x: c + s * z for x, c, z in zip(xs, cs, zs)}
-    lie = sp.Add(*[sp.diff(Vz, z) * fx.xreplace(at) for z, fx in zip(zs, piece.f)])
+    if L is None:
+        us, zu = tuple(zs), list(zs)
+    else:
+        us = private_symbols("u", n, real=True)
+        zu = list(L * sp.Matrix(us))  # z as exact linear forms in u
+    at = {x: c + s * z for x, c, z in zip(xs, cs, zu)}
+    on_z = dict(zip(zs, zu))
+    lie = sp.Add(*[sp.diff(Vz, z).xreplace(on_z) * fx.xreplace(at)
+                   for z, fx in zip(zs, piece.f)])
     margin = eps + rate * (s**2 - c_in) if rate != 0 else eps
-    cons = [Constraint(Vz - 1, "=="), Constraint(c_in - s**2, "<="),
-            Constraint(s**2 - c_out, "<=")]
-    for i, (c, z) in enumerate(zip(cs, zs)):
+    cons = [Constraint(sp.expand(Vz.xreplace(on_z)) - 1, "=="),
+            Constraint(c_in - s**2, "<="), Constraint(s**2 - c_out, "<=")]
+    for i, (c, z) in enumerate(zip(cs, zu)):
         cons.append(Constraint(exact_value(B.lo[i]) - c - s * z, "<="))
         cons.append(Constraint(c + s * z - exact_value(B.hi[i]), "<="))
     cons += [Constraint(r.expr.xreplace(at), r.relation) for r in piece.region]
@@ -717,7 +763,7 @@ def shell_decrease_query(shell, xs, B: Box, piece: Piece, c_in, c_out, eps, rate
     cons.append(Constraint(sp.expand(lie / s + margin / s**2), ">"))
     lo = tuple(-r for r in R) + (_sqrt_bound(c_in, up=False),)
     hi = tuple(R) + (_sqrt_bound(c_out, up=True),)
-    return Query(tuple(zs) + (s,), lo, hi, tuple(cons), name + "[shell]")
+    return Query(tuple(us) + (s,), lo, hi, tuple(cons), name + "[shell]")
 
 
 def policy_obligations(cert: Certificate, policy) -> list[Obligation]:

@@ -223,7 +223,10 @@ def user_certificate(policy: Policy, V: sp.Expr | str, *, rng: np.random.Generat
                 if scr.certificate is None:
                     return scr.reason
                 c = scr.certificate
-                return Certificate(tuple(xs), V, c.box, c.c_in, c.c_out, c.eps, origin="user",
+                # P and the centre kept: interval backends then ask the decrease over
+                # the level shell (certificate._shell re-derives P from V, exactly)
+                return Certificate(tuple(xs), V, c.box, c.c_in, c.c_out, c.eps, P=P,
+                                   center=tuple(float(v) for v in center), origin="user",
                                    rate=c.rate)
         except np.linalg.LinAlgError:
             pass

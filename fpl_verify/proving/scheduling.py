@@ -161,24 +161,50 @@ WORKER_GRACE = 15.0  # seconds past a query's timeout before its worker counts a
 INTERVAL_BACKENDS = ("codac", "dreal", "ivk", "auto")  # they take a decrease query over the level shell
 
 
-def _from_shell(answer: Answer, center: Sequence[float]) -> Answer:
-    """A shell query's answer in state coordinates: (z, s) -> x = center + s z (a box
-    by its interval hull, used to look for a point violating the original query)."""
+def _from_shell(answer: Answer, center: Sequence[float],
+                L: Sequence[Sequence[float]] | None = None) -> Answer:
+    """A shell query's answer in state coordinates: (u, s) -> x = center + s L u (L the
+    whitening, the identity when None; a box by its interval hull, used to look for a
+    point violating the original query)."""
     n = len(center)
+    M = np.eye(n) if L is None else np.array(L, float)
 
     def state(p):
-        return tuple(float(c + p[n] * z) for c, z in zip(center, p[:n]))
+        return tuple(float(c + p[n] * z) for c, z in zip(center, M @ np.asarray(p[:n], float)))
 
     point = state(answer.point) if answer.point is not None else None
     box = None
     if answer.box is not None:
         sl, sh = answer.box[n]
+        ul = np.array([b[0] for b in answer.box[:n]], float)
+        uh = np.array([b[1] for b in answer.box[:n]], float)
+        # z = M u over the box: the hull per row (positive entries at uh, negative at ul)
+        zl = np.where(M > 0, M * ul, M * uh).sum(1)
+        zh = np.where(M > 0, M * uh, M * ul).sum(1)
         box = []
-        for c, (zl, zh) in zip(center, answer.box[:n]):
-            ends = [sl * zl, sl * zh, sh * zl, sh * zh]
+        for c, a, b in zip(center, zl, zh):
+            ends = [sl * a, sl * b, sh * a, sh * b]
             box.append((float(c + min(ends)), float(c + max(ends))))
         box = tuple(box)
     return replace(answer, point=point, box=box, candidates=())
+
+
+SHELL_SLABS = 4  # a whitened level-shell query is asked as this many slabs in s
+
+
+def shell_slabs(query: Query, parts: int) -> list[Query]:
+    """A level-shell query cut along its last variable s into ``parts`` geometric slabs
+    (adjacent slabs share their edge, so together they cover the range exactly): terms
+    such as sin(s u)/s enclose tightly only over a narrow range of s (the cart-pole's free
+    piece, 4 states: unknown after 120 s whole, 33 s in 4 slabs)."""
+    lo, hi = float(query.lower[-1]), float(query.upper[-1])
+    if parts <= 1 or not 0 < lo < hi:
+        return [query]
+    edges = [lo] + [float(e) for e in np.geomspace(lo, hi, parts + 1)[1:-1]] + [hi]
+    edges = sorted(set(edges))
+    return [replace(query, lower=query.lower[:-1] + (a,), upper=query.upper[:-1] + (b,),
+                    name=f"{query.name}~{k}")
+            for k, (a, b) in enumerate(zip(edges[:-1], edges[1:]))]
 
 
 def solve_obligations(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND, *,
@@ -264,7 +290,10 @@ def _solve_batch(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND, *,
             results[k] = ObligationResult(ob.kind, ob.name, UNKNOWN, backend, 0.0,
                                           f"refused by {backend}: {refused}")
             continue
-        parts = split_query(q0, split) if ob.kind == "decrease" and split > 1 else [q0]
+        parts = shell_slabs(q0, SHELL_SLABS) if ob.shell_map is not None and q0 is ob.shell_query \
+            else [q0]
+        if ob.kind == "decrease" and split > 1:
+            parts = [p for q in parts for p in split_query(q, split)]
         jobs += [(k, q) for q in parts]
 
     answers: dict[int, list[tuple[Query, Answer]]] = {}
@@ -313,7 +342,7 @@ def _solve_batch(obls: Sequence[Obligation], backend: str = DEFAULT_BACKEND, *,
     for k, pairs in answers.items():
         ob = obls[k]
         if used[k] is not ob.query:  # asked over the level shell: answers in states
-            pairs = [(q, _from_shell(a, ob.shell_center)) for q, a in pairs]
+            pairs = [(q, _from_shell(a, ob.shell_center, ob.shell_map)) for q, a in pairs]
         if len(pairs) == 1 and pairs[0][0] is used[k]:
             results[k] = _result(ob, ob.query, pairs[0][1])
             continue
