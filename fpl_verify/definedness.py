@@ -182,11 +182,16 @@ def partial_free(e: sp.Expr) -> bool:
 # --- as queries ----------------------------------------------------------------------------
 
 
+NAME_LIMIT = 200  # the certificate schema's limit on an obligation's name
+
+
 def _show(e: sp.Expr, limit: int = 100) -> str:
     text = sp.sstr(e)
     if len(text) <= limit:
         return text
-    digest = hashlib.sha256(sp.srepr(e).encode()).hexdigest()[:8]
+    # of the printed text, not srepr: srepr numbers a Dummy (the level shell's variables)
+    # by its creation order, so a name would differ between check and recheck
+    digest = hashlib.sha256(text.encode()).hexdigest()[:8]
     return f"{text[:limit]}... [{digest}]"
 
 
@@ -251,6 +256,9 @@ def checks(conds: Sequence[Condition], variables: Sequence[sp.Symbol], lower, up
             else:
                 text, con = f"{_show(g)} != 0", Constraint(g, "==")
         name = f"defined on {place}: {text} (for {term})"
+        if len(name) > NAME_LIMIT:  # a file keeps names to 200 characters: shorter prints
+            short = f"{_show(g, 40)} {text.rsplit(' ', 2)[-2]} {text.rsplit(' ', 1)[-1]}"
+            name = f"defined on {place}: {short} (for {_show(c.term, 40)})"[:NAME_LIMIT]
         out.append(Check(name, Query(variables, tuple(lower), tuple(upper), where + (con,),
                                      name)))
     return out

@@ -1,5 +1,7 @@
 """The cart-pole example (examples/cartpole.py, cartpole.json): the file is the builder's,
-the shipped policy survives a modest falsification, wrong variants are caught."""
+the demonstrator's terminal cost is the Riccati diagonal it claims, the learned loop has
+the damping the cost was designed for, the shipped proof (proofs/cartpole.*) rechecks
+and wrong variants of it do not, wrong policies are caught."""
 
 from __future__ import annotations
 
@@ -67,6 +69,56 @@ def test_upright_is_an_unstable_equilibrium_the_force_can_balance(problem):
     assert B[1, 0] > 0 and B[3, 0] < 0
 
 
+def test_the_terminal_cost_is_the_riccati_diagonal(builder):
+    exact = builder.riccati_terminal()
+    assert all(abs(t - r) <= 0.5 for t, r in zip(builder.TERMINAL, exact)), (builder.TERMINAL,
+                                                                            exact)
+
+
+def test_the_learned_loop_damps_the_cart_and_does_not_saturate_on_I(learned, problem):
+    """What the demonstrator's cost was changed for: the first version's learned loop had a
+    cart mode at -0.239 +- 0.95i (no Lyapunov proof within T); this one's slowest poles
+    are -1.36 +- 0.59i."""
+    A, B = problem.linearization()
+    K = np.array(learned.theta, float)
+    eig = np.linalg.eigvals(np.array(A, float) + np.array(B, float) @ K)
+    assert eig.real.max() < -1.0
+    slow = eig[np.argmax(eig.real)]
+    assert abs(slow.imag) < 2 * abs(slow.real)  # damping ratio above 0.44
+    # the largest |F| on I (at a corner) stays below the limit
+    assert np.abs(K).sum() * 0.05 < problem.input_box.hi[0]
+
+
+def test_the_shipped_proof_is_the_learned_policy_on_this_problem(learned):
+    from fpl_verify.certificate import load_certificate
+
+    shipped = load_policy(ROOT / "proofs" / "cartpole.policy.json")
+    assert np.array_equal(np.array(shipped.theta), np.array(learned.theta))
+    cert = load_certificate(ROOT / "proofs" / "cartpole.cert.json")
+    assert cert.verdict == VERIFIED and cert.reach_time <= shipped.problem.horizon
+
+
+def test_wrong_versions_of_the_shipped_certificate_are_not_verified():
+    """The shipped certificate with its inner level raised (so {V <= c_in} leaves G), or
+    with a margin that gives a bound beyond T: not VERIFIED (the goal and time obligations
+    only, which decide these in seconds)."""
+    from fpl_verify.certificate import load_certificate, policy_obligations
+    from fpl_verify.proving.scheduling import check_certificate
+
+    cert = load_certificate(ROOT / "proofs" / "cartpole.cert.json")
+    policy = load_policy(ROOT / "proofs" / "cartpole.policy.json")
+    wide = dataclasses.replace(cert, c_in=cert.c_in * 1.5, results=())
+    obls = [o for o in policy_obligations(wide, policy) if o.kind in ("defined", "goal")]
+    r = check_certificate(wide, policy, backend="ivk", delta=cert.delta, timeout=30,
+                          obligations=obls)
+    assert any(x.status != "unsat" for x in r.results if x.kind == "goal"), r.results
+    assert r.verdict != VERIFIED
+    slow = dataclasses.replace(cert, eps=cert.eps / 100, rate=0.0, results=())
+    obls = [o for o in policy_obligations(slow, policy) if o.kind == "time"]
+    r = check_certificate(slow, policy, backend="ivk", obligations=obls)
+    assert [x.status for x in r.results] != ["unsat"] and r.verdict != VERIFIED
+
+
 def test_the_learned_policy_is_not_falsified(learned):
     r = falsify(learned, samples=4000, searches=1, iterations=100, seed=1)
     assert not r.found, r
@@ -98,11 +150,10 @@ def test_a_force_limit_too_small_is_falsified_and_never_verified(learned):
     assert r.verdict != VERIFIED, r.summary()
 
 
+@pytest.mark.slow
 def test_the_shipped_proof_rechecks():
+    """The whole proof again from its files (.ci/run does the same for proofs/)."""
     from fpl_verify.verifier import recheck
 
-    cert = ROOT / "proofs" / "cartpole.cert.json"
-    if not cert.exists():
-        pytest.skip("no cart-pole proof shipped")
-    r = recheck(cert)
+    r = recheck(ROOT / "proofs" / "cartpole.cert.json")
     assert r.verdict == VERIFIED, r.line()
