@@ -4,11 +4,13 @@ answers mapped back to states correctly, and false certificates never VERIFIED."
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import sympy as sp
 from conftest import EXAMPLES
-from fpl_verify.solvers.query import CANDIDATE, UNSAT, Answer
+from fpl_verify.solvers.query import CANDIDATE, Answer
 
 from fpl_verify.basis import Basis, Policy
 from fpl_verify.certificate import Certificate, policy_obligations
@@ -121,34 +123,32 @@ def test_the_2_state_shell_is_not_whitened(duffing_problem):
 
 
 @pytest.mark.parametrize("wrong", ["eps", "rate", "unstable"])
-def test_false_4_state_decrease_claims_are_never_unsat(cartpole, wrong):
-    """A decrease claimed too fast (eps or rate far above what the loop gives), or a
-    closed loop that is unstable: the whitened, slabbed shell query is never unsat, and a
-    candidate it returns maps to a real violation of the plain query."""
-    from fpl_verify.proving.levels import screen_quadratic
+def test_false_4_state_decrease_claims_are_never_unsat(wrong):
+    """The shipped cart-pole certificate (true) made false: a decrease claimed too fast
+    (eps or rate far above what the loop gives), or the same V for an unstable loop. The
+    whitened, slabbed shell query is never unsat, and its candidate maps back to a real
+    violation of the plain query."""
+    from fpl_verify.certificate import load_certificate
+    from fpl_verify.files import load_policy
 
-    policy = cartpole
-    if wrong == "unstable":
-        policy = Policy(cartpole.problem, cartpole.basis, np.array([[0.0, 0.0, 15.0, 2.0]]))
-    # a V that the shipped-like loop does satisfy, then a wrong claim about it
-    P = np.array([[0.2, 0.15, 0.9, 0.2], [0.15, 0.3, 1.2, 0.3], [0.9, 1.2, 9.0, 1.6],
-                  [0.2, 0.3, 1.6, 0.4]])
-    scr = screen_quadratic(cartpole, P, np.zeros(4), "test", np.random.default_rng(0), 4000)
-    base = scr.certificate if scr.certificate is not None else _cert(cartpole.problem, P=P)
+    base = load_certificate(EXAMPLES.parent / "proofs" / "cartpole.cert.json")
+    policy = load_policy(EXAMPLES.parent / "proofs" / "cartpole.policy.json")
+    cert = base
     if wrong == "eps":
-        cert = Certificate.quadratic(base.states, base.P, base.center, base.box, base.c_in,
-                                     base.c_out, 200 * base.eps, "wrong", base.rate)
+        cert = dataclasses.replace(base, eps=3000 * base.eps, results=())
     elif wrong == "rate":
-        cert = Certificate.quadratic(base.states, base.P, base.center, base.box, base.c_in,
-                                     base.c_out, base.eps, "wrong", 20 * max(base.rate, 0.1))
+        cert = dataclasses.replace(base, rate=20 * base.rate, results=())
     else:
-        cert = base
-    obls = [o for o in policy_obligations(cert, policy) if o.kind in ("decrease", "defined")]
+        policy = Policy(policy.problem, policy.basis, np.array([[0.0, 0.0, 15.0, 2.0]]))
+    # the free piece (and the definedness checks it rests on): where these claims fail
+    obls = [o for o in policy_obligations(cert, policy)
+            if o.kind == "defined" or o.name == "decrease[F=free]"]
     done = check_certificate(cert, policy, backend="ivk", timeout=20, obligations=obls)
     decrease = [r for r in done.results if r.kind == "decrease"]
-    assert any(r.status != UNSAT for r in decrease)
+    assert [r.status for r in decrease] == [CANDIDATE]
     for r in decrease:
-        if r.status == CANDIDATE and r.real:
+        if r.status == CANDIDATE:
+            assert r.real, r  # the mapped-back point violates the plain query
             ob = next(o for o in obls if o.name == r.name)
             assert ob.query.satisfied_at(r.point, tol=1e-9), r
     assert done.verdict != "VERIFIED"
