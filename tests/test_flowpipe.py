@@ -198,15 +198,20 @@ def _assert_contains(policy, lo, hi, rows, n_points=25, seed=0, tol=1e-9):
         assert not (below.any() or above.any()), (x0, np.argwhere(below | above)[:3])
 
 
-def test_taylor_enclosures_hold_duffing_traces_through_saturation_and_its_kinks(examples_dir):
+@pytest.mark.parametrize("straddle", [fp.FIRST_ORDER, fp.CHORD_TAYLOR])
+def test_taylor_enclosures_hold_duffing_traces_through_saturation_and_its_kinks(examples_dir,
+                                                                                straddle):
     from fpl_verify.files import load_policy
 
     policy = load_policy(examples_dir.parent / "proofs" / "duffing.policy.json")
     lo, hi = [-0.9375, 0.25], [-0.875, 0.5]
-    status, kinds, rows = _flow_record(policy, lo, hi)
-    assert status == fp.REACHED and kinds[0] > 0 and kinds[1] > 0, (status, kinds)
+    st = fp.TaylorSettings(straddle=straddle)
+    status, kinds, rows = _flow_record(policy, lo, hi, settings=st)
+    kink = 1 if straddle == fp.FIRST_ORDER else 2  # the straddling step's kind
+    assert status == fp.REACHED and kinds[0] > 0 and kinds[kink] > 0, (status, kinds)
+    assert kinds[3 - kink] == 0
     modes = set(rows[:, -1].astype(int))
-    assert -1 in modes and len(modes) >= 3  # kinks and two saturation modes at least
+    assert (-1 if kink == 1 else -2) in modes and len(modes) >= 3  # kinks, two modes at least
     _assert_contains(policy, lo, hi, rows)
 
 

@@ -222,12 +222,44 @@ def target_of_file(d: dict, problem, name: str) -> Target | None:
 #     its bounds over E, the closed loop is the smooth f_q of that mode along every trace;
 #     then x(t+h) = T(x0) + R, T(x0) = x0 + sum_{j<p} h^j/j! f_q^[j](x0) (Lie derivatives
 #     by sympy, compiled as tapes), R in h^p/p! f_q^[p](E) (Lagrange);
-#     where an input straddles a bound on E: the first-order step on the Lipschitz loop,
-#     T(x0) = x0 + h f(x0), R in (h^2/2) J(E) f(E) with sat' enclosed in [0, 1] (a superset
-#     of Clarke's generalised Jacobian, so the mean-value inclusion holds), at a step of at
-#     most kink_step. We fall back to this step rather than split by mode: a split along
-#     the switching surface pi_j(x) = bound is not a box or Lohner set, and the first-order
-#     step is needed only while a set crosses the surface (a few short steps);
+#     where an input straddles a bound on E (settings.straddle FIRST_ORDER, the step of
+#     files written before CHORD_TAYLOR; and of any loop that is not input-affine): the
+#     first-order step on the Lipschitz loop, T(x0) = x0 + h f(x0), R in (h^2/2) J(E) f(E)
+#     with sat' enclosed in [0, 1] (a superset of Clarke's generalised Jacobian, so the
+#     mean-value inclusion holds), at a step of at most kink_step (for input-affine loops
+#     the chord surrogate of that step, below); its interval Jacobian forgets the
+#     feedback's correlation at every step (measured on the car: the wall);
+#     (CHORD_TAYLOR, input-affine F = f0(x) + G(x) u) the chord-Taylor step, next;
+#  2b. the chord-Taylor step. The raw values along every trace from the set S over
+#     [t, t + h] lie in P_j = pi_j(E) meet [pi_j(c) + (grad pi_j(hull(X, c)) B) [r]
+#     + [0, h] grad pi_j(E) . f(E)] (mean value over S; pi(x(s)) - pi(x(0)) is the
+#     integral of grad pi . f along x, which stays in E); the same P decides the mode of
+#     a smooth step above. Over P_j, sat_j(z) = l_j z + mu_j + w_j(z) with |w_j| <= d_j:
+#     l_j the chord slope of the clip over P_j (any l in [0, 1] is sound; the chord is the
+#     least-area relaxation of a clipped linear unit), [e_lo, e_hi] the exact range of
+#     sat(z) - l z over P_j (piecewise linear: ends and kinks), mu its midpoint, d its
+#     half-width (outward; a pure mode has l in {0, 1}, d = 0). So every trace solves
+#     x' = f_l(x) + G(x) w(t), f_l(x) = F(x, l o pi(x) + mu) smooth, |w_j(t)| <= d_j.
+#     Let y solve y' = f_l(y), y(t) = x(t). Its order-p Taylor step is the smooth one
+#     above on f_l's own tapes (Lie derivatives over x, l and mu fixed), its a priori
+#     box E_l computed for f_l (Picard-Lindeloef again), remainder h^p/p! f_l^[p](E_l).
+#     The gap e = x - y: e' = Jbar(s) e + G(x) w, Jbar(s) the mean of D f_l on the
+#     segment [y, x], which lies in the box W = hull(E, E_l), so componentwise
+#     D+|e_i| <= M_ii |e_i| + sum_{k != i} M_ik |e_k| + D_i with M_ii = max(0, sup J_ii),
+#     M_ik = sup |J_ik| over W (J = D f_l) and D_i = sum_j |G_ij(E)| d_j. M is Metzler,
+#     so by the comparison theorem for quasimonotone systems (Mueller / Kamke; W. Walter,
+#     Differential and Integral Inequalities, 1970, section 12; the same bound as
+#     Kapela & Zgliczynski, "A Lohner-type algorithm for control systems and ordinary
+#     differential inclusions", DCDS-B 11 (2009), for x' in f(x) + [delta])
+#     |e(h)| <= int_0^h e^{M s} D ds = h D + h^2/2 M D + sum_{k>=2} h^{k+1}/(k+1)! M^k D
+#     <= h D + h^2/2 M D + (h^3 a / 6) e^{h a} ||M D||_inf 1, a = ||M||_inf (M >= 0
+#     entrywise, so M^k v <= a^{k-1} ||M v|| 1, and sum_{j>=1} x^j/(j+2)! <= x e^x / 6).
+#     The step's enclosure is y's Lohner step plus the box [-z, z] of that bound (z
+#     outward, e^x by libm widened as everywhere); the step size is controlled by the
+#     remainder and by z (about h^2 while d comes from E's reach), never below kink_step;
+#     x(t + h) also lies in E. A search splits a set whose own raw range (P with h = 0)
+#     straddles with d_j above straddle_split of input j's range, along the frame
+#     direction contributing most to pi_j (recorded in the split tree like any split);
 #  3. mean-value form: T(S) in T(c) + J_T(hull(X, c)) B [r] (J_T the interval Jacobian of the
 #     Taylor map, from the tapes' own derivatives);
 #  4. new frame: c' = mid(q), q = T(c) + R; B' the Q of a QR factorisation of mid(A B) with
@@ -248,6 +280,7 @@ ENGINE_PREFIX = "taylor"
 STATUS_TEXT = {REACHED: "reached", SPLIT: "split", LEFT: "left the domain",
                STALLED: "step size underflow", HORIZON: "horizon", BLEWUP: "enclosure too wide",
                PAUSED: "paused", UNDEFINED: "closed loop not defined on the enclosure"}
+FIRST_ORDER, CHORD_TAYLOR = 0, 1  # the step where an input straddles a bound (settings.straddle)
 MAX_NODES = 400_000  # nodes of all the split trees of one proof (a re-check must end)
 
 
@@ -258,7 +291,11 @@ class TaylorSettings:
     split_width / max_width: relative to the domain's width, a set wider than split_width
     and than split_growth times its width since its last split splits (in a search), a
     set wider than max_width fails; tolerance: the step-size control's target width of
-    the remainder (relative); growth: the largest step-size increase; max_splits: splits along one path."""
+    the remainder (relative); growth: the largest step-size increase; max_splits: splits
+    along one path; straddle: the step where an input straddles a bound (FIRST_ORDER, or
+    CHORD_TAYLOR for input-affine loops; a file without it means FIRST_ORDER);
+    straddle_split: in a search, a set whose own raw range straddles with a chord
+    disturbance above this fraction of the input's range splits (0: never)."""
 
     order: int = 3  # measured: benchmarks/results/reach.md (fewest leaves, fastest on duffing)
     step: float = 0.1
@@ -271,6 +308,8 @@ class TaylorSettings:
     growth: float = 1.5
     max_steps: int = 100000
     max_splits: int = 40
+    straddle: int = CHORD_TAYLOR
+    straddle_split: float = 0.01
 
     @property
     def engine(self) -> str:
@@ -282,17 +321,23 @@ class TaylorSettings:
                 "max_width": self.max_width, "split_growth": self.split_growth,
                 "tolerance": self.tolerance,
                 "growth": self.growth, "max_steps": self.max_steps,
-                "max_splits": self.max_splits}
+                "max_splits": self.max_splits, "straddle": self.straddle,
+                "straddle_split": self.straddle_split}
 
     @classmethod
     def from_json(cls, d: dict) -> TaylorSettings:
-        """ValueError naming what is wrong (types and ranges; the schema checked keys)."""
-        s = cls(**d)
-        ints = ("order", "max_steps", "max_splits")
+        """ValueError naming what is wrong (types and ranges; the schema checked keys).
+        A file without ``straddle`` was written before the chord-Taylor step: its
+        straddling steps are the first-order ones (FIRST_ORDER)."""
+        s = cls(**({"straddle": FIRST_ORDER, "straddle_split": 0.0} | dict(d)))
+        ints = ("order", "max_steps", "max_splits", "straddle")
         for k, v in s.to_json().items():
             if isinstance(v, bool) or not isinstance(v, (int, float)) or \
                     (k in ints and not isinstance(v, int)) or not math.isfinite(v):
                 raise ValueError(f"setting {k} = {v!r} is not a {'whole ' if k in ints else ''}number")
+        if s.straddle not in (FIRST_ORDER, CHORD_TAYLOR):
+            raise ValueError(f"straddle {s.straddle} is neither {FIRST_ORDER} (first order) "
+                             f"nor {CHORD_TAYLOR} (chord-Taylor)")
         if not 2 <= s.order <= 8:
             raise ValueError(f"order {s.order} is outside 2 .. 8")
         if not (0 < s.min_step <= s.kink_step <= s.step <= 10):
@@ -300,7 +345,7 @@ class TaylorSettings:
         if not (0 < s.split_width <= s.max_width <= 10 and 0 < s.tolerance <= 1
                 and 1 <= s.growth <= 4 and 1 <= s.max_steps <= 10**7
                 and 1 < s.split_growth <= 100
-                and 0 <= s.max_splits <= 60):
+                and 0 <= s.max_splits <= 60 and 0 <= s.straddle_split <= 1):
             raise ValueError("a setting is out of range (0 < split_width <= max_width <= 10, "
                              "0 < tolerance <= 1, 1 <= growth <= 4, max_splits <= 60)")
         return s
@@ -345,7 +390,7 @@ class TaylorLoop:
         self.affine = all(not sp.diff(e, u).has(*inputs) for e in dynamics for u in inputs)
         try:
             tapes.append(build_tape(states, f, gradients=True))
-            tapes.append(build_tape(states, list(raw), gradients=False))
+            tapes.append(build_tape(states, list(raw), gradients=True))
             if self.affine:
                 lam = private_symbols("lambda", self.m, real=True)
                 sub = {u: lj * e for u, lj, e in zip(inputs, lam, raw)}
@@ -356,6 +401,8 @@ class TaylorLoop:
                                                  for u in inputs], gradients=False))
             else:  # placeholders (never evaluated)
                 tapes += [tapes[0], tapes[1]]
+            chord_tapes = self._chord_tapes(states, inputs, dynamics, raw, build_tape,
+                                            private_symbols)
             for mode in _modes(self.m):
                 us = [bounds[j][0] if k == 0 else bounds[j][1] if k == 2 else raw[j]
                       for j, k in enumerate(mode)]
@@ -367,9 +414,14 @@ class TaylorLoop:
                 tapes.append(build_tape(states, [e for row in lie[:-1] for e in row],
                                         gradients=True))
                 tapes.append(build_tape(states, lie[-1], gradients=False))
+            tapes += chord_tapes
         except NotInGrammar as exc:
             raise ValueError(f"the Taylor engine cannot take the closed loop: {exc}") from None
-        for _tape, gout in tapes[:1] + tapes[2:3] + tapes[4::2]:
+        self.chord_base = 4 + 2 * 3**self.m  # the chord-Taylor step's three tapes
+        # the raw policy's gradients are defined (its mean-value range is then usable)
+        self.raw_smooth = bool(np.all(tapes[1][1] >= 0))
+        for _tape, gout in tapes[:1] + tapes[2:3] + tapes[4:self.chord_base:2] + \
+                tapes[self.chord_base:self.chord_base + 2] * self.affine:
             if np.any(gout < 0):
                 raise ValueError("the Taylor engine needs the closed loop's derivatives, "
                                  "and one is not defined (Heaviside or sign)")
@@ -383,7 +435,7 @@ class TaylorLoop:
         self.lens = np.zeros(K, np.int64)
         self.vends = np.zeros(K, np.int64)
         self.outs = np.zeros((K, no), np.int64)
-        self.gouts = np.zeros((K, no, max(1, self.n + self.m)), np.int64)
+        self.gouts = np.zeros((K, no, max(1, self.n + 2 * self.m)), np.int64)
         for k, (t, g) in enumerate(tapes):
             self.codes[k, :t.size] = t.code
             self.cls[k, :t.const_lo.size] = t.const_lo
@@ -393,6 +445,29 @@ class TaylorLoop:
             self.outs[k, :len(t.outputs)] = t.outputs
             self.gouts[k, :g.shape[0], :g.shape[1]] = np.maximum(g, 0)
 
+    def _chord_tapes(self, states, inputs, dynamics, raw, build_tape, private_symbols):
+        """The chord-Taylor step's tapes over (x, l, mu) (input-affine dynamics; else
+        placeholders, never evaluated): f_l(x) = F(x, l o pi(x) + mu) with its gradients,
+        its Lie derivatives f_l^[1..p-1] (gradients), and f_l^[p] (l, mu constants of the
+        flow: d/dt of them is 0)."""
+        import sympy as sp
+
+        if not self.affine:
+            t = build_tape(states, [sp.Integer(0)] * self.n, gradients=False)
+            return [t, t, t]
+        lam = private_symbols("lambda", self.m, real=True)
+        mu = private_symbols("mu", self.m, real=True)
+        sub = {u: lj * e + mj for u, lj, mj, e in zip(inputs, lam, mu, raw)}
+        fl = [e.xreplace(sub) for e in dynamics]
+        lie = [fl]
+        for _ in range(self.order - 1):
+            lie.append([sp.Add(*[sp.diff(g, x) * fx for x, fx in zip(states, fl)])
+                        for g in lie[-1]])
+        over = tuple(states) + tuple(lam) + tuple(mu)
+        return [build_tape(over, fl, gradients=True),
+                build_tape(over, [e for row in lie[:-1] for e in row], gradients=True),
+                build_tape(over, lie[-1], gradients=False)]
+
     @classmethod
     def of(cls, policy, order: int) -> TaylorLoop:
         pr = policy.problem
@@ -400,7 +475,7 @@ class TaylorLoop:
 
     def tape_args(self) -> tuple:
         return (self.codes, self.cls, self.chs, self.lens, self.vends, self.outs, self.gouts,
-                self.order, self.Ulo, self.Uhi, self.affine)
+                self.order, self.Ulo, self.Uhi, self.affine, self.chord_base, self.raw_smooth)
 
 
 def _target_args(target: Target, n: int) -> tuple:
@@ -468,12 +543,15 @@ def split_axis(sets: Sets, s: int, scale: np.ndarray) -> int:
 
 
 def flow(loop: TaylorLoop, sets: Sets, settings: TaylorSettings, target: Target, domain,
-         horizon: float, budget=None, may_split=None, record: int = 0, threads=None):
+         horizon: float, budget=None, may_split=None, record: int = 0, threads=None,
+         axis=None):
     """Advance every set in compiled code (numba threads) until it reaches the target,
     takes ``budget[s]`` steps (-1: no limit), must split, or fails. Updates ``sets`` in
-    place; returns (status (S,), kinds (S, 2): smooth / first-order steps, rec: (S, record,
+    place; returns (status (S,), kinds (S, 3): smooth / first-order / chord-Taylor steps,
+    rec: (S, record,
     3 + 4n) time, hull lo, hi, a priori lo, hi, the step and its mode (-1: a kink) after
-    each step, NaN where none)."""
+    each step, NaN where none). ``axis`` (S,), if given, receives the frame direction a
+    set that must split prefers (-1: none; a chord-Taylor straddle split names one)."""
     import numba
 
     from ..interval_kernel import to_nearest
@@ -483,7 +561,9 @@ def flow(loop: TaylorLoop, sets: Sets, settings: TaylorSettings, target: Target,
     budget = np.full(S, -1, np.int64) if budget is None else np.asarray(budget, np.int64)
     may_split = np.ones(S, np.bool_) if may_split is None else np.asarray(may_split, np.bool_)
     status = np.zeros(S, np.int64)
-    kinds = np.zeros((S, 2), np.int64)
+    kinds = np.zeros((S, 3), np.int64)
+    axis = np.full(S, -1, np.int64) if axis is None else axis
+    axis[:] = -1
     rec = np.full((S, record, 3 + 4 * n), np.nan)
     dlo, dhi = np.array(domain.lo, float), np.array(domain.hi, float)
     scale = np.maximum(dhi - dlo, 1e-300)
@@ -498,11 +578,13 @@ def flow(loop: TaylorLoop, sets: Sets, settings: TaylorSettings, target: Target,
 
         raise SolverFailure(f"reach: {exc}") from None
     try:
-        rt.flow_batch(*loop.tape_args(), dlo, dhi, scale, *_target_args(target, n),
+        rt.flow_batch(*loop.tape_args(), int(st.straddle), float(st.straddle_split), dlo,
+                      dhi, scale,
+                      *_target_args(target, n),
                       float(horizon), st.step, st.kink_step, st.min_step, st.split_width,
                       st.max_width, st.split_growth, st.tolerance, st.growth, st.max_steps,
                       sets.C, sets.B, sets.Rlo, sets.Rhi, sets.T, sets.H, budget, may_split, status,
-                      sets.nsteps, kinds, rec)
+                      sets.nsteps, kinds, rec, axis)
     finally:
         ctx.__exit__(None, None, None)
     return status, kinds, rec
@@ -571,14 +653,21 @@ def search(loop: TaylorLoop, cells, settings: TaylorSettings, target: Target, do
         may = np.array([nd.depth < settings.max_splits for nd in live])
         start = sets.take(range(len(live)))  # every live node's set at its start
         status = np.full(len(live), HORIZON, np.int64)
+        axes = np.full(len(live), -1, np.int64)
         for a in range(0, len(live), CHUNK):  # the budget is checked between chunks
             if deadline is not None and time.monotonic() > deadline:
                 break
             part = sets.take(range(a, min(a + CHUNK, len(live))))
             status[a:a + len(part)] = flow(loop, part, settings, target, domain, horizon,
-                                           may_split=may[a:a + len(part)], threads=threads)[0]
+                                           may_split=may[a:a + len(part)], threads=threads,
+                                           axis=axes[a:a + len(part)])[0]
             _put(sets, part, a)
         rounds += 1
+        if _DEBUG:
+            import collections
+            print("DEBUG round", rounds, collections.Counter(status.tolist()),
+                  "straddle splits", int(np.sum((status == SPLIT) & (axes >= 0))),
+                  "t median %.3f min %.3f max %.3f" % (np.median(sets.T), sets.T.min(), sets.T.max()))
         parts, nxt = [], []
         for s, nd in enumerate(live):
             code = int(status[s])
@@ -594,7 +683,7 @@ def search(loop: TaylorLoop, cells, settings: TaylorSettings, target: Target, do
                 code == SPLIT or (code in (LEFT, STALLED, BLEWUP, HORIZON)
                                   and _width(start, s, scale) > settings.split_width / 8))
             if splittable:
-                k = split_axis(at, s, scale)
+                k = int(axes[s]) if code == SPLIT and axes[s] >= 0 else split_axis(at, s, scale)
                 try:
                     a, b = at.split(s, k)
                 except ValueError:
@@ -637,6 +726,7 @@ def search(loop: TaylorLoop, cells, settings: TaylorSettings, target: Target, do
     return out
 
 
+_DEBUG = False
 CHUNK = 1024  # sets per compiled call
 SLICE = 2000  # steps per set and compiled call in a re-check (the timeout is checked between)
 

@@ -166,20 +166,24 @@ def inside_box(xlo, xhi, dlo, dhi):
 
 
 @numba.njit(**JIT)
-def apriori(codes, cls, chs, lens, vends, outs, xlo, xhi, h, dlo, dhi, elo, ehi, b1l, b1h,
-            rl, rh, fl):
+def apriori(codes, cls, chs, lens, vends, outs, k, par, xlo, xhi, h, dlo, dhi, elo, ehi, b1l,
+            b1h, rl, rh, fl):
     """elo/ehi <- a box E with X + [0, h] f(E0) in E0 and E = X + [0, h] f(E0) (Picard-
-    Lindeloef: every trace from X stays in E on [0, h]), f the saturated closed loop
-    (Lipschitz). 0 on success, LEFT if a candidate leaves the domain, UNDEFINED if f is
-    not defined on it, STALLED if no candidate was found."""
+    Lindeloef: every trace from X stays in E on [0, h]), f the vector field of tape k
+    (Lipschitz; 0: the saturated closed loop; its variables after the n states are fixed
+    at ``par``, b1l/b1h hold n + len(par) of them). 0 on success, LEFT if a candidate
+    leaves the domain, UNDEFINED if f is not defined on it, STALLED if none was found."""
     n = xlo.shape[0]
+    for j in range(par.shape[0]):
+        b1l[0, n + j] = par[j]
+        b1h[0, n + j] = par[j]
     for i in range(n):
         b1l[0, i] = xlo[i]
         b1h[0, i] = xhi[i]
-    if not run_tape(codes, cls, chs, lens, vends, 0, False, b1l, b1h, rl, rh, fl):
+    if not run_tape(codes, cls, chs, lens, vends, k, False, b1l, b1h, rl, rh, fl):
         return UNDEFINED
     for i in range(n):
-        r = outs[0, i]
+        r = outs[k, i]
         fl_, fh_ = imul(0.0, h, rl[r, 0], rh[r, 0])
         lo = dn(xlo[i] + fl_)
         hi = up(xhi[i] + fh_)
@@ -192,11 +196,11 @@ def apriori(codes, cls, chs, lens, vends, outs, xlo, xhi, h, dlo, dhi, elo, ehi,
         for i in range(n):
             b1l[0, i] = elo[i]
             b1h[0, i] = ehi[i]
-        if not run_tape(codes, cls, chs, lens, vends, 0, False, b1l, b1h, rl, rh, fl):
+        if not run_tape(codes, cls, chs, lens, vends, k, False, b1l, b1h, rl, rh, fl):
             return UNDEFINED
         ok = True
         for i in range(n):
-            r = outs[0, i]
+            r = outs[k, i]
             if not finite(rl[r, 0], rh[r, 0]):
                 return UNDEFINED
             fl_, fh_ = imul(0.0, h, rl[r, 0], rh[r, 0])
@@ -251,6 +255,106 @@ def mode_of(codes, cls, chs, lens, vends, outs, elo, ehi, Ulo, Uhi, b1l, b1h, rl
 
 
 @numba.njit(**JIT)
+def raw_range(codes, cls, chs, lens, vends, outs, gouts, rawgrad, c, Bs, rlo, rhi, xlo, xhi,
+              elo, ehi, h, use_e, plo, phi, rl, rh, fl):
+    """plo/phi <- an enclosure of every input's raw value pi_j over the set S = {c + B r}
+    (use_e False) or along every trace from S over [0, h] (use_e True, E its a priori
+    box): the natural range over the box (X or E) intersected, when the raw policy has
+    gradients (rawgrad), with the mean-value form over the set, pi(S) in pi(c) +
+    (grad pi(hull(X, c)) B) [r], plus the drift pi(x(s)) - pi(x(0)) in [0, h] grad pi(E)
+    . f(E) (x(s) in E). False if the policy is not defined there."""
+    n = c.shape[0]
+    m = plo.shape[0]
+    b1 = np.empty((1, n))
+    b2 = np.empty((1, n))
+    for i in range(n):
+        b1[0, i] = elo[i] if use_e else xlo[i]
+        b2[0, i] = ehi[i] if use_e else xhi[i]
+    if not run_tape(codes, cls, chs, lens, vends, 1, False, b1, b2, rl, rh, fl):
+        return False
+    for j in range(m):
+        plo[j] = rl[outs[1, j], 0]
+        phi[j] = rh[outs[1, j], 0]
+    if not rawgrad:
+        return True
+    mvl = np.empty(m)
+    mvh = np.empty(m)
+    for i in range(n):
+        b1[0, i] = c[i]
+        b2[0, i] = c[i]
+    if not run_tape(codes, cls, chs, lens, vends, 1, False, b1, b2, rl, rh, fl):
+        return True
+    for j in range(m):
+        mvl[j] = rl[outs[1, j], 0]
+        mvh[j] = rh[outs[1, j], 0]
+    for i in range(n):
+        b1[0, i] = min(xlo[i], c[i])
+        b2[0, i] = max(xhi[i], c[i])
+    if not run_tape(codes, cls, chs, lens, vends, 1, True, b1, b2, rl, rh, fl):
+        return True
+    for j in range(m):
+        for k in range(n):
+            gl = 0.0
+            gh = 0.0
+            for i in range(n):
+                g = gouts[1, j, i]
+                a, b = imul(rl[g, 0], rh[g, 0], Bs[i, k], Bs[i, k])
+                gl = dn(gl + a)
+                gh = up(gh + b)
+            a, b = imul(gl, gh, rlo[k], rhi[k])
+            mvl[j] = dn(mvl[j] + a)
+            mvh[j] = up(mvh[j] + b)
+    if use_e:
+        fv_l = np.empty(n)
+        fv_h = np.empty(n)
+        for i in range(n):
+            b1[0, i] = elo[i]
+            b2[0, i] = ehi[i]
+        if not run_tape(codes, cls, chs, lens, vends, 0, False, b1, b2, rl, rh, fl):
+            return True
+        for i in range(n):
+            fv_l[i] = rl[outs[0, i], 0]
+            fv_h[i] = rh[outs[0, i], 0]
+        if not run_tape(codes, cls, chs, lens, vends, 1, True, b1, b2, rl, rh, fl):
+            return True
+        for j in range(m):
+            dl = 0.0
+            dh = 0.0
+            for i in range(n):
+                g = gouts[1, j, i]
+                a, b = imul(rl[g, 0], rh[g, 0], fv_l[i], fv_h[i])
+                dl = dn(dl + a)
+                dh = up(dh + b)
+            a, b = imul(0.0, h, dl, dh)
+            mvl[j] = dn(mvl[j] + a)
+            mvh[j] = up(mvh[j] + b)
+    for j in range(m):
+        if mvl[j] == mvl[j] and mvh[j] == mvh[j]:
+            plo[j] = max(plo[j], mvl[j])
+            phi[j] = min(phi[j], mvh[j])
+    return True
+
+
+@numba.njit(**JIT)
+def mode_from(plo, phi, Ulo, Uhi):
+    """The saturation mode of raw values in [plo, phi] (see mode_of), -1 if one straddles."""
+    q = 0
+    w = 1
+    for j in range(Ulo.shape[0]):
+        if phi[j] <= Ulo[j]:
+            k = 0
+        elif plo[j] >= Uhi[j]:
+            k = 2
+        elif plo[j] >= Ulo[j] and phi[j] <= Uhi[j]:
+            k = 1
+        else:
+            return -1
+        q += k * w
+        w *= 3
+    return q
+
+
+@numba.njit(**JIT)
 def chord(lo, hi, a, b):
     """(l, e_lo, e_hi): sat(z) - l z in [e_lo, e_hi] for every z in [lo, hi], sat the clip
     to [a, b], l the chord slope (any double in [0, 1] is sound): sat - l z is piecewise
@@ -273,6 +377,205 @@ def chord(lo, hi, a, b):
         el = min(el, dn(sz - ph))
         eh = max(eh, up(sz - pl))
     return lam, el, eh
+
+
+@numba.njit(**JIT)
+def chord_taylor(codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, kb, dlo, dhi, scale,
+                 h, c, xlo, xhi, elo, ehi, pel, peh, xcl, xch, ql, qh, Al, Ah, rl, rh, fl):
+    """The chord-Taylor step (see flowpipe.py, "a straddling input"): on the a priori box E
+    (elo/ehi) of the true loop from X (xlo/xhi), where pi_j lies in [pel_j, peh_j] along
+    every trace (raw_range), sat(pi_j) = l_j pi_j + mu_j + w_j with
+    |w_j| <= delta_j; q <- T_l(c) + h^p/p! f_l^[p](E_l) + [-z, z] and A <- J_T_l over the
+    expansion box xcl/xch, T_l the order-p Taylor map of the smooth f_l, E_l its own a
+    priori box, z the disturbance's componentwise bound. Returns (0 or a failure code,
+    the remainder's largest relative width, the disturbance's: 2 z / scale)."""
+    n = c.shape[0]
+    m = Ulo.shape[0]
+    nv = n + 2 * m
+    b1 = np.empty((1, n))
+    b2 = np.empty((1, n))
+    for i in range(n):
+        b1[0, i] = elo[i]
+        b2[0, i] = ehi[i]
+    # 1. the relaxation of every input over [pel, peh], its raw values along the traces
+    par = np.empty(2 * m)
+    dlt = np.empty(m)
+    for j in range(m):
+        lo = pel[j]
+        hi = peh[j]
+        if not finite(lo, hi):
+            return UNDEFINED, 0.0, 0.0
+        if hi <= Ulo[j]:
+            lam, mu, d = 0.0, Ulo[j], 0.0
+        elif lo >= Uhi[j]:
+            lam, mu, d = 0.0, Uhi[j], 0.0
+        elif lo >= Ulo[j] and hi <= Uhi[j]:
+            lam, mu, d = 1.0, 0.0, 0.0
+        else:
+            lam, el, eh = chord(lo, hi, Ulo[j], Uhi[j])
+            mu = 0.5 * el + 0.5 * eh
+            d = max(up(eh - mu), up(mu - el))
+        par[j] = lam
+        par[m + j] = mu
+        dlt[j] = d
+    # 2. the a priori box E_l of the smooth loop f_l from X
+    bvl = np.empty((1, nv))
+    bvh = np.empty((1, nv))
+    fll = np.empty(n)
+    flh = np.empty(n)
+    got = apriori(codes, cls, chs, lens, vends, outs, kb, par, xlo, xhi, h, dlo, dhi, fll, flh,
+                  bvl, bvh, rl, rh, fl)
+    if got != 0:
+        return got, 0.0, 0.0
+    # 3. the disturbance: |x(h) - y(h)| <= z (x the true trace, y f_l's, from one x0):
+    #    z = h D + h^2/2 M D + h^3 a/6 e^{h a} ||M D|| (M over hull(E, E_l), D over E)
+    for i in range(n):
+        bvl[0, i] = min(elo[i], fll[i])
+        bvh[0, i] = max(ehi[i], flh[i])
+    if not run_tape(codes, cls, chs, lens, vends, kb, True, bvl, bvh, rl, rh, fl):
+        return UNDEFINED, 0.0, 0.0
+    M = np.empty((n, n))
+    a = 0.0
+    for i in range(n):
+        row = 0.0
+        for k in range(n):
+            g = gouts[kb, i, k]
+            lo = rl[g, 0]
+            hi = rh[g, 0]
+            if not finite(lo, hi):
+                return UNDEFINED, 0.0, 0.0
+            M[i, k] = max(hi, 0.0) if i == k else max(abs(lo), abs(hi))
+            row = up(row + M[i, k])
+        a = max(a, row)
+    if not run_tape(codes, cls, chs, lens, vends, 3, False, b1, b2, rl, rh, fl):
+        return UNDEFINED, 0.0, 0.0
+    D = np.zeros(n)
+    for i in range(n):
+        for j in range(m):
+            r = outs[3, i * m + j]
+            if not finite(rl[r, 0], rh[r, 0]):
+                return UNDEFINED, 0.0, 0.0
+            D[i] = up(D[i] + up(max(abs(rl[r, 0]), abs(rh[r, 0])) * dlt[j]))
+    MD = np.zeros(n)
+    nmd = 0.0
+    for i in range(n):
+        for k in range(n):
+            MD[i] = up(MD[i] + up(M[i, k] * D[k]))
+        nmd = max(nmd, MD[i])
+    ha = up(h * a)
+    eha = up_libm(math.exp(ha))
+    tail = up(up(up(up(h * h) * h) * a) / 6.0)
+    tail = up(up(tail * eha) * nmd)
+    h2 = up(0.5 * up(h * h))
+    z = np.empty(n)
+    zmax = 0.0
+    for i in range(n):
+        z[i] = up(up(up(h * D[i]) + up(h2 * MD[i])) + tail)
+        zmax = max(zmax, 2.0 * z[i] / scale[i])
+        if not z[i] < INF:
+            return UNDEFINED, 0.0, 0.0
+    # 4. the remainder h^p/p! f_l^[p](E_l)
+    hpl = 1.0
+    hph = 1.0
+    for j in range(1, p + 1):
+        hpl, hph = imul(hpl, hph, h, h)
+        hpl, hph = idiv(hpl, hph, float(j), float(j))
+    for i in range(n):
+        bvl[0, i] = fll[i]
+        bvh[0, i] = flh[i]
+    kr = kb + 2
+    if not run_tape(codes, cls, chs, lens, vends, kr, False, bvl, bvh, rl, rh, fl):
+        return UNDEFINED, 0.0, 0.0
+    rmax = 0.0
+    for i in range(n):
+        r = outs[kr, i]
+        lo, hi = imul(hpl, hph, rl[r, 0], rh[r, 0])
+        rmax = max(rmax, (hi - lo) / scale[i])
+        ql[i] = dn(lo - z[i])
+        qh[i] = up(hi + z[i])
+    # 5. the Taylor map's Jacobian over the expansion box, and T_l(c)
+    kp = kb + 1
+    for i in range(n):
+        bvl[0, i] = xcl[i]
+        bvh[0, i] = xch[i]
+    if not run_tape(codes, cls, chs, lens, vends, kp, True, bvl, bvh, rl, rh, fl):
+        return UNDEFINED, 0.0, 0.0
+    for i in range(n):
+        for k in range(n):
+            Al[i, k] = 1.0 if i == k else 0.0
+            Ah[i, k] = Al[i, k]
+    hjl = 1.0
+    hjh = 1.0
+    for j in range(1, p):
+        hjl, hjh = imul(hjl, hjh, h, h)
+        hjl, hjh = idiv(hjl, hjh, float(j), float(j))
+        for i in range(n):
+            for k in range(n):
+                g = gouts[kp, (j - 1) * n + i, k]
+                lo, hi = imul(hjl, hjh, rl[g, 0], rh[g, 0])
+                Al[i, k] = dn(Al[i, k] + lo)
+                Ah[i, k] = up(Ah[i, k] + hi)
+    for i in range(n):
+        bvl[0, i] = c[i]
+        bvh[0, i] = c[i]
+    if not run_tape(codes, cls, chs, lens, vends, kp, False, bvl, bvh, rl, rh, fl):
+        return UNDEFINED, 0.0, 0.0
+    for i in range(n):
+        ql[i] = dn(ql[i] + c[i])
+        qh[i] = up(qh[i] + c[i])
+    hjl = 1.0
+    hjh = 1.0
+    for j in range(1, p):
+        hjl, hjh = imul(hjl, hjh, h, h)
+        hjl, hjh = idiv(hjl, hjh, float(j), float(j))
+        for i in range(n):
+            r = outs[kp, (j - 1) * n + i]
+            lo, hi = imul(hjl, hjh, rl[r, 0], rh[r, 0])
+            ql[i] = dn(ql[i] + lo)
+            qh[i] = up(qh[i] + hi)
+    return 0, rmax, zmax
+
+
+@numba.njit(**JIT)
+def straddle_axis(codes, cls, chs, lens, vends, outs, gouts, pxl, pxh, c, Bs, rlo, rhi, Ulo,
+                  Uhi, ssplit, b1l, b1h, rl, rh, fl):
+    """Where the set itself (raw values in [pxl, pxh]) straddles a bound so widely that the chord's
+    disturbance exceeds ``ssplit`` of the input's range: the frame direction that
+    contributes most to that input's raw value over the set (a search splits there; any
+    choice is sound, a re-check takes it from the file); -1 otherwise."""
+    n = c.shape[0]
+    worst = -1
+    most = ssplit
+    for j in range(Ulo.shape[0]):
+        lo = pxl[j]
+        hi = pxh[j]
+        if not finite(lo, hi) or (lo >= Ulo[j] and hi <= Uhi[j]) or hi <= Ulo[j] \
+                or lo >= Uhi[j]:
+            continue
+        _, el, eh = chord(lo, hi, Ulo[j], Uhi[j])
+        rel = 0.5 * (eh - el) / (Uhi[j] - Ulo[j])
+        if rel > most:
+            most = rel
+            worst = j
+    if worst < 0:
+        return -1
+    for i in range(n):
+        b1l[0, i] = c[i]
+        b1h[0, i] = c[i]
+    if not run_tape(codes, cls, chs, lens, vends, 1, True, b1l, b1h, rl, rh, fl):
+        return -1
+    best = -1
+    score = 0.0
+    for k in range(n):
+        gb = 0.0
+        for i in range(n):
+            g = gouts[1, worst, i]
+            gb += (0.5 * rl[g, 0] + 0.5 * rh[g, 0]) * Bs[i, k]
+        w = abs(gb) * (rhi[k] - rlo[k])
+        if w > score:
+            score = w
+            best = k
+    return best
 
 
 @numba.njit(**JIT)
@@ -340,10 +643,11 @@ def imatmat(Al, Ah, Bl, Bh, Cl, Ch):
 
 
 @numba.njit(**JIT)
-def flow_one(s, codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, affine, dlo, dhi, scale,
+def flow_one(s, codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, affine, kb, rawgrad, straddle,
+             ssplit, dlo, dhi, scale,
              tkind, tlo, thi, tm, tP, tlevel, horizon, hmax, kink_h, hmin, split_w, max_w,
              split_g, tol, grow, max_steps, C, B, Rlo, Rhi, T, H, budget, may_split, status, nsteps,
-             kinds, rec):
+             kinds, rec, axis):
     """Advance set s ({C[s] + B[s] r : r in [Rlo[s], Rhi[s]]} at time T[s], next step H[s])
     until it lies in the target (REACHED), ``budget[s]`` steps were taken (PAUSED; -1: no
     limit), it grew wider than split_w (relative to ``scale``) and than split_g times its
@@ -378,6 +682,13 @@ def flow_one(s, codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, affine, 
     vh = np.empty(n)
     wl = np.empty(n)
     wh = np.empty(n)
+    nopar = np.empty(0)
+    pel = np.empty(Ulo.shape[0])
+    peh = np.empty(Ulo.shape[0])
+    pxl = np.empty(Ulo.shape[0])
+    pxh = np.empty(Ulo.shape[0])
+    zmax = 0.0
+    chordal = affine and straddle == 1  # a straddling input: the chord-Taylor step
     c = C[s].copy()
     Bs = B[s].copy()
     rlo = Rlo[s].copy()
@@ -409,22 +720,42 @@ def flow_one(s, codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, affine, 
             if h < hmin:
                 fail = STALLED if fail == 0 else fail
                 break
-            got = apriori(codes, cls, chs, lens, vends, outs, xlo, xhi, h, dlo, dhi, elo,
-                          ehi, b1l, b1h, rl, rh, fl)
+            got = apriori(codes, cls, chs, lens, vends, outs, 0, nopar, xlo, xhi, h, dlo, dhi,
+                          elo, ehi, b1l, b1h, rl, rh, fl)
             if got != 0:
                 fail = got
                 h = 0.5 * h
                 continue
             fail = 0
-            mode = mode_of(codes, cls, chs, lens, vends, outs, elo, ehi, Ulo, Uhi, b1l, b1h,
-                           rl, rh, fl)
-            if mode < 0 and h > kink_h:  # straddling: a shorter step may fit one mode
+            if raw_range(codes, cls, chs, lens, vends, outs, gouts, rawgrad, c, Bs, rlo, rhi,
+                         xlo, xhi, elo, ehi, h, True, pel, peh, rl, rh, fl):
+                mode = mode_from(pel, peh, Ulo, Uhi)
+            else:
+                mode = -1
+            if mode < 0 and h > kink_h:  # straddling: a shorter step may fit one mode,
+                # unless the set itself straddles (then the chord-Taylor step takes h)
+                if chordal and raw_range(codes, cls, chs, lens, vends, outs, gouts, rawgrad, c,
+                                         Bs, rlo, rhi, xlo, xhi, elo, ehi, h, False, pxl, pxh,
+                                         rl, rh, fl) and mode_from(pxl, pxh, Ulo, Uhi) < 0:
+                    mode = -2
+                    break
                 h = max(kink_h, 0.5 * h)
                 continue
+            if mode < 0 and chordal:
+                mode = -2
             break
         if fail != 0:
             code = fail
             break
+        if mode == -2 and may_split[s] and ssplit > 0.0 and raw_range(
+                codes, cls, chs, lens, vends, outs, gouts, rawgrad, c, Bs, rlo, rhi, xlo, xhi,
+                elo, ehi, h, False, pxl, pxh, rl, rh, fl):
+            k = straddle_axis(codes, cls, chs, lens, vends, outs, gouts, pxl, pxh, c, Bs, rlo,
+                              rhi, Ulo, Uhi, ssplit, b1l, b1h, rl, rh, fl)
+            if k >= 0:
+                axis[s] = k
+                code = SPLIT
+                break
         # the expansion box: the hull of the set and of its centre c (after a split c
         # may lie outside its half)
         for i in range(n):
@@ -496,6 +827,18 @@ def flow_one(s, codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, affine, 
                     ql[i] = dn(ql[i] + a)
                     qh[i] = up(qh[i] + b)
             kinds[s, 0] += 1
+        elif chordal:
+            got, rmax, zmax = chord_taylor(codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, kb,
+                                     dlo, dhi, scale, h, c, xlo, xhi, elo, ehi, pel, peh,
+                                     b1l[0],
+                                     b1h[0], ql, qh, Al, Ah, rl, rh, fl)
+            if got != 0:  # f_l's a priori box: a shorter step, or the failure
+                if got != UNDEFINED and 0.5 * h >= max(hmin, 0.5 * kink_h):
+                    h = 0.5 * h
+                    continue
+                code = got
+                break
+            kinds[s, 2] += 1
         elif affine:
             # a kink, input-affine dynamics: the saturated input as a bounded input.
             # sat(pi_j) = l_j pi_j + e_j(t), e_j(t) in [e_j] (chord over pi_j(E)), so
@@ -730,11 +1073,18 @@ def flow_one(s, codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, affine, 
             rec[s, k, 2 + 4 * n] = mode
         # step-size control on the remainder's width (relative to the scale), before any
         # return: a re-check that pauses here continues with the same step
-        if rmax > 0.0 and mode >= 0:  # (a kink step's error is first order in h: no control)
+        # (a first-order kink step's error is first order in h: no control)
+        if rmax > 0.0 and (mode >= 0 or mode == -2):
             fac = 0.9 * (tol / rmax) ** (1.0 / p)
             fac = min(grow, max(0.5, fac))
         else:
             fac = grow
+        if mode == -2 and zmax > 0.0:
+            # the disturbance's bound, about h^2 while delta grows with E's reach h f(E)
+            # (not below kink_h: a set that straddles widely has delta from its own width)
+            fac = min(fac, max(0.5, 0.9 * (tol / zmax) ** 0.5))
+        if mode == -2:  # a chord-Taylor step is never shorter than kink_h by the control
+            fac = max(fac, kink_h / h)
         h = h * fac
         if in_target(tkind, tlo, thi, tm, tP, tlevel, c, Bs, rlo, rhi, xlo, xhi):
             code = REACHED
@@ -756,13 +1106,15 @@ def flow_one(s, codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, affine, 
 
 
 @numba.njit(parallel=True, nogil=True, error_model="numpy", cache=CACHE)
-def flow_batch(codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, affine, dlo, dhi, scale,
+def flow_batch(codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, affine, kb, rawgrad, straddle,
+               ssplit, dlo, dhi, scale,
                tkind, tlo, thi, tm, tP, tlevel, horizon, hmax, kink_h, hmin, split_w, max_w,
                split_g, tol, grow, max_steps, C, B, Rlo, Rhi, T, H, budget, may_split, status, nsteps,
-               kinds, rec):
+               kinds, rec, axis):
     """flow_one over every set, in parallel (numba threads)."""
     for s in numba.prange(C.shape[0]):
-        flow_one(s, codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, affine, dlo, dhi, scale,
+        flow_one(s, codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, affine, kb, rawgrad, straddle,
+                 ssplit, dlo, dhi, scale,
                  tkind, tlo, thi, tm, tP, tlevel, horizon, hmax, kink_h, hmin, split_w,
                  max_w, split_g, tol, grow, max_steps, C, B, Rlo, Rhi, T, H, budget, may_split,
-                 status, nsteps, kinds, rec)
+                 status, nsteps, kinds, rec, axis)
