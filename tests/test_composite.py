@@ -136,11 +136,14 @@ def test_the_corpus_wrong_certificates_are_never_a_verified_omega(name, cert, po
     assert r.verdict != VERIFIED, f"SOUNDNESS BUG: {name} VERIFIED by the composite method"
 
 
+@pytest.mark.parametrize("engine", ["codac", "taylor4"])
 @pytest.mark.parametrize("name, scale", WRONG_POLICIES, ids=_ids(WRONG_POLICIES))
-def test_the_corpus_wrong_policies_are_never_verified_by_the_composite_method(name, scale):
+def test_the_corpus_wrong_policies_are_never_verified_by_the_composite_method(name, scale,
+                                                                              engine):
+    """Both flowpipe engines (the compiled one with its chord-Taylor straddling step)."""
     policy = dataclasses.replace(POLICY, theta=POLICY.theta * np.array(scale))
     r = composite.prove(policy, workers=1, max_seconds=5, max_leaves=32, timeout=10,
-                        roa_options=QUICK)
+                        roa_options=QUICK, engine=engine, parts=16)
     assert r.verdict != VERIFIED, f"SOUNDNESS BUG: policy {name} VERIFIED: {r.reason}"
 
 
@@ -359,6 +362,15 @@ def test_a_taylor_engine_composite_file_rechecks_and_forged_split_trees_do_not(t
     assert _forged(taylor_proof, lambda e: e.update(engine="taylor3")).verdict == "REFUSED"
     assert _forged(taylor_proof, lambda e: e["leaves"].pop()).verdict == "REFUSED"
     assert _forged(taylor_proof, lambda e: e.pop("engine")).verdict == "REFUSED"
+    # the straddling step is recorded and replayed: not a step kind the engine has, or not
+    # a whole number, is refused; without it the file is replayed with the first-order
+    # step of older files (recomputed either way, never trusted)
+    assert d["settings"]["straddle"] == 1
+    for bad in (2, 0.5, -1, "chord"):
+        out = _forged(taylor_proof, lambda e, b=bad: e["settings"].update(straddle=b))
+        assert out.verdict == "REFUSED", (bad, out)
+    out = _forged(taylor_proof, lambda e: e["settings"].pop("straddle"))
+    assert out.verdict in (VERIFIED, "NOT VERIFIED"), out
 
 
 @pytest.mark.slow

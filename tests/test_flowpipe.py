@@ -367,3 +367,75 @@ def test_a_policy_that_leaves_x_is_never_reach_verified(tmp_path, duffing_proble
     assert sol.t_events[0].size  # it does leave X
     r = reach.prove(policy, engine="taylor4", workers=1, max_seconds=20, max_leaves=500)
     assert r.verdict != reach.VERIFIED and r.failures
+
+
+# --- the chord-Taylor step (an input straddling a bound) -----------------------------------
+
+
+def _straddling_problem(tmp_path):
+    """u = sat(x) with |u| <= 1, x drifting through the bound slowly (x' = 0.02): a set
+    around x = 1 straddles the bound for every step of the horizon."""
+    from fpl_verify.files import load_problem
+
+    d = {"format": "fpl-verify/problem/1", "name": "straddle", "states": ["x", "y"],
+         "inputs": ["u"], "dynamics": {"x": "0.02 + 0.01*sin(y)", "y": "-y + 2*u + 0.3*x*y"},
+         "domain": {"lo": [-5, -5], "hi": [5, 5]}, "input_box": {"lo": [-1], "hi": [1]},
+         "initial_set": {"lo": [0.9, 0.5], "hi": [1.1, 0.7]},
+         "goal_set": {"lo": [-0.05, -0.05], "hi": [0.05, 0.05]}, "horizon": 3,
+         "mpc": {"stage_weights": [1, 1, 1], "terminal_weights": [1, 1], "step": 0.2,
+                 "horizon": 10}, "basis": "affine"}
+    (tmp_path / "straddle.json").write_text(json.dumps(d))
+    return load_problem(tmp_path / "straddle.json")
+
+
+@pytest.mark.parametrize("straddle", [fp.FIRST_ORDER, fp.CHORD_TAYLOR])
+def test_enclosures_hold_traces_through_a_long_straddle(tmp_path, straddle):
+    """Every step of the horizon straddles (the raw value x crosses the bound 1 inside the
+    set); the enclosures hold DOP853 traces at every step end, and the chord-Taylor step
+    is no wider than the first-order one at the end, in fewer steps."""
+    pr = _straddling_problem(tmp_path)
+    policy = Policy(pr, Basis.affine(pr), np.array([[0.0, 1.0, 0.0]]))
+    lo, hi = [0.9, 0.5], [1.1, 0.7]
+    st = fp.TaylorSettings(straddle=straddle, max_width=10.0)
+    status, kinds, rows = _flow_record(policy, lo, hi, settings=st, horizon=3.0)
+    assert status == fp.HORIZON, (status, kinds)
+    kink = 1 if straddle == fp.FIRST_ORDER else 2
+    assert kinds[kink] == len(rows) and kinds[0] == 0, kinds  # every step straddled
+    assert rows[-1, 0] >= 3.0 - 1e-9
+    _assert_contains(policy, lo, hi, rows, n_points=20)
+    width = rows[-1, 3:5] - rows[-1, 1:3]
+    if straddle == fp.CHORD_TAYLOR:
+        _, _, first = _flow_record(policy, lo, hi, horizon=3.0,
+                                   settings=fp.TaylorSettings(straddle=fp.FIRST_ORDER,
+                                                              max_width=10.0))
+        assert np.all(width <= 1.001 * (first[-1, 3:5] - first[-1, 1:3])), (width, first[-1])
+        assert len(rows) < len(first)  # at the normal step size, not kink_step
+
+
+def test_the_chord_taylor_step_holds_car_traces_from_a_straddling_set(examples_dir):
+    """A car set that straddles u2's bound from its start (the raw u2 spans about
+    [2.87, 3.1] on it): chord-Taylor steps, DOP853 traces inside at every step end."""
+    from fpl_verify.files import load_policy
+
+    policy = load_policy(examples_dir / "car.learned.policy.json")
+    x = np.array([0.2, 0.1, -0.3, -0.04])
+    r = np.array([0.01, 0.01, 0.005, 0.005])
+    raw = policy.theta @ np.r_[1.0, x]
+    assert raw[1] < 3.0 < raw[1] + np.abs(policy.theta[1, 1:]) @ r  # it straddles u2 = 3
+    status, kinds, rows = _flow_record(policy, x - r, x + r, horizon=1.0)
+    assert kinds[2] > 0 and kinds[1] == 0 and len(rows) >= 5, (status, kinds)
+    _assert_contains(policy, x - r, x + r, rows, n_points=20)
+
+
+def test_taylor_settings_record_the_straddling_step():
+    st = fp.TaylorSettings()
+    assert st.straddle == fp.CHORD_TAYLOR
+    assert fp.TaylorSettings.from_json(st.to_json()) == st
+    old = st.to_json()
+    old.pop("straddle")
+    old.pop("straddle_split")
+    assert fp.TaylorSettings.from_json(old).straddle == fp.FIRST_ORDER  # older files
+    for bad in ({"straddle": 2}, {"straddle": 0.5}, {"straddle": True},
+                {"straddle_split": -1.0}, {"straddle_split": float("nan")}):
+        with pytest.raises((ValueError, TypeError)):
+            fp.TaylorSettings.from_json(st.to_json() | bad)

@@ -309,7 +309,7 @@ class TaylorSettings:
     max_steps: int = 100000
     max_splits: int = 40
     straddle: int = CHORD_TAYLOR
-    straddle_split: float = 0.01
+    straddle_split: float = 0.03
 
     @property
     def engine(self) -> str:
