@@ -605,6 +605,7 @@ class CellResult:
     steps: int
     why: str = ""
     failed_at: tuple | None = None  # a hull (lo, hi) of the first set that failed
+    kinds: tuple = (0, 0, 0)  # the steps taken: smooth, first-order, chord-Taylor
 
 
 class _Node:
@@ -641,6 +642,7 @@ def search(loop: TaylorLoop, cells, settings: TaylorSettings, target: Target, do
     why = [""] * len(cells)
     where: list = [None] * len(cells)
     dead = np.zeros(len(cells), bool)
+    steps = np.zeros((len(cells), 3), np.int64)  # per cell: smooth, first-order, chord-Taylor
     nodes = len(roots)
     rounds = 0
     while live:
@@ -654,20 +656,17 @@ def search(loop: TaylorLoop, cells, settings: TaylorSettings, target: Target, do
         start = sets.take(range(len(live)))  # every live node's set at its start
         status = np.full(len(live), HORIZON, np.int64)
         axes = np.full(len(live), -1, np.int64)
+        kinds = np.zeros((len(live), 3), np.int64)
         for a in range(0, len(live), CHUNK):  # the budget is checked between chunks
             if deadline is not None and time.monotonic() > deadline:
                 break
             part = sets.take(range(a, min(a + CHUNK, len(live))))
-            status[a:a + len(part)] = flow(loop, part, settings, target, domain, horizon,
-                                           may_split=may[a:a + len(part)], threads=threads,
-                                           axis=axes[a:a + len(part)])[0]
+            status[a:a + len(part)], kinds[a:a + len(part)] = flow(
+                loop, part, settings, target, domain, horizon, may_split=may[a:a + len(part)],
+                threads=threads, axis=axes[a:a + len(part)])[:2]
             _put(sets, part, a)
         rounds += 1
-        if _DEBUG:
-            import collections
-            print("DEBUG round", rounds, collections.Counter(status.tolist()),
-                  "straddle splits", int(np.sum((status == SPLIT) & (axes >= 0))),
-                  "t median %.3f min %.3f max %.3f" % (np.median(sets.T), sets.T.min(), sets.T.max()))
+        np.add.at(steps, [nd.cell for nd in live], kinds)
         parts, nxt = [], []
         for s, nd in enumerate(live):
             code = int(status[s])
@@ -722,11 +721,10 @@ def search(loop: TaylorLoop, cells, settings: TaylorSettings, target: Target, do
         out.append(CellResult(tuple(cells[i][0]), tuple(cells[i][1]), _preorder(root), ok,
                               1.0 if ok else frac,
                               max((nd.time for nd in leaves if nd.status == REACHED), default=0.0),
-                              0, why[i], where[i]))
+                              int(steps[i].sum()), why[i], where[i], tuple(map(int, steps[i]))))
     return out
 
 
-_DEBUG = False
 CHUNK = 1024  # sets per compiled call
 SLICE = 2000  # steps per set and compiled call in a re-check (the timeout is checked between)
 

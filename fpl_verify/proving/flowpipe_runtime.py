@@ -689,6 +689,9 @@ def flow_one(s, codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, affine, 
     pxh = np.empty(Ulo.shape[0])
     zmax = 0.0
     chordal = affine and straddle == 1  # a straddling input: the chord-Taylor step
+    # the mean-value raw ranges come with the chord-Taylor step (a FIRST_ORDER file is
+    # replayed with the natural ranges over E it was found with)
+    rawgrad = rawgrad and straddle == 1
     c = C[s].copy()
     Bs = B[s].copy()
     rlo = Rlo[s].copy()
