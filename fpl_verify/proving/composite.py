@@ -415,7 +415,7 @@ def prove(policy: Policy, *, backend: str = ROA_BACKEND, delta: float = 1e-3,
 
         order = flowpipe.engine_order(engine)
         # (min_step 1e-4: a set whose steps collapse fails early and is split, measured on
-        # the car: benchmarks/results/composite_car_taylor4.md)
+        # the car: benchmarks/results/composite_car_chord.md)
         settings = settings if isinstance(settings, flowpipe.TaylorSettings) else \
             flowpipe.TaylorSettings(order=order, min_step=1e-4)
         cover = cover_taylor(policy, omega_target(cert), horizon=horizon, settings=settings,
