@@ -698,12 +698,30 @@ class _Kernel:
         self._fn = None
         self._problem, self._basis = problem, basis
         self.on_disk = False  # built from the module in the on-disk kernel cache
+        self.aot = False  # the ahead-of-time build (fpl_verify.sim_aot), no numba in the call
 
     def _build(self):
-        """The kernel from the generated module (:func:`kernel_module_source`): imported
-        from the on-disk cache (numba ``cache=True``: the next process loads the machine
-        code instead of compiling) or, where no cache directory is writable, compiled in
-        memory."""
+        """The kernel from the generated module (:func:`kernel_module_source`): the
+        ahead-of-time build in the kernel cache if there is one (:mod:`fpl_verify.sim_aot`:
+        no numba, no code generation; built here on a miss when the mode says so), else
+        imported from the on-disk cache (numba ``cache=True``: the next process loads the
+        machine code instead of compiling) or, where no cache directory is writable,
+        compiled in memory."""
+        from . import sim_aot
+
+        base = kernel_cache_dir()
+        aot_mode = sim_aot.mode()
+        if base is not None and aot_mode != "off":
+            key = sim_aot.digest(self._problem, self._basis,
+                                 self.m * self.K > SCALAR_TERMS)
+            fn = sim_aot.load(base, key)
+            if fn is None and aot_mode == "build" and sim_aot.build(
+                    base, key, kernel_module_source(self._problem, self._basis, cache=False)):
+                fn = sim_aot.load(base, key)  # (None if it cannot load: the JIT below)
+            if fn is not None:
+                self.on_disk = self.aot = True
+                n, m, k = self.n, self.m, self.K
+                return lambda *args: sim_aot.checked_call(fn, n, m, k, *args)
         src = kernel_module_source(self._problem, self._basis, cache=True)
         module = _cached_module(src)
         if module is None:
@@ -776,10 +794,23 @@ _POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
 
 
 def _threads() -> int:
-    """Worker threads: NUMBA_NUM_THREADS if set, else the number of CPUs."""
-    import numba
+    """Worker threads: numba's NUMBA_NUM_THREADS (the variable if set, else the CPUs this
+    process may run on), read without importing numba when it is not loaded (the
+    ahead-of-time kernel needs no numba)."""
+    import sys
 
-    return max(1, int(numba.config.NUMBA_NUM_THREADS))
+    if "numba" in sys.modules:
+        return max(1, int(sys.modules["numba"].config.NUMBA_NUM_THREADS))
+    env = os.environ.get("NUMBA_NUM_THREADS", "").strip()
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            pass
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:
+        return max(1, os.cpu_count() or 1)
 
 
 def _pool(threads: int) -> ThreadPoolExecutor:

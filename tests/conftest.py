@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -56,3 +57,9 @@ def load_example(name: str):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+# The CLI's falsify compiles the simulation kernel ahead of time on a cache miss (some
+# seconds per problem; fpl_verify/sim_aot.py). The suite loads such builds where they exist
+# but does not make them, except in tests/test_sim_aot.py, which sets the mode itself.
+os.environ.setdefault("FPL_VERIFY_SIM_AOT", "load")

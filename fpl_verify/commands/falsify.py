@@ -67,14 +67,17 @@ def replay_command(policy_path: str, x0, horizon=None, step=None) -> str:
 
 
 def run(args) -> int:
-    from .. import api
+    from .. import api, sim_aot
     from ..errors import EXIT_COUNTEREXAMPLE, EXIT_OK, BadInput
 
     if args.chunk == 0:
         raise BadInput("--chunk must be positive")
-    r = api.falsify(args.policy, samples=args.samples, searches=args.searches,
-                    iterations=args.iterations, seed=args.seed, step=args.step,
-                    horizon=args.horizon, progress=not args.quiet, chunk=args.chunk)
+    # a process whose fixed cost is the point: the simulation kernel is compiled ahead of
+    # time on a miss, so that the next process loads it without numba (fpl_verify.sim_aot)
+    with sim_aot.default_mode("build"):
+        r = api.falsify(args.policy, samples=args.samples, searches=args.searches,
+                        iterations=args.iterations, seed=args.seed, step=args.step,
+                        horizon=args.horizon, progress=not args.quiet, chunk=args.chunk)
     if args.json:
         out = {"policy": args.policy} | r.to_json()
         if r.found:
