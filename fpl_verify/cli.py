@@ -101,6 +101,10 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     debug = os.environ.get("FPL_VERIFY_DEBUG") == "1"
     try:
+        if not hasattr(args, "scheduler") and "fpl_verify.proving.cluster" not in sys.modules:
+            # no --scheduler, and no caller's using_scheduler block to undo (its module is
+            # not even imported): the command runs as is, without importing the cluster
+            return int(args._module.run(args))
         # --scheduler (check, recheck) or FPL_VERIFY_SCHEDULER: where the provers' cells
         # run (fpl_verify.proving.cluster); a malformed address is bad input, here
         from .proving.cluster import scheduler_address, using_scheduler
