@@ -177,8 +177,13 @@ def _cost_function(policy: Policy, horizon: float | None):
     h = T / N
     x = ca.SX.sym("x", n)
     env = {s: x[i] for i, s in enumerate(problem.states)}
-    # sat_U(pi(x)) with fmin/fmax: the Hessian is exact almost everywhere.
-    pi = ca.Function("pi", [x], [ca.vertcat(*[to_casadi(e, env) for e in policy.expressions()])])
+    # sat_U(pi(x)) with fmin/fmax: the Hessian is exact almost everywhere. The saturation
+    # is applied in casadi (the bounds are doubles): sympy's Min/Max of Policy.expressions()
+    # would give the same function, after some 0.05-0.3 s of simplification per process.
+    U = problem.input_box
+    pi = ca.Function("pi", [x], [ca.vertcat(*[
+        ca.fmin(ca.fmax(to_casadi(e, env), float(lo)), float(hi))
+        for e, lo, hi in zip(policy.raw_expressions(), U.lo, U.hi)])])
     F = problem.casadi_rhs
 
     def cl(z):

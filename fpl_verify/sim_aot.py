@@ -26,11 +26,13 @@ Soundness of the cache (an entry can only skip work, never change an answer):
   would be read as float64), so :func:`checked_call` checks every dtype, layout and size
   before each call.
 
-Building takes some seconds (pycc and the C compiler), so the library never does it on
-its own: ``fpl-verify falsify`` builds on a miss (a process whose fixed cost is the
-point), everything else loads an entry if there is one and otherwise uses the JIT as
-before. ``FPL_VERIFY_SIM_AOT`` overrides: ``off`` (never), ``load`` (load, never
-build), ``build`` (build on a miss).
+Building takes some seconds (pycc and the C compiler: 4-5 s CPU for the car, more for
+bigger models), so nothing waits for it by default: on a miss ``fpl-verify falsify`` uses
+numba's JIT as before and starts the build in a detached, niced background process, so
+that later processes load the entry (a process whose fixed cost is the point); the
+library loads an entry where there is one and never builds. ``FPL_VERIFY_SIM_AOT``
+overrides: ``off`` (never), ``load`` (load, never build), ``build`` (build on a miss and
+wait for it), ``background`` (build on a miss without waiting).
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ import numpy as np
 _HERE = Path(__file__).resolve().parent
 GENERATOR_FILES = (_HERE / "simulate.py", _HERE / "expr.py", Path(__file__).resolve())
 PREFIX = "fpl_verify_sim_"
-MODES = ("off", "load", "build")
+MODES = ("off", "load", "build", "background")
 BUILD_SECONDS = 6  # what one build takes here, about (4 s CPU)
 
 _F2, _F1, _I2, _I1 = "f8[:,::1]", "f8[::1]", "i8[:,::1]", "i8[::1]"
@@ -184,7 +186,7 @@ def _import(path: Path):
     return module
 
 
-def build(base: Path, key: str, source: str) -> bool:
+def build(base: Path, key: str, source: str, *, quiet: bool = False) -> bool:
     """Compile the generated module ``source`` (its ``cache=False`` text) into entry
     ``key``: one process at a time per key (a lock file; a waiting process finds the
     entry built). Prints one line on stderr, before and after. False, without trying,
@@ -196,7 +198,7 @@ def build(base: Path, key: str, source: str) -> bool:
     if failed.is_file() or not (shutil.which("cc") or shutil.which("gcc")):
         return False
     try:
-        _build(base, key, source)
+        _build(base, key, source, quiet)
     except Exception as exc:  # noqa: BLE001 - not again in later processes
         try:
             failed.write_text(f"{type(exc).__name__}: {exc}\n")
@@ -206,7 +208,65 @@ def build(base: Path, key: str, source: str) -> bool:
     return True
 
 
-def _build(base: Path, key: str, source: str) -> None:
+def _source_path(base: Path, key: str) -> Path:
+    return base / f".{PREFIX}{key}.src.py"
+
+
+def build_in_background(base: Path, key: str, source: str) -> bool:
+    """Start :func:`build` of entry ``key`` in a detached, niced process and return at once
+    (False, starting nothing, where :func:`build` would not try or another process holds
+    the build's lock). The source is written beside the entry with its SHA-256 passed on
+    the command line; the builder compiles only a file with that digest."""
+    import shutil
+    import subprocess
+    import sys
+
+    if (base / f"{PREFIX}{key}.failed").is_file() or \
+            not (shutil.which("cc") or shutil.which("gcc")):
+        return False
+    try:
+        import fcntl
+
+        with open(base / f".{PREFIX}{key}.lock", "w") as lock:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                return False  # a build is running
+            src = _source_path(base, key)
+            tmp = src.with_name(f"{src.name}.{os.getpid()}.tmp")
+            tmp.write_text(source)
+            os.replace(tmp, src)
+        sha = hashlib.sha256(source.encode()).hexdigest()
+        subprocess.Popen([sys.executable, "-m", "fpl_verify.sim_aot", str(base), key, sha],
+                         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL, close_fds=True, start_new_session=True)
+    except (ImportError, OSError):  # not POSIX, or the cache is not writable: no build
+        return False
+    return True
+
+
+def _background_main(argv: list[str]) -> int:
+    """``python -m fpl_verify.sim_aot BASE KEY SHA256``: the background build."""
+    base, key, sha = Path(argv[0]), argv[1], argv[2]
+    try:
+        os.nice(10)
+    except OSError:
+        pass
+    src = _source_path(base, key)
+    try:
+        source = src.read_text()
+        if hashlib.sha256(source.encode()).hexdigest() != sha:
+            return 3  # not the source the parent wrote
+        return 0 if build(base, key, source, quiet=True) else 1
+    finally:
+        try:
+            if hashlib.sha256(src.read_bytes()).hexdigest() == sha:
+                src.unlink()
+        except OSError:
+            pass
+
+
+def _build(base: Path, key: str, source: str, quiet: bool = False) -> None:
     import shutil
     import sys
     import tempfile
@@ -222,9 +282,10 @@ def _build(base: Path, key: str, source: str) -> None:
             pass
         if so.is_file() and manifest.is_file():
             return
-        sys.stderr.write(f"note: compiling the simulation kernel of this problem once (about "
-                         f"{BUILD_SECONDS} s; later processes load it from {base})\n")
-        sys.stderr.flush()
+        if not quiet:
+            sys.stderr.write(f"note: compiling the simulation kernel of this problem once "
+                             f"(about {BUILD_SECONDS} s; later processes load it from {base})\n")
+            sys.stderr.flush()
         t0 = time.perf_counter()
         tmp = Path(tempfile.mkdtemp(prefix=".sim-build-", dir=base))
         try:
@@ -237,7 +298,9 @@ def _build(base: Path, key: str, source: str) -> None:
             os.replace(mtmp, manifest)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
-        sys.stderr.write(f"note: simulation kernel compiled in {time.perf_counter() - t0:.0f} s\n")
+        if not quiet:
+            sys.stderr.write(f"note: simulation kernel compiled in "
+                             f"{time.perf_counter() - t0:.0f} s\n")
 
 
 def _compile(outdir: Path, name: str, source: str) -> None:
@@ -297,3 +360,9 @@ def checked_call(fn, n: int, m: int, k: int, X0, lo: int, hi: int, status, stop,
         arr(a, np.float64, (size,))
     fn(X0, int(lo), int(hi), status, stop, cost, theta, cols, ulo, uhi, xlo, xhi, glo, ghi,
        qu, qx, hw, float(h), int(steps), float(scale))
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(_background_main(sys.argv[1:]))

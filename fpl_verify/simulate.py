@@ -718,6 +718,9 @@ class _Kernel:
             if fn is None and aot_mode == "build" and sim_aot.build(
                     base, key, kernel_module_source(self._problem, self._basis, cache=False)):
                 fn = sim_aot.load(base, key)  # (None if it cannot load: the JIT below)
+            elif fn is None and aot_mode == "background":  # for the next process; the JIT now
+                sim_aot.build_in_background(base, key, kernel_module_source(
+                    self._problem, self._basis, cache=False))
             if fn is not None:
                 self.on_disk = self.aot = True
                 n, m, k = self.n, self.m, self.K

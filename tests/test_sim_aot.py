@@ -210,8 +210,8 @@ def test_loading_imports_no_numba(built):
 def test_the_mode(monkeypatch):
     monkeypatch.delenv("FPL_VERIFY_SIM_AOT", raising=False)
     assert sim_aot.mode() == "load"
-    with sim_aot.default_mode("build"):
-        assert sim_aot.mode() == "build"
+    with sim_aot.default_mode("background"):
+        assert sim_aot.mode() == "background"
         monkeypatch.setenv("FPL_VERIFY_SIM_AOT", "off")
         assert sim_aot.mode() == "off"  # the variable wins
     monkeypatch.delenv("FPL_VERIFY_SIM_AOT")
@@ -229,7 +229,7 @@ def test_off_uses_no_entry(built, monkeypatch):
 def test_a_failed_build_is_not_retried(tmp_path, monkeypatch):
     calls = []
 
-    def broken(base, key, source):
+    def broken(base, key, source, quiet=False):
         calls.append(key)
         raise RuntimeError("no pycc here")
 
@@ -239,3 +239,35 @@ def test_a_failed_build_is_not_retried(tmp_path, monkeypatch):
     assert not sim_aot.build(tmp_path, "f" * 32, "")
     assert len(calls) == 1
     assert "no pycc" in next(tmp_path.glob("*.failed")).read_text()
+
+
+def test_background_mode_uses_the_jit_now_and_starts_a_build(tmp_path, monkeypatch):
+    """``fpl-verify falsify``'s mode: nothing waits for the build (the JIT answers now); a
+    detached builder is started on the source it wrote, and builds only that source."""
+    import subprocess
+
+    started = []
+    monkeypatch.setattr(subprocess, "Popen", lambda cmd, **kw: started.append((cmd, kw)))
+    monkeypatch.setattr(shutil, "which", lambda name: "/usr/bin/cc")
+    monkeypatch.setenv("FPL_VERIFY_CACHE", str(tmp_path))
+    monkeypatch.setenv("FPL_VERIFY_SIM_AOT", "background")
+    pol = load_policy(PD)
+    k = sim._Kernel(pol.problem, pol.basis)
+    assert k.ensure() and not k.aot
+    (cmd, kw), = started
+    key, sha = cmd[-2], cmd[-1]
+    assert cmd[1:4] == ["-m", "fpl_verify.sim_aot", str(tmp_path)] and key == _key(pol)
+    assert kw["start_new_session"] and kw["stdin"] == subprocess.DEVNULL
+    src = sim_aot._source_path(tmp_path, key)
+    assert src.read_text() == sim.kernel_module_source(pol.problem, pol.basis, cache=False)
+    # the builder: the source with the digest it was given is built, then removed
+    built = []
+    monkeypatch.setattr(sim_aot, "build", lambda b, k, s, quiet: built.append(s) or True)
+    assert sim_aot._background_main([str(tmp_path), key, sha]) == 0
+    assert built == [sim.kernel_module_source(pol.problem, pol.basis, cache=False)]
+    assert not src.exists()
+    # a source changed after the parent wrote it is not built (and not removed)
+    src.write_text("import os  # another module\n")
+    built.clear()
+    assert sim_aot._background_main([str(tmp_path), key, sha]) == 3 and not built
+    assert src.exists()

@@ -72,9 +72,10 @@ def run(args) -> int:
 
     if args.chunk == 0:
         raise BadInput("--chunk must be positive")
-    # a process whose fixed cost is the point: the simulation kernel is compiled ahead of
-    # time on a miss, so that the next process loads it without numba (fpl_verify.sim_aot)
-    with sim_aot.default_mode("build"):
+    # a process whose fixed cost is the point: on a miss the simulation kernel is compiled
+    # ahead of time in the background, so that later processes load it without numba
+    # (fpl_verify.sim_aot); this one uses the JIT
+    with sim_aot.default_mode("background"):
         r = api.falsify(args.policy, samples=args.samples, searches=args.searches,
                         iterations=args.iterations, seed=args.seed, step=args.step,
                         horizon=args.horizon, progress=not args.quiet, chunk=args.chunk)
