@@ -221,18 +221,30 @@ def sha256_json(obj: object) -> str:
 
 
 @cache
+def _schema_text(kind: str) -> str:
+    return resources.files("fpl_verify").joinpath(f"schema/{kind}.schema.json").read_text()
+
+
+@cache
 def _validator(kind: str):
     import jsonschema
 
-    text = resources.files("fpl_verify").joinpath(f"schema/{kind}.schema.json").read_text()
-    schema = json.loads(text)
+    schema = json.loads(_schema_text(kind))
     cls = jsonschema.validators.validator_for(schema)
     return cls(schema)
 
 
 def validate_schema(obj: object, kind: str, file: str | None = None) -> None:
-    """Validate against the shipped schema; the first error (by path) is reported."""
+    """Validate against the shipped schema; the first error (by path) is reported. A
+    document that passed before (the same value, schema and jsonschema) is not validated
+    again (:mod:`fpl_verify.schema_cache`: the next process skips importing jsonschema)."""
+    from . import schema_cache
+
+    if schema_cache.passed(obj, kind, _schema_text(kind)):
+        return
     errors = sorted(_validator(kind).iter_errors(obj), key=lambda e: list(map(str, e.path)))
+    if not errors:
+        schema_cache.record(obj, kind, _schema_text(kind))
     if errors:
         e = min(errors, key=lambda e: (len(e.path), list(map(str, e.path))))
         best = _deepest(e)
