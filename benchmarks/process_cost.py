@@ -55,6 +55,15 @@ def run(cmd, *, env, cwd) -> tuple[float, float, int, str, str]:
     return wall, cpu, p.returncode, p.stdout, p.stderr
 
 
+def wait_for_builds(cache: str, limit: float = 300) -> None:
+    """Wait for background builds of the simulation kernel in ``cache`` to finish (the
+    builder removes its source file last), so that they do not run during a measurement."""
+    t0 = time.perf_counter()
+    while list(Path(cache).glob(".fpl_verify_sim_*.src.py")) and \
+            time.perf_counter() - t0 < limit:
+        time.sleep(0.25)
+
+
 def med(values) -> float:
     return float(statistics.median(values))
 
@@ -136,8 +145,11 @@ print(json.dumps([(b[0], b[1] - a[1], b[2] - a[2]) for a, b in zip(T, T[1:])]))
 
 def falsify_rows(trees, args) -> tuple[list, list]:
     rows, notes = [], []
+    temps = ("warm",) if args.no_cold else ("warm", "cold", "cold, build waited")
     for label, tree, cwd in trees:
-        for temp in (("warm",) if args.no_cold else ("warm", "cold")):
+        for temp in temps:
+            if temp == "cold, build waited" and tree is not None:
+                continue  # (main has no ahead-of-time build)
             walls, cpus = [], []
             with tempfile.TemporaryDirectory(prefix="pc-cache-") as warm_cache:
                 env = tree_env(tree, warm_cache)
@@ -146,20 +158,25 @@ def falsify_rows(trees, args) -> tuple[list, list]:
                 if temp == "warm":
                     w = run(cmd, env=env, cwd=cwd)  # builds the cache and the bytecode
                     assert w[2] in (0, 1), w[4]
+                    wait_for_builds(warm_cache)  # (this branch: the AOT build, in background)
                 for _ in range(args.repeats):
-                    if temp == "cold":
+                    if temp != "warm":
                         d = tempfile.mkdtemp(prefix="pc-cold-")
                         env = tree_env(tree, d)
+                        if temp == "cold, build waited":
+                            env["FPL_VERIFY_SIM_AOT"] = "build"
                     wall, cpu, rc, out, err = run(cmd, env=env, cwd=cwd)
                     assert rc in (0, 1), err
                     walls.append(wall)
                     cpus.append(cpu)
-                    if temp == "cold":
+                    if temp != "warm":
+                        wait_for_builds(d)
                         shutil.rmtree(d, ignore_errors=True)
                 # the work: the same call a second time in one process (warm cache)
                 env = tree_env(tree, warm_cache)
-                if temp == "cold":
+                if temp != "warm":
                     run(cmd, env=env, cwd=cwd)
+                    wait_for_builds(warm_cache)
                 work = [json.loads(run([sys.executable, "-c", WORK.format(
                     samples=args.samples, policy=str(POLICY))], env=env, cwd=cwd)[3]
                     .splitlines()[-1]) for _ in range(3)]
@@ -274,6 +291,7 @@ def main() -> None:
                 env = tree_env(tree, cache)
                 run([sys.executable, "-m", "fpl_verify", "falsify", str(POLICY), "--samples", "10",
                      "--searches", "0", "--quiet"], env=env, cwd=cwd)  # warm the cache
+                wait_for_builds(cache)
                 fstages.append((label, stages(STAGES_FALSIFY.format(
                     policy=str(POLICY), samples=args.samples), env, cwd)))
         # the sandbox's PYTHONDONTWRITEBYTECODE=1: this branch's modules (a copy without
@@ -285,6 +303,7 @@ def main() -> None:
             cmd = [sys.executable, "-m", "fpl_verify", "falsify", str(POLICY), "--samples",
                    str(args.samples), "--quiet"]
             run(cmd, env=env, cwd=copy)
+            wait_for_builds(cache)
             nopyc = [run(cmd, env=env, cwd=copy) for _ in range(args.repeats)]
         rrows, rstages = [], []
         if not args.no_recheck:
@@ -309,7 +328,10 @@ def main() -> None:
     L += ["## falsify", "",
           f"`fpl-verify falsify examples/car.learned.policy.json --samples {args.samples} "
           "--quiet`. Work: the same `api.falsify` call made a second time in one process. "
-          f"Fixed cost = process - work (goal: at most {GOAL:g} s).", "",
+          f"Fixed cost = process - work (goal: at most {GOAL:g} s). This branch, cold: the "
+          "kernel is JIT-compiled and its ahead-of-time build started in the background (not "
+          "counted: a detached process; waited for before the next measurement); `cold, build "
+          "waited`: `FPL_VERIFY_SIM_AOT=build`, the build inside the process.", "",
           "| code | cache | process wall s | process CPU s | work wall s | work CPU s | "
           "fixed wall s | fixed CPU s |", "|---|---|---:|---:|---:|---:|---:|---:|"]
     for label, temp, wall, cpu, ww, wc, _, _ in frows:
