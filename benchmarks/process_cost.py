@@ -333,10 +333,11 @@ def main() -> None:
           "counted: a detached process; waited for before the next measurement); `cold, build "
           "waited`: `FPL_VERIFY_SIM_AOT=build`, the build inside the process.", "",
           "| code | cache | process wall s | process CPU s | work wall s | work CPU s | "
-          "fixed wall s | fixed CPU s |", "|---|---|---:|---:|---:|---:|---:|---:|"]
-    for label, temp, wall, cpu, ww, wc, _, _ in frows:
+          "fixed wall s | fixed CPU s | fixed CPU s, fastest process |",
+          "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for label, temp, wall, cpu, ww, wc, _, cmin in frows:
         L.append(f"| {label} | {temp} | {wall:.2f} | {cpu:.2f} | {ww:.2f} | {wc:.2f} | "
-                 f"{wall - ww:.2f} | {cpu - wc:.2f} |")
+                 f"{wall - ww:.2f} | {cpu - wc:.2f} | {cmin - wc:.2f} |")
     L.append("")
     by = {(r[0], r[1]): r for r in frows}
     if ("main", "warm") in by:
@@ -353,17 +354,19 @@ def main() -> None:
     if rrows:
         L += ["## recheck", "", "`fpl-verify recheck PROOF [--backend codac]` (the default "
               "confirms a VERIFIED by simulating 64 random states and I's corners with scipy).", "",
-              "| proof | backend | cache | wall s | CPU s | codac / default, wall | CPU |",
-              "|---|---|---|---:|---:|---:|---:|"]
+              "| proof | backend | cache | wall s | CPU s | fastest: wall s | CPU s | "
+              "codac / default, wall | CPU |",
+              "|---|---|---|---:|---:|---:|---:|---:|---:|"]
         idx = {(r[0], r[1], r[2]): r for r in rrows}
-        for name, backend, temp, wall, cpu, _, _ in rrows:
+        for name, backend, temp, wall, cpu, wmin, cmin in rrows:
             ratio = ""
             if backend == "default" and (name, "codac", temp) in idx:
                 c = idx[(name, "codac", temp)]
                 ratio = f"{c[3] / wall:.2f}x | {c[4] / cpu:.2f}x"
             else:
                 ratio = " | "
-            L.append(f"| {name} | {backend} | {temp} | {wall:.2f} | {cpu:.2f} | {ratio} |")
+            L.append(f"| {name} | {backend} | {temp} | {wall:.2f} | {cpu:.2f} | {wmin:.2f} | "
+                     f"{cmin:.2f} | {ratio} |")
         L.append("")
         for backend, data in rstages:
             L += stage_table(f"Where a warm recheck of duffing_pd.cert.json goes "
