@@ -271,3 +271,21 @@ def test_background_mode_uses_the_jit_now_and_starts_a_build(tmp_path, monkeypat
     built.clear()
     assert sim_aot._background_main([str(tmp_path), key, sha]) == 3 and not built
     assert src.exists()
+
+
+@pytest.mark.slow
+def test_the_loop_form_builds_ahead_of_time_too(tmp_path, monkeypatch):
+    """Past SCALAR_TERMS policy terms the kernel is generated in its loop form (arrays
+    allocated inside the kernel): its AOT build gives the numpy reference's outcomes."""
+    if not (shutil.which("cc") or shutil.which("gcc")):
+        pytest.skip("no C compiler: no ahead-of-time build here")
+    monkeypatch.setattr(sim, "SCALAR_TERMS", 0)
+    monkeypatch.setenv("FPL_VERIFY_CACHE", str(tmp_path))
+    monkeypatch.setenv("FPL_VERIFY_SIM_AOT", "build")
+    pol = load_policy(PD)
+    k = sim._Kernel(pol.problem, pol.basis)
+    assert k.ensure() and k.aot, k.error
+    X = _states(pol, 256)
+    grid = sim.resolve_grid(pol.problem, None, None)
+    a, ref = k.run(pol, X, *grid), sim._numpy_batch(pol, X, *grid)
+    assert np.array_equal(a[0], ref[0]) and np.array_equal(a[1], ref[1])
