@@ -221,11 +221,12 @@ print(json.dumps([(b[0], b[1] - a[1], b[2] - a[2]) for a, b in zip(T, T[1:])]))
 """
 
 
-def recheck_rows(proofs, args) -> list:
+def recheck_rows(proofs, args, done=lambda rows: None) -> list:
     rows = []
     for proof in proofs:
         for backend in ("codac", None):
-            for temp in (("warm",) if args.no_cold else ("warm", "cold")):
+            warm_only = args.no_cold or proof.name in {Path(p).name for p in args.warm_only}
+            for temp in (("warm",) if warm_only else ("warm", "cold")):
                 cmd = [sys.executable, "-m", "fpl_verify", "recheck", str(proof)]
                 if backend:
                     cmd += ["--backend", backend]
@@ -249,6 +250,7 @@ def recheck_rows(proofs, args) -> list:
                              min(walls), min(cpus)))
                 print(f"recheck {proof.name} {backend or 'default'} {temp}: wall {med(walls):.2f} "
                       f"cpu {med(cpus):.2f} load {load()}", flush=True)
+                done(rows)
     return rows
 
 
@@ -264,67 +266,8 @@ def stage_table(title: str, data: list) -> list[str]:
     return lines + [""]
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--samples", type=int, default=1000)
-    ap.add_argument("--no-main", action="store_true", help="skip main's code (the baseline)")
-    ap.add_argument("--no-cold", action="store_true", help="warm cache only")
-    ap.add_argument("--no-recheck", action="store_true")
-    ap.add_argument("--proofs", nargs="*", default=None)
-    ap.add_argument("--out", default=str(OUT))
-    args = ap.parse_args()
-    proofs = [Path(p).resolve() for p in args.proofs] if args.proofs is not None else sorted(
-        p for p in (ROOT / "proofs").glob("*.json") if "policy" not in p.name)
-    started, load0 = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), load()
-    tmp = Path(tempfile.mkdtemp(prefix="pc-main-"))
-    try:
-        trees = [("this branch", None, ROOT)]
-        if not args.no_main:
-            trees.append(("main", main_tree(tmp / "main"), tmp / "main"))
-        for _, tree, cwd in trees:
-            check_tree(tree, tree_env(tree, ""), cwd)
-        frows, _ = falsify_rows(trees, args)
-        fstages = []
-        for label, tree, cwd in trees:
-            with tempfile.TemporaryDirectory(prefix="pc-cache-") as cache:
-                env = tree_env(tree, cache)
-                run([sys.executable, "-m", "fpl_verify", "falsify", str(POLICY), "--samples", "10",
-                     "--searches", "0", "--quiet"], env=env, cwd=cwd)  # warm the cache
-                wait_for_builds(cache)
-                fstages.append((label, stages(STAGES_FALSIFY.format(
-                    policy=str(POLICY), samples=args.samples), env, cwd)))
-        # the sandbox's PYTHONDONTWRITEBYTECODE=1: this branch's modules (a copy without
-        # __pycache__) compiled in every process; the installed libraries have their .pyc
-        copy = this_tree(tmp / "this")
-        with tempfile.TemporaryDirectory(prefix="pc-cache-") as cache:
-            env = tree_env(copy, cache) | {"PYTHONDONTWRITEBYTECODE": "1"}
-            check_tree(copy, env, copy)
-            cmd = [sys.executable, "-m", "fpl_verify", "falsify", str(POLICY), "--samples",
-                   str(args.samples), "--quiet"]
-            run(cmd, env=env, cwd=copy)
-            wait_for_builds(cache)
-            nopyc = [run(cmd, env=env, cwd=copy) for _ in range(args.repeats)]
-        rrows, rstages = [], []
-        if not args.no_recheck:
-            rrows = recheck_rows(proofs, args)
-            pd = next((p for p in proofs if p.name == "duffing_pd.cert.json"), None)
-            if pd is not None:
-                with tempfile.TemporaryDirectory(prefix="pc-cache-") as cache:
-                    env = tree_env(None, cache)
-                    run([sys.executable, "-m", "fpl_verify", "recheck", str(pd)], env=env, cwd=ROOT)
-                    for backend in ("codac", "auto"):
-                        rstages.append((backend, stages(STAGES_RECHECK.format(
-                            path=str(pd), backend=backend), env, ROOT)))
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-
-    L = ["# The fixed cost of a process (falsify, recheck)", "",
-         f"`nice .venv/bin/python benchmarks/process_cost.py` ({started}; 2 cores shared with "
-         f"other sessions, load average {load0} at the start, {load()} at the end). Each figure "
-         f"is the median over {args.repeats} fresh processes; CPU is user + system of the child. "
-         "Warm: the kernel cache holds this command's kernels (one warm-up process first); cold: "
-         "a fresh cache directory for every process. Bytecode caching on (as installed).", ""]
+def falsify_section(frows, fstages, nopyc, args) -> list[str]:
+    L: list[str] = []
     L += ["## falsify", "",
           f"`fpl-verify falsify examples/car.learned.policy.json --samples {args.samples} "
           "--quiet`. Work: the same `api.falsify` call made a second time in one process. "
@@ -351,6 +294,19 @@ def main() -> None:
           f"{npc:.2f} s CPU ({npc - a[3]:+.2f} s CPU against bytecode caching on).", ""]
     for label, data in fstages:
         L += stage_table(f"Where a warm falsify process's time goes ({label})", data)
+
+    return L
+
+
+def write(args, started, load0, frows, fstages, nopyc, rrows, rstages) -> None:
+    L = ["# The fixed cost of a process (falsify, recheck)", "",
+         f"`nice .venv/bin/python benchmarks/process_cost.py` ({started}; 2 cores shared with "
+         f"other sessions, load average {load0} at the start, {load()} at the end). Each figure "
+         f"is the median over {args.repeats} fresh processes; CPU is user + system of the child. "
+         "Warm: the kernel cache holds this command's kernels (one warm-up process first); cold: "
+         "a fresh cache directory for every process. Bytecode caching on (as installed).", ""]
+    if frows:
+        L += falsify_section(frows, fstages, nopyc, args)
     if rrows:
         L += ["## recheck", "", "`fpl-verify recheck PROOF [--backend codac]` (the default "
               "confirms a VERIFIED by simulating 64 random states and I's corners with scipy).", "",
@@ -373,6 +329,71 @@ def main() -> None:
                              f"(--backend {backend})", data)
     Path(args.out).write_text("\n".join(L) + "\n")
     print(f"wrote {args.out}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--samples", type=int, default=1000)
+    ap.add_argument("--no-main", action="store_true", help="skip main's code (the baseline)")
+    ap.add_argument("--no-cold", action="store_true", help="warm cache only")
+    ap.add_argument("--no-recheck", action="store_true")
+    ap.add_argument("--no-falsify", action="store_true")
+    ap.add_argument("--warm-only", nargs="*", default=[], metavar="PROOF",
+                    help="proofs rechecked on a warm cache only (their cold runs are long)")
+    ap.add_argument("--proofs", nargs="*", default=None)
+    ap.add_argument("--out", default=str(OUT))
+    args = ap.parse_args()
+    proofs = [Path(p).resolve() for p in args.proofs] if args.proofs is not None else sorted(
+        (p for p in (ROOT / "proofs").glob("*.json") if "policy" not in p.name),
+        key=lambda p: (p.name != "duffing_pd.cert.json", p.name))
+    started, load0 = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), load()
+    tmp = Path(tempfile.mkdtemp(prefix="pc-main-"))
+    try:
+        trees = [("this branch", None, ROOT)]
+        if not args.no_main:
+            trees.append(("main", main_tree(tmp / "main"), tmp / "main"))
+        for _, tree, cwd in trees:
+            check_tree(tree, tree_env(tree, ""), cwd)
+        frows, fstages, nopyc = [], [], []
+        for label, tree, cwd in ([] if args.no_falsify else trees):
+            with tempfile.TemporaryDirectory(prefix="pc-cache-") as cache:
+                env = tree_env(tree, cache)
+                run([sys.executable, "-m", "fpl_verify", "falsify", str(POLICY), "--samples", "10",
+                     "--searches", "0", "--quiet"], env=env, cwd=cwd)  # warm the cache
+                wait_for_builds(cache)
+                fstages.append((label, stages(STAGES_FALSIFY.format(
+                    policy=str(POLICY), samples=args.samples), env, cwd)))
+        if not args.no_falsify:
+            frows, _ = falsify_rows(trees, args)
+            # the sandbox's PYTHONDONTWRITEBYTECODE=1: this branch's modules (a copy without
+            # __pycache__) compiled in every process; the installed libraries have their .pyc
+            copy = this_tree(tmp / "this")
+            with tempfile.TemporaryDirectory(prefix="pc-cache-") as cache:
+                env = tree_env(copy, cache) | {"PYTHONDONTWRITEBYTECODE": "1"}
+                check_tree(copy, env, copy)
+                cmd = [sys.executable, "-m", "fpl_verify", "falsify", str(POLICY), "--samples",
+                       str(args.samples), "--quiet"]
+                run(cmd, env=env, cwd=copy)
+                wait_for_builds(cache)
+                nopyc = [run(cmd, env=env, cwd=copy) for _ in range(args.repeats)]
+        rrows, rstages = [], []
+        if not args.no_recheck:
+            pd = next((p for p in proofs if p.name == "duffing_pd.cert.json"), None)
+            if pd is not None:
+                with tempfile.TemporaryDirectory(prefix="pc-cache-") as cache:
+                    env = tree_env(None, cache)
+                    run([sys.executable, "-m", "fpl_verify", "recheck", str(pd)], env=env, cwd=ROOT)
+                    for backend in ("codac", "auto"):
+                        rstages.append((backend, stages(STAGES_RECHECK.format(
+                            path=str(pd), backend=backend), env, ROOT)))
+            write(args, started, load0, frows, fstages, nopyc, [], rstages)
+            rrows = recheck_rows(proofs, args, lambda rows: write(
+                args, started, load0, frows, fstages, nopyc, rows, rstages))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+    write(args, started, load0, frows, fstages, nopyc, rrows, rstages)
 
 
 if __name__ == "__main__":
