@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import sympy as sp
 
-from . import __version__
+from . import __version__, schema_cache
 from .basis import Basis, Policy, basis_from_spec
 from .errors import BadInput
 from .expr import check_name, parse, to_text
@@ -238,8 +238,6 @@ def validate_schema(obj: object, kind: str, file: str | None = None) -> None:
     """Validate against the shipped schema; the first error (by path) is reported. A
     document that passed before (the same value, schema and jsonschema) is not validated
     again (:mod:`fpl_verify.schema_cache`: the next process skips importing jsonschema)."""
-    from . import schema_cache
-
     if schema_cache.passed(obj, kind, _schema_text(kind)):
         return
     errors = sorted(_validator(kind).iter_errors(obj), key=lambda e: list(map(str, e.path)))

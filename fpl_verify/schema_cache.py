@@ -18,6 +18,8 @@ import json
 import os
 from pathlib import Path
 
+from .cache_dir import kernel_cache_dir
+
 _LIBS = ("jsonschema", "jsonschema_specifications", "referencing", "rpds_py")
 _VERSIONS: list[str] = []
 
@@ -62,8 +64,6 @@ def _canonical(obj) -> str | None:
 
 
 def _marker(obj, kind: str, schema_text: str) -> Path | None:
-    from .simulate import kernel_cache_dir
-
     text = _canonical(obj)
     if text is None:
         return None

@@ -35,12 +35,12 @@ import time
 import tokenize
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import sympy as sp
 
 from .basis import Basis, Policy
+from .cache_dir import kernel_cache_dir  # (here since the kernels were the first users)
 from .errors import BadInput
 from .expr import as_expr
 from .problem import Problem
@@ -621,29 +621,6 @@ def kernel_module_source(problem: Problem, basis: Basis, *, cache: bool) -> str:
         k3=block("k_{i} += 2.0 * d_{i}\n" + ind + "z_{i} = x_{i} + h * d_{i}"),
         stage4="\n".join(_stage_lines(problem, basis, "z", ind)),
         update=block("x_{i} = x_{i} + h6 * (k_{i} + d_{i})"))
-
-
-def kernel_cache_dir() -> Path | None:
-    """Where generated kernel modules (and numba's cached machine code, in their
-    __pycache__) live: $FPL_VERIFY_CACHE, else $XDG_CACHE_HOME/fpl-verify/kernels, else
-    ~/.cache/fpl-verify/kernels; None (compile in memory) if it cannot be created, or
-    if FPL_VERIFY_CACHE is set to an empty string."""
-    env = os.environ.get("FPL_VERIFY_CACHE")
-    if env is not None:
-        if not env:
-            return None
-        base = Path(env)
-    else:
-        xdg = os.environ.get("XDG_CACHE_HOME")
-        base = (Path(xdg) if xdg else Path.home() / ".cache") / "fpl-verify" / "kernels"
-    try:
-        base.mkdir(parents=True, exist_ok=True)
-        probe = base / f".probe-{os.getpid()}"
-        probe.write_text("")
-        probe.unlink()
-    except OSError:
-        return None
-    return base
 
 
 def _cached_module(src: str):

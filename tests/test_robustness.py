@@ -57,14 +57,21 @@ def tripwires():
     """eval, exec, compile, os.system/popen, subprocess and sympy's string parser raise
     while the block runs; the names called are listed in the yielded list. The import
     system's own exec/compile (sympy imports some modules lazily) passes through."""
+    # jsonschema is imported lazily by the schema check (skipped for a document that passed
+    # before, fpl_verify/schema_cache.py); its import compiles annotations (typing): no file text
+    import jsonschema  # noqa: F401
     import sympy.parsing.sympy_parser as sympy_parser
 
     called: list[str] = []
 
+    import dataclasses
+
     def wire(name, original):
         def f(*args, **kwargs):
             caller = sys._getframe(1).f_code.co_filename
-            if caller.startswith("<frozen importlib"):
+            # the import system, and the stdlib's dataclass machinery building a class's
+            # __init__ (a module imported lazily defines dataclasses): no file text
+            if caller.startswith("<frozen importlib") or caller == dataclasses.__file__:
                 return original(*args, **kwargs)
             called.append(name)
             raise Tripped(name)
