@@ -89,6 +89,34 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 
+# Commands that start no process of their own (the falsifier's detached kernel build
+# aside) and write no file: the console entry ends them without the interpreter's teardown,
+# which finalises every module of numpy, sympy, scipy and casadi (about 0.2 s CPU here).
+FAST_EXIT = frozenset({"falsify"})
+_ran: list[str] = []  # the command main() ran last (for entry)
+
+
+def entry() -> None:
+    """The console script (``fpl-verify``, ``python -m fpl_verify``): :func:`main`, then
+    exit. A command of FAST_EXIT that left no child process alive exits at once after
+    flushing its output (``os._exit``); every other one exits normally. ``main()`` called
+    from Python always returns."""
+    code = main()
+    if _ran and _ran[-1] in FAST_EXIT and not _children_alive():
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        except (OSError, ValueError):  # a closed pipe: the normal exit reports it
+            sys.exit(code)
+        os._exit(code)
+    sys.exit(code)
+
+
+def _children_alive() -> bool:
+    mp = sys.modules.get("multiprocessing")
+    return bool(mp is not None and mp.active_children())
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -99,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "_module", None):
         parser.print_help()
         return EXIT_BAD_INPUT
+    _ran[:] = [args.command]
     debug = os.environ.get("FPL_VERIFY_DEBUG") == "1"
     try:
         if not hasattr(args, "scheduler") and "fpl_verify.proving.cluster" not in sys.modules:
@@ -146,4 +175,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
