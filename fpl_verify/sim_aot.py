@@ -58,7 +58,7 @@ SIGNATURE = (f"void({_F2},i8,i8,i1[::1],{_I1},{_F1},{_F2},{_I2},{_F1},{_F1},{_F1
              f"{_F1},{_F1},{_F1},{_F1},{_F1},f8,i8,f8)")
 
 _LOCK = threading.Lock()
-_LOADED: dict[str, object] = {}  # digest -> the kernel function, in this process
+_LOADED: dict[str, object] = {}  # the entry's path -> its kernel function, in this process
 _MODE_OVERRIDE: str | None = None  # set by a CLI command (see default_mode)
 
 
@@ -149,9 +149,9 @@ def _discard(*paths: Path) -> None:
 def load(base: Path, key: str):
     """The kernel function of entry ``key``, or None (no entry, or a bad one: deleted)."""
     with _LOCK:
-        if key in _LOADED:
-            return _LOADED[key]
         so, manifest = _paths(base, key)
+        if str(so) in _LOADED:
+            return _LOADED[str(so)]
         if not so.is_file():
             return None
         try:
@@ -170,7 +170,7 @@ def load(base: Path, key: str):
         except Exception:  # noqa: BLE001 - unloadable (another ABI...): compile again
             _discard(so, manifest)
             return None
-        _LOADED[key] = fn
+        _LOADED[str(so)] = fn
         return fn
 
 
