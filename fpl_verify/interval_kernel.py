@@ -37,6 +37,7 @@ import numpy as np
 import sympy as sp
 
 from .expr import as_expr
+from .pycc_build import import_extension
 
 _RUNTIME = Path(__file__).with_name("interval_runtime.py")
 (CONST, VAR, ADD, SUB, MUL, DIV, NEG, POWI, SQRT, EXP, LOG, SIN, COS, TAN, TANH, ABS,
@@ -388,7 +389,8 @@ def aot_path() -> Path | None:
                       if ln.startswith(("flags", "Features"))), "")
     except OSError:
         flags = ""
-    key = "\n".join([_RUNTIME.read_text(), repr(AOT_EXPORTS), numba_version, sys.version,
+    key = "\n".join([_RUNTIME.read_text(), _RUNTIME.with_name("pycc_build.py").read_text(),
+                     repr(AOT_EXPORTS), numba_version, sys.version,
                      platform.machine(), flags])
     digest = hashlib.sha256(key.encode()).hexdigest()[:24]
     return base / f"fpl_verify_ivk_{digest}{importlib.machinery.EXTENSION_SUFFIXES[0]}"
@@ -416,21 +418,9 @@ def _aot_runtime() -> _Runtime | None:
             except Exception as exc:  # noqa: BLE001 - not again in later processes
                 failed.write_text(f"{type(exc).__name__}: {exc}\n")
                 raise
-        return _Runtime(_import_extension(path), "aot")
+        return _Runtime(import_extension(path), "aot")
     except Exception:  # noqa: BLE001 - no compiler, no pycc, a broken file: the JIT
         return None
-
-
-def _import_extension(path: Path):
-    import importlib.machinery
-    import importlib.util
-
-    name = path.name.split(".")[0]
-    loader = importlib.machinery.ExtensionFileLoader(name, str(path))
-    spec = importlib.util.spec_from_file_location(name, path, loader=loader)
-    module = importlib.util.module_from_spec(spec)
-    loader.exec_module(module)
-    return module
 
 
 def _build_aot(path: Path) -> None:
@@ -468,31 +458,14 @@ def _build_aot(path: Path) -> None:
 
 
 def _compile_aot(outdir: Path, name: str) -> None:
-    """numba.pycc over the runtime's source, with the JIT's flags (error_model "numpy",
-    the GIL released: the backend searches on several threads)."""
-    import numba.pycc.compiler as pycc_compiler
-    from numba.core.compiler import Flags
-    from numba.pycc import CC
-
-    class _Flags(Flags):
-        def __init__(self, *args, **kwargs):
-            super().__init__(*args, **kwargs)
-            self.release_gil = True
-            self.error_model = "numpy"
+    """numba.pycc over the runtime's source, with the JIT's flags."""
+    from .pycc_build import compile_extension
 
     src = _RUNTIME.read_text().replace("\nCACHE = True\n", "\nCACHE = False\n")
     namespace: dict = {"__name__": "fpl_verify_interval_runtime_aot"}
     exec(compile(src, str(_RUNTIME), "exec"), namespace)  # noqa: S102 (our file)
-    cc = CC(name)
-    cc.output_dir = str(outdir)
-    for fn, signature in AOT_EXPORTS.items():
-        cc.export(fn, signature)(namespace[fn].py_func)
-    plain = pycc_compiler.Flags
-    pycc_compiler.Flags = _Flags
-    try:
-        cc.compile()
-    finally:
-        pycc_compiler.Flags = plain
+    compile_extension(outdir, name, {fn: (namespace[fn].py_func, signature)
+                                     for fn, signature in AOT_EXPORTS.items()})
 
 
 @contextmanager

@@ -45,8 +45,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .pycc_build import import_extension
+
 _HERE = Path(__file__).resolve().parent
-GENERATOR_FILES = (_HERE / "simulate.py", _HERE / "expr.py", Path(__file__).resolve())
+GENERATOR_FILES = (_HERE / "simulate.py", _HERE / "expr.py", _HERE / "pycc_build.py",
+                   Path(__file__).resolve())
 PREFIX = "fpl_verify_sim_"
 MODES = ("off", "load", "build", "background")
 BUILD_SECONDS = 6  # what one build takes here, about (4 s CPU)
@@ -166,24 +169,12 @@ def load(base: Path, key: str):
             _discard(so, manifest)
             return None
         try:
-            fn = _import(so).kernel
+            fn = import_extension(so).kernel
         except Exception:  # noqa: BLE001 - unloadable (another ABI...): compile again
             _discard(so, manifest)
             return None
         _LOADED[str(so)] = fn
         return fn
-
-
-def _import(path: Path):
-    import importlib.machinery
-    import importlib.util
-
-    name = path.name.split(".")[0]
-    loader = importlib.machinery.ExtensionFileLoader(name, str(path))
-    spec = importlib.util.spec_from_file_location(name, path, loader=loader)
-    module = importlib.util.module_from_spec(spec)
-    loader.exec_module(module)
-    return module
 
 
 def build(base: Path, key: str, source: str, *, quiet: bool = False) -> bool:
@@ -304,33 +295,12 @@ def _build(base: Path, key: str, source: str, quiet: bool = False) -> None:
 
 
 def _compile(outdir: Path, name: str, source: str) -> None:
-    """numba.pycc over the generated module, with the JIT's flags (error_model "numpy",
-    the GIL released: ranges of states run on a thread pool)."""
-    import warnings
-
-    with warnings.catch_warnings():  # pycc is "pending deprecation" (numba 0.57 on)
-        warnings.simplefilter("ignore")
-        import numba.pycc.compiler as pycc_compiler
-        from numba.core.compiler import Flags
-        from numba.pycc import CC
-
-    class _Flags(Flags):
-        def __init__(self, *args, **kwargs):
-            super().__init__(*args, **kwargs)
-            self.release_gil = True
-            self.error_model = "numpy"
+    """numba.pycc over the generated module, with the JIT's flags."""
+    from .pycc_build import compile_extension
 
     namespace: dict = {"__name__": f"{name}_src"}
     exec(compile(source, f"<fpl-verify {name}>", "exec"), namespace)  # noqa: S102 (generated, token checked)
-    cc = CC(name)
-    cc.output_dir = str(outdir)
-    cc.export("kernel", SIGNATURE)(namespace["kernel"].py_func)
-    plain = pycc_compiler.Flags
-    pycc_compiler.Flags = _Flags
-    try:
-        cc.compile()
-    finally:
-        pycc_compiler.Flags = plain
+    compile_extension(outdir, name, {"kernel": (namespace["kernel"].py_func, SIGNATURE)})
 
 
 def checked_call(fn, n: int, m: int, k: int, X0, lo: int, hi: int, status, stop, cost, theta,
