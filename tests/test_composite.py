@@ -168,7 +168,8 @@ def test_on_a_budget_the_composite_proof_is_unknown_with_the_fraction_and_the_ce
 
 
 def test_the_loop_verifier_hands_the_unproven_cells_to_the_learner():
-    v = composite.CompositeLoopVerifier(max_seconds=6, workers=1, roa_options=QUICK)
+    v = composite.CompositeLoopVerifier(max_seconds=6, workers=1, roa_options=QUICK,
+                                        engine="codac")  # too slow to prove I in 6 s
     out = v(POLICY, seed=0)
     assert not out.accepted and out.kind == "abstract" and out.traces
     I = POLICY.problem.initial_set
@@ -177,6 +178,30 @@ def test_the_loop_verifier_hands_the_unproven_cells_to_the_learner():
     away = dataclasses.replace(POLICY, theta=POLICY.theta * 0.1)  # no Omega: I's states
     out = v(away, seed=0)
     assert not out.accepted and out.traces
+
+
+def test_without_an_omega_the_loop_verifier_sends_flowpipes_into_G():
+    no_omega = dict(QUICK, shapes=0)  # no shape reaches the prover: Omega is never proven
+    v = composite.CompositeLoopVerifier(max_seconds=60, workers=1, roa_options=no_omega,
+                                        parts=4)
+    # a horizon too short for most traces from I to reach G: every cell of I fails, and the
+    # four cells' centres (not I's centre and corners) are the abstract counterexamples
+    short = dataclasses.replace(POLICY, problem=dataclasses.replace(POLICY.problem,
+                                                                    horizon=0.2))
+    out = v(short, seed=0)
+    assert not out.accepted and out.kind == "abstract"
+    assert out.detail["into"] == "goal" and 0 <= out.detail["proved_fraction"] < 0.5
+    assert "flowpipes into G" in out.summary
+    I = short.problem.initial_set
+    pts = np.array([t[0] for t in out.traces[: out.detail["abstract_points"]]])
+    assert len(pts) == 4 and I.contains(pts).all()
+    assert not np.any(np.all(np.isclose(pts, I.center), axis=1))
+    assert len({tuple(p) for p in np.round(pts, 9)}) == 4
+    # the real horizon from a small I: the cover reaches G, which proves the property
+    small = _with_I(POLICY, SMALL_I)
+    out = v(small, seed=0)
+    assert out.accepted and out.detail["into"] == "goal" and "VERIFIED" in out.summary
+    assert crosscheck(small, random_states=64, seed=1).ok
 
 
 # --- the composite file --------------------------------------------------------------------

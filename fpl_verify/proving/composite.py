@@ -585,14 +585,22 @@ class CompositeLoopVerifier:
     composite``): accepts a candidate only when it is VERIFIED; otherwise the centres of the
     unproven cells of I (the verifier's abstract counterexamples, at most ``cells``) are
     the states the loop looks for witnesses in, with the falsifier's real traces when it
-    finds any."""
+    finds any.
+
+    Where no Omega is proven (e.g. a policy that saturates right next to its equilibrium),
+    the rest of the budget goes to flowpipes from a cover of I straight into G (the reach
+    method on ``engine``): a cover that reaches G is a proof of the property itself, and
+    otherwise its unproven cells are the abstract counterexamples (I's centre and corners
+    only when that search names none)."""
 
     name = "composite"
 
     def __init__(self, *, falsifier=None, max_seconds: float = 300.0, cells: int = 20,
-                 workers: int | None = None, roa_options: dict | None = None):
+                 workers: int | None = None, roa_options: dict | None = None,
+                 engine: str = "taylor3", parts: int = 64):
         self.falsifier, self.max_seconds = falsifier, max_seconds
         self.cells, self.workers, self.roa_options = cells, workers, roa_options
+        self.engine, self.parts = engine, parts
 
     def __call__(self, policy: Policy, *, seed: int):
         from ..loop import VerifierVerdict
@@ -600,15 +608,39 @@ class CompositeLoopVerifier:
 
         t0 = time.perf_counter()
         r = prove(policy, seed=seed % (2**32), max_seconds=self.max_seconds,
-                  workers=self.workers, roa_options=self.roa_options)
+                  workers=self.workers, roa_options=self.roa_options, engine=self.engine,
+                  parts=self.parts)
         if r.verdict == VERIFIED:
             return VerifierVerdict(True, r.summary(), seconds=time.perf_counter() - t0,
                                    detail={"verdict": r.verdict})
         states = r.unproven_states(self.cells)
+        summary, fraction, into = r.summary(), r.fraction, "omega"
         if not len(states) and r.omega is not None and not r.omega.verified:
-            # no Omega: I's centre and corners are where the loop looks
-            I = policy.problem.initial_set
-            states = np.vstack([I.center[None], I.corners()[: self.cells - 1]])
-        return abstract_verdict(policy, states, r.summary(), self.falsifier, seed, t0,
-                                {"verdict": r.verdict, "proved_fraction": r.fraction,
-                                 "abstract_points": len(states)})
+            g = self._into_goal(policy, self.max_seconds - (time.perf_counter() - t0))
+            if g is not None and g.verdict == reach.VERIFIED:
+                return VerifierVerdict(True, f"{summary}; flowpipes from {len(g.cover.leaves)} "
+                                       "boxes covering I reach G within T: VERIFIED",
+                                       seconds=time.perf_counter() - t0,
+                                       detail={"verdict": VERIFIED, "into": "goal"})
+            if g is not None:
+                summary += f"; flowpipes into G: {g.reason}"
+                fraction, into = g.proved_fraction, "goal"
+                states = np.array([0.5 * (np.asarray(lo, float) + np.asarray(hi, float))
+                                   for lo, hi, *_ in g.failures[: self.cells]], float)
+            if not len(states):  # nothing named: I's centre and corners
+                I = policy.problem.initial_set
+                states = np.vstack([I.center[None], I.corners()[: self.cells - 1]])
+        return abstract_verdict(policy, states, summary, self.falsifier, seed, t0,
+                                {"verdict": r.verdict, "proved_fraction": fraction,
+                                 "abstract_points": len(states), "into": into})
+
+    def _into_goal(self, policy: Policy, seconds: float):
+        """The reach method into G with ``seconds`` left, or None when nothing is left or the
+        engine is the codac one (whose cover search has no per-cell failures to hand on)."""
+        if seconds < 1.0 or self.engine == "codac":
+            return None
+        from . import flowpipe
+
+        st = flowpipe.TaylorSettings(order=flowpipe.engine_order(self.engine), min_step=1e-4)
+        return flowpipe.prove(policy, settings=st, max_seconds=seconds, workers=self.workers,
+                              parts=self.parts)
