@@ -153,11 +153,12 @@ def simulate_tube(policy: Policy, rng: np.random.Generator, traces: int = 400,
     left = None
     every = max(1, steps // 200)
     for k in range(steps):
-        k1 = f(Z)
-        k2 = f(Z + dt / 2 * k1)
-        k3 = f(Z + dt / 2 * k2)
-        k4 = f(Z + dt * k3)
-        Z = Z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        with np.errstate(over="ignore", invalid="ignore"):  # a diverging trace: below
+            k1 = f(Z)
+            k2 = f(Z + dt / 2 * k1)
+            k3 = f(Z + dt / 2 * k2)
+            k4 = f(Z + dt * k3)
+            Z = Z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         if not np.all(np.isfinite(Z)):
             bad = int(np.flatnonzero(~np.all(np.isfinite(Z), 1))[0])
             left = (X0[bad], (k + 1) * dt, Z[bad])

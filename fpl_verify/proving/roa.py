@@ -347,10 +347,11 @@ def simulate_from_initial(policy: Policy, rng: np.random.Generator, count: int =
                    I.sample(rng, count)])
     out = [Z]
     for _ in range(int(math.ceil(problem.horizon / dt))):
-        k1 = f(Z)
-        k2 = f(Z + dt / 2 * k1)
-        k3 = f(Z + dt / 2 * k2)
-        Z = Z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + f(Z + dt * k3))
+        with np.errstate(over="ignore", invalid="ignore"):  # diverging traces: inf below
+            k1 = f(Z)
+            k2 = f(Z + dt / 2 * k1)
+            k3 = f(Z + dt / 2 * k2)
+            Z = Z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + f(Z + dt * k3))
         out.append(Z)
     return np.nan_to_num(np.array(out), nan=np.inf)
 
