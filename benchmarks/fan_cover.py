@@ -2,12 +2,16 @@
 of attraction search, and flowpipes from a cover of I straight into G, cell by cell.
 
     nice .venv/bin/python benchmarks/fan_cover.py [--policy examples/ducted_fan.learned.policy.json]
-        [--seconds 600] [--parts 32] [--nodes 2000000] [--no-omega]
+        [--seconds 600] [--parts 32] [--nodes 2000000] [--no-omega] [--abstract]
 
 Prints: the equilibrium, the raw inputs' gradients there and the distance at which each
 input reaches its bound; find_roa's outcome; then, for each of the ``parts`` cells of I,
 the fraction of its volume whose flowpipes entered G within T (compiled taylor3 engine),
-and why the rest did not. Figures: benchmarks/results/ducted_fan_cover.md.
+and why the rest did not. ``--abstract``: what the learning loop would do with the
+unproven cells (the verifier's abstract counterexamples, ``learn --verifier composite``): the
+MPC demonstrator at each cell's centre, and whether the policy lies in U_lambda there (no
+witness: nothing for the learner) or not (a witness: a new constraint).
+Figures: benchmarks/results/ducted_fan_cover.md.
 """
 
 from __future__ import annotations
@@ -58,6 +62,8 @@ def main() -> None:
     ap.add_argument("--parts", type=int, default=32)
     ap.add_argument("--nodes", type=int, default=2_000_000)
     ap.add_argument("--no-omega", action="store_true", help="skip the Omega search")
+    ap.add_argument("--abstract", action="store_true",
+                    help="ask the demonstrator at the unproven cells' centres")
     args = ap.parse_args()
     policy = load_policy(args.policy)
     pr = policy.problem
@@ -85,6 +91,24 @@ def main() -> None:
     print(collections.Counter(c.why.split(" at t")[0] for c in res if not c.reached))
     print("steps (smooth, first-order, chord-Taylor):",
           np.sum([c.kinds for c in res], axis=0).tolist())
+    if args.abstract:
+        abstract_counterexamples(policy, [c for c in res if not c.reached])
+
+
+def abstract_counterexamples(policy, cells) -> None:
+    """The loop's witness search (fpl_verify.loop.find_witness) at each cell's centre."""
+    from fpl_verify.demonstrator import Demonstrator
+    from fpl_verify.loop import find_witness
+
+    found = 0
+    with Demonstrator(policy.problem, lam=policy.problem.learning.lam) as dem:
+        for c in cells:
+            x = 0.5 * (np.asarray(c.lo) + np.asarray(c.hi))
+            d, note = find_witness(policy, dem, x[None, :])
+            found += d is not None
+            print(f"centre {np.array2string(x, precision=3)}: {note}")
+    print(f"{found} of {len(cells)} unproven cells' centres are witnesses (pi(x) not in "
+          "U_lambda(x)); the others give the learner nothing new")
 
 
 if __name__ == "__main__":
