@@ -20,6 +20,17 @@ needs about 1000 iterations at K = 78.) cvxpy is skipped at K = 136 unless
 --loop     a cutting-plane run of fpl_verify.learner.Learner (a cut through each
            candidate plus two looser rows per iteration, Delta 100, delta 1e-4)
            and its seconds per candidate.
+--replay CHECKPOINT --cars L --basis linear|affine [--last N]
+           the learner's MVEs of a real learning run (the car, a checkpoint written
+           by learn(checkpoint=...)): Theta from the samples (relaxation level 0) is
+           grown one sample at a time over the last N samples; each step times the
+           Learner's MVE (warm: its working set starts from the rows near the last
+           MVE) against a cold mve_native on the same rows (the working set from the
+           rows nearest the start point), and prints both, their ratio, the warm
+           rows, and the distance of the centres in units of the cold ellipsoid.
+           --against FILE: the cold solver is the mve.py in FILE (e.g. main's, from
+           `git show main:fpl_verify/mve.py > /tmp/mve_main.py`) with the learner's
+           fallbacks of that version (all rows when the working set fails).
 """
 
 from __future__ import annotations
@@ -70,7 +81,14 @@ def main() -> int:
     ap.add_argument("--loop", action="store_true", help="a Learner cutting-plane run")
     ap.add_argument("--eps", type=float, default=1e-9, help="SCS eps_abs = eps_rel")
     ap.add_argument("--sizes", type=int, nargs="+", default=[10, 36, 78, 136], help="K values")
+    ap.add_argument("--replay", metavar="CHECKPOINT", help="a learning run's checkpoint")
+    ap.add_argument("--cars", type=int, default=4)
+    ap.add_argument("--basis", choices=("linear", "affine"), default="linear")
+    ap.add_argument("--last", type=int, default=5, help="--replay: samples replayed")
+    ap.add_argument("--against", metavar="FILE", help="--replay: an mve.py for the cold solver")
     args = ap.parse_args()
+    if args.replay:
+        return replay(args)
 
     print(f"SCS eps {args.eps:g}")
     print("K     rows  cheb_s  native_s  it   cvxpy_s   it_scs  logdet_native      "
@@ -131,6 +149,76 @@ def main() -> int:
             print(f"K={K:<4} {len(secs)} candidates, {L.rows} rows at the end: "
                   f"median {statistics.median(secs):.3f} s, max {max(secs):.3f} s, "
                   f"total {sum(secs):.1f} s", flush=True)
+    return 0
+
+
+def replay(args) -> int:
+    import json
+
+    sys.path.insert(0, str(ROOT / "examples"))
+    import car
+
+    from fpl_verify.basis import Basis
+    from fpl_verify.learner import sample_constraints
+    from fpl_verify.loop import compatibility_rows
+
+    cold_mve = mve_native
+    if args.against:
+        import importlib.util
+
+        spec = importlib.util.spec_from_file_location("fpl_verify._mve_against", args.against)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module  # its dataclasses look their module up
+        spec.loader.exec_module(module)
+
+        def cold_mve(G, h, *, x0, keep):  # the learner's first two attempts of that version
+            try:
+                return module.mve_native(G, h, x0=x0, keep=keep)
+            except module.SolverFailure:
+                return module.mve_native(G, h, x0=x0, full_rows=G.shape[0])
+
+    problem = car.make_problem(args.cars)
+    basis = Basis.affine(problem) if args.basis == "affine" else Basis.linear(problem)
+    m = problem.m
+    samples = json.loads(Path(args.replay).read_text())["samples"]
+    learner = Learner(m * basis.size, theta_bound=problem.learning.theta_bound,
+                      min_radius=problem.learning.min_radius)
+
+    def add(s) -> None:
+        A, b = compatibility_rows(np.array(s["A"]), np.array(s["b"]), m,
+                                  u_star=np.array(s["u_star"]))
+        learner.add(*sample_constraints(A, b, basis.block_features(np.array(s["x"]), m)))
+
+    first = max(1, len(samples) - args.last)
+    for s in samples[:first]:
+        add(s)
+    learner.candidate()
+    print(f"{len(samples)} samples, K = {learner.K}; replaying samples {first + 1}..{len(samples)}")
+    print("samples  rows   warm_s  warm_rows  cold_s  cold_rows  cold/warm  centre_dist  "
+          "logdet_diff")
+    warm_total = cold_total = 0.0
+    for j in range(first, len(samples)):
+        add(samples[j])
+        try:
+            t0 = time.perf_counter()
+            c = learner.candidate()
+            t_warm = time.perf_counter() - t0
+        except NoCandidate as exc:
+            print(f"{j + 1:7d}  no candidate ({exc})")
+            break
+        G, h = learner.constraints()
+        centre, _ = chebyshev(G, h)
+        t0 = time.perf_counter()
+        cold = cold_mve(G, h, x0=centre, keep=np.arange(2 * learner.K))
+        t_cold = time.perf_counter() - t0 + (t_warm - c.ellipsoid.seconds)  # + the same LP
+        warm_total += t_warm
+        cold_total += t_cold
+        print(f"{j + 1:7d}  {G.shape[0]:5d}  {t_warm:7.2f}  {c.ellipsoid.rows_used:9d}  "
+              f"{t_cold:6.2f}  {cold.rows_used:9d}  {t_cold / t_warm:8.1f}x  "
+              f"{centre_distance(cold, c.ellipsoid):11.2e}  "
+              f"{c.ellipsoid.log_det - cold.log_det:11.2e}", flush=True)
+    print(f"total: warm {warm_total:.1f} s, cold {cold_total:.1f} s, "
+          f"ratio {cold_total / max(warm_total, 1e-9):.1f}x")
     return 0
 
 

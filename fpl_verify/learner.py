@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from .errors import EXIT_INCONCLUSIVE, BadInput, FplError, SolverFailure
 from .mve import Ellipsoid, chebyshev, mve_cvxpy, mve_native
@@ -36,6 +37,9 @@ __all__ = [
 ]
 
 _METHODS = ("native", "cvxpy", "cvxpy-SCS", "cvxpy-CLARABEL")
+# A warm MVE starts its working set from the rows within this fraction of the last
+# MVE's half-width along the row's normal (benchmarks/mve.py --warm measures it).
+WARM_MARGIN = 0.1
 
 
 @dataclass(frozen=True, eq=False)
@@ -145,6 +149,9 @@ class Learner:
         self._labels: list[tuple[object, int, int]] = []
         self._rows = 0
         self._cached: Candidate | None = None
+        # the last MVE and the number of rows (box included) it was computed for: the
+        # next MVE starts its working set from the rows near it (see _warm_rows)
+        self._last: tuple[Ellipsoid, int] | None = None
 
     # ------------------------------------------------------------ the data
 
@@ -206,6 +213,8 @@ class Learner:
         if center is None or not radius >= self.min_radius:
             raise NoCandidate(radius, self._rows, self.min_radius)
         ell = self._mve(G, h, center)
+        if ell.method == "native":
+            self._last = (ell, G.shape[0])
         theta = ell.center
         # The centre lies inside the ellipsoid, which lies inside Theta_i: check it.
         norms = np.linalg.norm(G, axis=1)
@@ -226,12 +235,31 @@ class Learner:
         )
         return self._cached
 
+    def _warm_rows(self, G, h) -> np.ndarray | None:
+        """The rows to start the MVE's working set with: those the last MVE (of a larger
+        polytope: rows are only added) comes within WARM_MARGIN of its own size of, and
+        every row added since. None before the first MVE."""
+        if self._last is None:
+            return None
+        ell, n_old = self._last
+        old = slice(0, n_old)
+        with threadpool_limits(limits=1, user_api="blas"):  # 3-30x faster here than two
+            hw = ell.half_widths(G[old])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rel = (h[old] - G[old] @ ell.center - hw) / hw
+        near = np.flatnonzero(~(rel > WARM_MARGIN))  # nan (zero rows) kept too
+        return np.concatenate([near, np.arange(n_old, G.shape[0])])
+
     def _mve(self, G, h, center) -> Ellipsoid:
         box = np.arange(2 * self.K)
         if self.method == "native":
-            # The working-set scheme, then all rows, then without the start point and at a
-            # looser tolerance: each retry costs a fraction of a second, cvxpy minutes.
-            attempts = [dict(x0=center, keep=box),
+            # The working-set scheme (warm: from the rows near the last MVE), then cold,
+            # then all rows, then without the start point and at a looser tolerance: each
+            # retry costs a fraction of a second, cvxpy minutes.
+            warm = self._warm_rows(G, h)
+            attempts = ([dict(x0=center, keep=box, start_rows=warm)] if warm is not None
+                        else []) + [
+                        dict(x0=center, keep=box),
                         dict(x0=center, full_rows=G.shape[0]),
                         dict(full_rows=G.shape[0]),
                         dict(full_rows=G.shape[0], tol=1e-8)]

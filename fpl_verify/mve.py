@@ -63,6 +63,9 @@ _TAU = 0.99
 # First working set: the 5K rows nearest the start point (the MVE of the random
 # polytopes in benchmarks/mve.py touched 2.7K-4.5K rows).
 _WS_FACTOR = 5.0
+# A row of the working set whose margin to the working set's MVE exceeds this fraction
+# of the ellipsoid's half-width along it leaves the working set (once).
+_DROP = 0.25
 # Stop when the merit max(gap / K, residual) has not halved for this many iterations.
 _STALL = 25
 
@@ -336,8 +339,8 @@ def _ipm(A: np.ndarray, b: np.ndarray, x0: np.ndarray, tol: float, max_iter: int
         r3 = sigma * mu - y * z - (y * w) * dz
         d, Wd, w, dz = direction(r3)
         alpha = min(1.0, _TAU * max_step(Wd, w, dz))
-        if not (alpha > 0 and math.isfinite(alpha)):
-            break
+        if not (alpha > 0 and math.isfinite(alpha) and np.all(np.isfinite(d))):
+            break  # (an unbounded polytope: the direction is not finite)
 
         x = x + alpha * sla.solve_triangular(R, d, lower=False)
         s = 1.0 - As @ x
@@ -420,6 +423,7 @@ def mve_native(
     keep=None,
     full_rows: int | None = None,
     threads: int | None = 1,
+    start_rows=None,
 ) -> Ellipsoid:
     """The MVE of {x : A x <= b} (bounded, with interior): A (m, K), b (m,) -> Ellipsoid.
 
@@ -430,18 +434,31 @@ def mve_native(
     always in the working set (e.g. the box Theta_0, which keeps it bounded).
     full_rows: solve on all rows when there are at most this many (default
     max(600, 6K)); above it the exact working-set scheme of the module docstring.
+    start_rows: indices of rows (of A) to start the working set with instead of the
+    rows nearest the start point (a warm start: e.g. the rows the previous, larger
+    polytope's MVE touched and the rows added since); the answer is the same, since
+    the working set still grows until its MVE is inscribed in the whole polytope.
     threads: BLAS threads while solving (None: leave the setting alone). One thread
     is the default because it was 3-8x faster than two on the 2-core machine here
     (see benchmarks/mve.py --threads).
     Deterministic. Raises SolverFailure (no interior, unbounded, no convergence).
     """
     if threads is None:
-        return _mve_native(A, b, tol, max_iter, x0, keep, full_rows)
+        return _mve_native(A, b, tol, max_iter, x0, keep, full_rows, start_rows)
     with threadpool_limits(limits=threads, user_api="blas"):
-        return _mve_native(A, b, tol, max_iter, x0, keep, full_rows)
+        return _mve_native(A, b, tol, max_iter, x0, keep, full_rows, start_rows)
 
 
-def _mve_native(A, b, tol, max_iter, x0, keep, full_rows) -> Ellipsoid:
+def _positions(m_orig: int, index: np.ndarray, rows) -> np.ndarray:
+    """Positions among the normalised rows of the original rows ``rows`` (dropped or
+    merged rows left out)."""
+    pos = np.full(m_orig, -1)
+    pos[index] = np.arange(len(index))
+    out = pos[np.asarray(rows, int)]
+    return out[out >= 0]
+
+
+def _mve_native(A, b, tol, max_iter, x0, keep, full_rows, start_rows=None) -> Ellipsoid:
     t0 = time.perf_counter()
     A, b = _check_system(A, b)
     K = A.shape[1]
@@ -450,11 +467,9 @@ def _mve_native(A, b, tol, max_iter, x0, keep, full_rows) -> Ellipsoid:
         raise SolverFailure("MVE: the polytope is empty or unbounded")
     m = An.shape[0]
     forced = np.zeros(m, bool)
-    if keep is not None:
-        pos = np.full(A.shape[0], -1)
-        pos[index] = np.arange(m)  # rows dropped or merged into an earlier one: not forced
-        keep_idx = pos[np.asarray(keep, int)]
-        forced[keep_idx[keep_idx >= 0]] = True
+    if keep is not None:  # rows dropped or merged into an earlier one: not forced
+        forced[_positions(A.shape[0], index, keep)] = True
+    first = None if start_rows is None else _positions(A.shape[0], index, start_rows)
     if full_rows is None:
         full_rows = max(600, 6 * K)
     interior = _start(An, bn, x0)
@@ -464,7 +479,8 @@ def _mve_native(A, b, tol, max_iter, x0, keep, full_rows) -> Ellipsoid:
     failure = None
     for start in (analytic_centre(An, bn, interior), interior):
         try:
-            out, E, work, iterations = _solve(An, bn, start, forced, full_rows, tol, max_iter)
+            out, E, work, iterations = _solve(An, bn, start, forced, full_rows, tol, max_iter,
+                                              first)
             break
         except SolverFailure as exc:
             failure = failure or exc
@@ -488,11 +504,16 @@ def _mve_native(A, b, tol, max_iter, x0, keep, full_rows) -> Ellipsoid:
     )
 
 
-def _solve(An, bn, start, forced, full_rows, tol, max_iter):
-    """The working-set loop (module docstring) from the strictly interior start."""
+def _solve(An, bn, start, forced, full_rows, tol, max_iter, first=None):
+    """The working-set loop (module docstring) from the strictly interior start;
+    ``first``: the rows of the first working set (with the forced ones), if given."""
     m, K = An.shape
     if m <= full_rows:
         work = np.arange(m)
+    elif first is not None:
+        chosen = forced.copy()
+        chosen[first] = True
+        work = np.flatnonzero(chosen)
     else:
         n0 = min(m, max(int(_WS_FACTOR * K), full_rows // 2))
         # Rank rows by how close they come in the metric of the Dikin ellipsoid at the
@@ -503,6 +524,8 @@ def _solve(An, bn, start, forced, full_rows, tol, max_iter):
         chosen[order[: max(0, n0 - int(forced.sum()))]] = True
         work = np.flatnonzero(chosen)
     iterations = 0
+    sticky = forced.copy()  # rows never dropped again: forced, or dropped once and re-added
+    was_dropped = np.zeros(m, bool)
     for _round in range(50):
         out = _ipm(An[work], bn[work], start, tol, max_iter)
         iterations += out.iterations
@@ -516,13 +539,21 @@ def _solve(An, bn, start, forced, full_rows, tol, max_iter):
             return out, E, work, iterations
         hw = np.linalg.norm(An @ E, axis=1)
         excess = (hw - (bn - An @ out.x)) / hw  # > 0: the ellipsoid crosses row i
-        bad = np.flatnonzero(excess > tol)
-        bad = bad[~np.isin(bad, work)]
+        in_work = np.zeros(m, bool)
+        in_work[work] = True
+        bad = np.flatnonzero((excess > tol) & ~in_work)
         if len(bad) == 0:
             return out, E, work, iterations
-        # The most violated rows first, at most max(K, |work|) per round.
-        bad = bad[np.argsort(-excess[bad], kind="stable")][: max(K, len(work))]
-        work = np.union1d(work, bad)
+        # The most violated rows first, at most max(K / 2, |work| / 4) per round; rows of
+        # the working set the ellipsoid stays far from (margin over _DROP of its
+        # half-width) leave it, once: a row that comes back stays.
+        bad = bad[np.argsort(-excess[bad], kind="stable")][: max(K // 2, len(work) // 4)]
+        sticky[bad[was_dropped[bad]]] = True
+        far = in_work & ~sticky & (excess < -_DROP)
+        was_dropped |= far
+        in_work &= ~far
+        in_work[bad] = True
+        work = np.flatnonzero(in_work)
     raise SolverFailure("MVE: the working set did not settle")
 
 

@@ -138,6 +138,48 @@ def test_working_set_gives_the_full_solution():
     assert ws.margins(*unit_rows(A, b)).min() >= -1e-12
 
 
+@pytest.mark.parametrize("first", ["box", "far", "touching"])
+def test_any_first_working_set_gives_the_full_solution(first):
+    # start_rows only chooses where the working set starts (rows may leave it and come
+    # back): from the box alone, from the rows farthest from the MVE, or from the rows it
+    # touches, the answer is the full-system optimum.
+    A, b = random_polytope(6, 600, 11)
+    full = mve_native(A, b, full_rows=10_000)
+    margins = full.margins(*unit_rows(A, b))
+    rows = {"box": np.arange(12), "far": np.argsort(-margins)[:60],
+            "touching": np.flatnonzero(margins < 1e-6)}[first]
+    ws = mve_native(A, b, full_rows=40, keep=np.arange(12), start_rows=rows)
+    assert ws.rows_used < A.shape[0] // 2
+    assert ws.log_det == pytest.approx(full.log_det, abs=1e-8)
+    assert centre_distance(full, ws) < 1e-7
+    assert ws.margins(*unit_rows(A, b)).min() >= -1e-12
+
+
+def test_learner_warm_mves_match_cold_ones(monkeypatch):
+    # The Learner starts each MVE's working set from the rows near its last MVE (and the
+    # new rows): cuts through the centre and looser rows, as in the loop; every warm
+    # centre must be the cold full-system MVE's centre.
+    import fpl_verify.mve as mve_module
+
+    K = 8
+    monkeypatch.setattr(mve_module, "_WS_FACTOR", 2.0)
+    rng = np.random.default_rng(12)
+    L = Learner(K, theta_bound=10.0, min_radius=1e-6)
+    A, b = random_polytope(K, 400, 12)
+    L.add(A[2 * K:], b[2 * K:] * 10.0)
+    warm_used = []
+    for _ in range(8):
+        c = L.candidate()
+        G, h = L.constraints()
+        full = mve_native(G, h, full_rows=10**6)
+        assert centre_distance(full, c.ellipsoid) < 1e-6
+        assert c.log_volume == pytest.approx(full.log_det, abs=1e-7)
+        warm_used.append(c.ellipsoid.rows_used)
+        g = rng.normal(size=(60, K))
+        L.add(g, g @ c.theta + np.concatenate([[0.0], rng.uniform(0.1, 3.0, 59)]))
+    assert L._last is not None and max(warm_used[1:]) < G.shape[0]
+
+
 def test_row_scaling_duplicates_and_zero_rows_change_nothing():
     A, b = random_polytope(5, 25, 9)
     base = mve_native(A, b)
