@@ -36,7 +36,10 @@ SUCCESS, FAIL, BUDGET = "SUCCESS", "FAIL", "BUDGET"
 BLOCK_ROWS = ("fallback", "always", "never", "adaptive")  # learn(block_rows=...)
 # learn's relaxation levels of a sample's rows on theta, loosest last (see learn)
 RELAXATION = ("as demonstrated", "the joint decrease row where a sample has block rows",
-              "every input relaxed at the bound its decrease rows prefer")
+              "every input relaxed at the bound its decrease rows prefer",
+              "as level 2, the decrease rows at lambda * WEAK_LAMBDA")
+# The loosest level's lambda, as a fraction of the demonstrator's (see weaker_decrease)
+WEAK_LAMBDA = 0.1
 CHECKPOINT_FORMAT = "fpl-verify/checkpoint/1"
 
 
@@ -242,6 +245,27 @@ def compatibility_rows(A: np.ndarray, b: np.ndarray, m: int, *, u_star: np.ndarr
     return np.array(rows), np.array(rhs)
 
 
+def weaker_decrease(A: np.ndarray, b: np.ndarray, u_star: np.ndarray, m: int, lam: float,
+                    lam_new: float) -> tuple[np.ndarray, np.ndarray]:
+    """U_lambda(x)'s rows (k decrease rows, then the 2m box rows) with lambda_new for lambda.
+
+    A decrease row of eq. (U-extraction) is a.u <= lambda vdot - c with vdot = c + a.u* < 0
+    (scaled by a positive factor), so its slack at u* is b - a.u* = (1 - lambda)(-vdot)
+    and the row at lambda_new has b' = a.u* + (1 - lambda_new) / (1 - lambda) (b - a.u*):
+    the row's own normal, its slack at u* scaled. For 0 < lambda_new < lambda < 1 it
+    contains the row at lambda (a weaker demonstration) and still implies gradV*.F(x, u)
+    <= lambda_new vdot < 0: every u in it decreases V* (the block rows likewise, each with
+    its block's own vdot_k, when the demonstrator's blocks use the same lambda).
+    """
+    if not (0 < lam_new <= lam < 1):
+        raise ValueError(f"need 0 < lambda_new <= lambda < 1, got {lam_new} and {lam}")
+    A, b = np.asarray(A, float), np.array(b, float)
+    k = len(A) - 2 * m
+    au = A[:k] @ np.asarray(u_star, float)
+    b[:k] = au + (1.0 - lam_new) / (1.0 - lam) * (b[:k] - au)
+    return A, b
+
+
 # --- witness generation ----------------------------------------------------------------
 
 
@@ -252,12 +276,15 @@ def trace_at_step(states: np.ndarray, trace_step: float, step: float) -> np.ndar
 
 
 def find_witness(policy: Policy, demonstrator, states: np.ndarray, *,
-                 max_queries: int = 200, split: bool | None = None) -> tuple[object | None, str]:
+                 max_queries: int = 200, split: bool | None = None,
+                 rows: Callable | None = None) -> tuple[object | None, str]:
     """The first state along ``states`` where pi(x) is not in U_lambda(x) (paper, witness
     state generation). Returns (Demonstration or None, note). States inside G and states
     where the demonstrator fails (solve failure, or D2 violated) are skipped and counted.
     ``split``: ask for one decrease row per independent block (True), the joint row
-    (False), or the demonstrator's default (None)."""
+    (False), or the demonstrator's default (None). ``rows``: Demonstration -> (A, b), the
+    set pi(x) is tested against instead of the demonstration's own (learn's loosest
+    relaxation level tests against the rows it adds)."""
     ask = {} if split is None else {"split": split}
     problem = policy.problem
     goal = problem.goal_set
@@ -279,7 +306,12 @@ def find_witness(policy: Policy, demonstrator, states: np.ndarray, *,
             last_failure = str(exc)
             continue
         u = policy(x[None, :])[0]
-        if not d.contains(u):
+        if rows is None:
+            outside = not d.contains(u)
+        else:
+            A_w, b_w = rows(d)
+            outside = not bool(np.all(A_w @ u <= b_w + 1e-9))  # Demonstration.contains's tol
+        if outside:
             return d, f"witness at step {k} of the trace"
     note = f"no witness on the trace ({asked} states asked, {skipped_goal} in G"
     if failures:
@@ -413,7 +445,11 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     rather than FAIL at once. Each level's rows on theta contain the level before's and
     still imply sat_U(pi(x_j)) in U_lambda(x_j) (Theorem 1), so every candidate is still
     compatible with every demonstration, and a witness still cuts off the candidate
-    (Theorem 2); FAIL then means no candidate even at the loosest level.
+    (Theorem 2); FAIL then means no candidate even at the loosest level. The loosest
+    level (3) asks less of each demonstration: U_lambda' with lambda' = lambda *
+    WEAK_LAMBDA (weaker_decrease: V* must still decrease along sat(pi(x_j))), and its
+    witnesses are states where the candidate leaves U_lambda', so that they cut it off.
+    A run that never empties Theta is the same run at every setting of ``escalate``.
     """
     if block_rows not in BLOCK_ROWS:
         raise BadInput(f"block_rows must be one of {', '.join(BLOCK_ROWS)}, not {block_rows!r}")
@@ -422,6 +458,9 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     retry_split = blocks and block_rows == "fallback"
     keep_joint = blocks and block_rows in ("fallback", "adaptive", "always")
     level = 0  # index into RELAXATION
+    lam = float(getattr(demonstrator, "lam", problem.learning.lam))
+    # the loosest level needs one lambda for every decrease row (see weaker_decrease)
+    weak_ok = 0 < lam < 1 and float(getattr(demonstrator, "block_lam", lam)) == lam
     from .learner import Learner, NoCandidate, sample_constraints
 
     say = report or (lambda _msg: None)
@@ -445,11 +484,27 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
         samples = initial_samples(problem, demonstrator, rng, first_split, keep_joint)
         seconds_initial = time.perf_counter() - t0
         say(f"initial MPC trace: {len(samples)} demonstrations")
+    def level_rows(A, b, joint, u_star) -> tuple[np.ndarray, np.ndarray]:
+        """A sample's U rows at the current level (before the saturation relaxation)."""
+        A, b = (joint or (A, b)) if level >= 1 else (A, b)
+        if level >= 3:
+            return weaker_decrease(np.array(A), np.array(b), np.array(u_star), m, lam,
+                                   lam * WEAK_LAMBDA)
+        return np.array(A), np.array(b)
+
     def add(s: Sample) -> None:
-        A, b = (s.joint or (s.A, s.b)) if level >= 1 else (s.A, s.b)
-        A, b = compatibility_rows(np.array(A), np.array(b), m, u_star=np.array(s.u_star),
+        A, b = level_rows(s.A, s.b, s.joint, s.u_star)
+        A, b = compatibility_rows(A, b, m, u_star=np.array(s.u_star),
                                   relax="preferred" if level >= 2 else "bound")
         learner.add(*sample_constraints(A, b, basis.block_features(np.array(s.x), m)))
+
+    def witness_rows():
+        """find_witness's rows=: at level 3 the witness must leave the weakened set (so
+        that the rows it adds cut the candidate off, Theorem 2)."""
+        if level < 3:
+            return None
+        return lambda d: level_rows(d.A, d.b, demonstrator.joint_rows(d) if keep_joint else None,
+                                    d.u_star)
 
     for s in samples:
         add(s)
@@ -485,7 +540,8 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
             cand = learner.candidate()
         except NoCandidate as exc:
             up = [k for k in range(level + 1, len(RELAXATION))
-                  if k != 1 or any(s.joint is not None for s in samples)]
+                  if (k != 1 or any(s.joint is not None for s in samples))
+                  and (k != 3 or weak_ok)]
             if escalate and up:
                 radius = f"{exc.radius:.3g}" if math.isfinite(exc.radius) else "empty"
                 say(f"no candidate at relaxation level {level} ({RELAXATION[level]}; Chebyshev "
@@ -534,7 +590,8 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
             splits = [first_split] + ([True] if retry_split else [])
             for split in splits:  # joint rows first; then per block (see block_rows)
                 for walk in walks:
-                    witness, note = find_witness(policy, demonstrator, walk, split=split)
+                    witness, note = find_witness(policy, demonstrator, walk, split=split,
+                                                 rows=witness_rows())
                     if witness is not None:
                         break
                 if witness is not None:

@@ -379,8 +379,10 @@ def analytic_centre(A, b, x0, *, max_iter: int = 100, tol: float = 1e-8) -> np.n
     for _ in range(max_iter):
         As = A / s[:, None]
         g = As.sum(axis=0)
-        # Newton step dx = -(As'As)^{-1} g by least squares (As dx ~ -1), stable when flat.
-        dx = np.linalg.lstsq(As, -np.ones(len(s)), rcond=None)[0]
+        # Newton step dx = -(As'As)^{-1} g with As'As = R'R from the R of a QR of As
+        # (stable when flat; faster than numpy's SVD-based lstsq).
+        R = np.linalg.qr(As, mode="r")
+        dx = -sla.solve_triangular(R, sla.solve_triangular(R, g, trans="T"))
         lam2 = float(-g @ dx)  # Newton decrement squared
         if lam2 <= tol:
             break
