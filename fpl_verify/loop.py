@@ -36,10 +36,7 @@ SUCCESS, FAIL, BUDGET = "SUCCESS", "FAIL", "BUDGET"
 BLOCK_ROWS = ("fallback", "always", "never", "adaptive")  # learn(block_rows=...)
 # learn's relaxation levels of a sample's rows on theta, loosest last (see learn)
 RELAXATION = ("as demonstrated", "the joint decrease row where a sample has block rows",
-              "every input relaxed at the bound its decrease rows prefer",
-              "as level 2, the decrease rows at lambda * WEAK_LAMBDA")
-# The loosest level's lambda, as a fraction of the demonstrator's (see weaker_decrease)
-WEAK_LAMBDA = 0.1
+              "every input relaxed at the bound its decrease rows prefer")
 CHECKPOINT_FORMAT = "fpl-verify/checkpoint/1"
 
 
@@ -245,27 +242,6 @@ def compatibility_rows(A: np.ndarray, b: np.ndarray, m: int, *, u_star: np.ndarr
     return np.array(rows), np.array(rhs)
 
 
-def weaker_decrease(A: np.ndarray, b: np.ndarray, u_star: np.ndarray, m: int, lam: float,
-                    lam_new: float) -> tuple[np.ndarray, np.ndarray]:
-    """U_lambda(x)'s rows (k decrease rows, then the 2m box rows) with lambda_new for lambda.
-
-    A decrease row of eq. (U-extraction) is a.u <= lambda vdot - c with vdot = c + a.u* < 0
-    (scaled by a positive factor), so its slack at u* is b - a.u* = (1 - lambda)(-vdot)
-    and the row at lambda_new has b' = a.u* + (1 - lambda_new) / (1 - lambda) (b - a.u*):
-    the row's own normal, its slack at u* scaled. For 0 < lambda_new < lambda < 1 it
-    contains the row at lambda (a weaker demonstration) and still implies gradV*.F(x, u)
-    <= lambda_new vdot < 0: every u in it decreases V* (the block rows likewise, each with
-    its block's own vdot_k, when the demonstrator's blocks use the same lambda).
-    """
-    if not (0 < lam_new <= lam < 1):
-        raise ValueError(f"need 0 < lambda_new <= lambda < 1, got {lam_new} and {lam}")
-    A, b = np.asarray(A, float), np.array(b, float)
-    k = len(A) - 2 * m
-    au = A[:k] @ np.asarray(u_star, float)
-    b[:k] = au + (1.0 - lam_new) / (1.0 - lam) * (b[:k] - au)
-    return A, b
-
-
 # --- witness generation ----------------------------------------------------------------
 
 
@@ -276,15 +252,12 @@ def trace_at_step(states: np.ndarray, trace_step: float, step: float) -> np.ndar
 
 
 def find_witness(policy: Policy, demonstrator, states: np.ndarray, *,
-                 max_queries: int = 200, split: bool | None = None,
-                 rows: Callable | None = None) -> tuple[object | None, str]:
+                 max_queries: int = 200, split: bool | None = None) -> tuple[object | None, str]:
     """The first state along ``states`` where pi(x) is not in U_lambda(x) (paper, witness
     state generation). Returns (Demonstration or None, note). States inside G and states
     where the demonstrator fails (solve failure, or D2 violated) are skipped and counted.
     ``split``: ask for one decrease row per independent block (True), the joint row
-    (False), or the demonstrator's default (None). ``rows``: Demonstration -> (A, b), the
-    set pi(x) is tested against instead of the demonstration's own (learn's loosest
-    relaxation level tests against the rows it adds)."""
+    (False), or the demonstrator's default (None)."""
     ask = {} if split is None else {"split": split}
     problem = policy.problem
     goal = problem.goal_set
@@ -306,12 +279,7 @@ def find_witness(policy: Policy, demonstrator, states: np.ndarray, *,
             last_failure = str(exc)
             continue
         u = policy(x[None, :])[0]
-        if rows is None:
-            outside = not d.contains(u)
-        else:
-            A_w, b_w = rows(d)
-            outside = not bool(np.all(A_w @ u <= b_w + 1e-9))  # Demonstration.contains's tol
-        if outside:
+        if not d.contains(u):
             return d, f"witness at step {k} of the trace"
     note = f"no witness on the trace ({asked} states asked, {skipped_goal} in G"
     if failures:
@@ -354,7 +322,8 @@ def _basis_key(basis: Basis) -> dict:
 
 
 def save_checkpoint(path: Path, *, problem, basis: Basis, seed: int, samples: Sequence[Sample],
-                    iterations: Sequence[IterationStats], settings: dict, level: int = 0) -> None:
+                    iterations: Sequence[IterationStats], settings: dict, level: int = 0,
+                    restart_base: int | None = None) -> None:
     write_json_atomic(path, {
         "format": CHECKPOINT_FORMAT,
         "problem_sha256": _problem_hash(problem),
@@ -363,6 +332,7 @@ def save_checkpoint(path: Path, *, problem, basis: Basis, seed: int, samples: Se
         "settings": settings,
         "samples": [asdict(s) for s in samples],
         "relaxation_level": level,
+        "restart_base": restart_base,
         "iterations": [asdict(s) for s in iterations],
         "provenance": provenance(),
     })
@@ -391,6 +361,11 @@ def load_checkpoint(path: Path, *, problem, basis: Basis, seed: int):
         level = d.get("relaxation_level", 0)
         if isinstance(level, bool) or level not in range(len(RELAXATION)):
             raise ValueError(f"relaxation level {level!r}")
+        restart_base = d.get("restart_base")
+        if restart_base is not None and (isinstance(restart_base, bool) or
+                                         not isinstance(restart_base, int) or
+                                         not 0 <= restart_base <= len(iterations)):
+            raise ValueError(f"restart_base {restart_base!r}")
     except (KeyError, TypeError, ValueError) as exc:
         raise BadInput(f"malformed checkpoint ({exc})", file=where, path="$.samples") from None
     n, m = problem.n, problem.m
@@ -399,7 +374,7 @@ def load_checkpoint(path: Path, *, problem, basis: Basis, seed: int):
         if len(s.x) != n or any(len(r) != m for r in s.A + joint[0]) or len(s.A) != len(s.b) \
                 or len(joint[0]) != len(joint[1]):
             raise BadInput("sample has the wrong dimensions", file=where, path=f"$.samples[{i}]")
-    return samples, iterations, level
+    return samples, iterations, level, restart_base
 
 
 # --- the loop --------------------------------------------------------------------------
@@ -438,18 +413,19 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     joint V* falls while one block runs away), again with one decrease row per block;
     "always" uses the block rows everywhere, "never" the joint row only. "adaptive" uses
     the block rows everywhere. Each sample's rows contain u* either way
-    (demonstrator.Demonstrator._decrease_rows).
+    (demonstrator.Demonstrator._decrease_rows). With "fallback" and ``escalate``, a run
+    whose joint rows leave no candidate even at the loosest level starts again from a
+    new initial trace with the block rows everywhere ("adaptive"; its iterations are
+    counted after the failed ones, which are recorded as one "no-candidate" iteration,
+    its falsifier seeds are those of a fresh run; the joint-row samples are set aside:
+    the block rows imply the joint rows, so keeping them would keep the contradiction).
 
     ``escalate``: where Theta has no candidate (its Chebyshev radius is below delta),
     rebuild it from every sample at the next relaxation level (RELAXATION) and go on,
     rather than FAIL at once. Each level's rows on theta contain the level before's and
     still imply sat_U(pi(x_j)) in U_lambda(x_j) (Theorem 1), so every candidate is still
     compatible with every demonstration, and a witness still cuts off the candidate
-    (Theorem 2); FAIL then means no candidate even at the loosest level. The loosest
-    level (3) asks less of each demonstration: U_lambda' with lambda' = lambda *
-    WEAK_LAMBDA (weaker_decrease: V* must still decrease along sat(pi(x_j))), and its
-    witnesses are states where the candidate leaves U_lambda', so that they cut it off.
-    A run that never empties Theta is the same run at every setting of ``escalate``.
+    (Theorem 2); FAIL then means no candidate even at the loosest level.
     """
     if block_rows not in BLOCK_ROWS:
         raise BadInput(f"block_rows must be one of {', '.join(BLOCK_ROWS)}, not {block_rows!r}")
@@ -458,9 +434,7 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     retry_split = blocks and block_rows == "fallback"
     keep_joint = blocks and block_rows in ("fallback", "adaptive", "always")
     level = 0  # index into RELAXATION
-    lam = float(getattr(demonstrator, "lam", problem.learning.lam))
-    # the loosest level needs one lambda for every decrease row (see weaker_decrease)
-    weak_ok = 0 < lam < 1 and float(getattr(demonstrator, "block_lam", lam)) == lam
+    restart_base: int | None = None  # iterations before the restart with block rows
     from .learner import Learner, NoCandidate, sample_constraints
 
     say = report or (lambda _msg: None)
@@ -475,8 +449,10 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     iterations: list[IterationStats] = []
     seconds_initial = 0.0
     if resume and checkpoint is not None and Path(checkpoint).exists():
-        samples, iterations, level = load_checkpoint(Path(checkpoint), problem=problem,
-                                                     basis=basis, seed=seed)
+        samples, iterations, level, restart_base = load_checkpoint(
+            Path(checkpoint), problem=problem, basis=basis, seed=seed)
+        if restart_base is not None:  # resumed after the restart: block rows everywhere
+            first_split, retry_split = True, False
         say(f"resumed from {checkpoint}: {len(samples)} samples, {len(iterations)} iterations")
     else:
         rng = np.random.default_rng(seed)
@@ -484,27 +460,11 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
         samples = initial_samples(problem, demonstrator, rng, first_split, keep_joint)
         seconds_initial = time.perf_counter() - t0
         say(f"initial MPC trace: {len(samples)} demonstrations")
-    def level_rows(A, b, joint, u_star) -> tuple[np.ndarray, np.ndarray]:
-        """A sample's U rows at the current level (before the saturation relaxation)."""
-        A, b = (joint or (A, b)) if level >= 1 else (A, b)
-        if level >= 3:
-            return weaker_decrease(np.array(A), np.array(b), np.array(u_star), m, lam,
-                                   lam * WEAK_LAMBDA)
-        return np.array(A), np.array(b)
-
     def add(s: Sample) -> None:
-        A, b = level_rows(s.A, s.b, s.joint, s.u_star)
-        A, b = compatibility_rows(A, b, m, u_star=np.array(s.u_star),
+        A, b = (s.joint or (s.A, s.b)) if level >= 1 else (s.A, s.b)
+        A, b = compatibility_rows(np.array(A), np.array(b), m, u_star=np.array(s.u_star),
                                   relax="preferred" if level >= 2 else "bound")
         learner.add(*sample_constraints(A, b, basis.block_features(np.array(s.x), m)))
-
-    def witness_rows():
-        """find_witness's rows=: at level 3 the witness must leave the weakened set (so
-        that the rows it adds cut the candidate off, Theorem 2)."""
-        if level < 3:
-            return None
-        return lambda d: level_rows(d.A, d.b, demonstrator.joint_rows(d) if keep_joint else None,
-                                    d.u_star)
 
     for s in samples:
         add(s)
@@ -513,7 +473,7 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
         if checkpoint is not None:
             save_checkpoint(Path(checkpoint), problem=problem, basis=basis, seed=seed,
                             samples=samples, iterations=iterations, settings=settings or {},
-                            level=level)
+                            level=level, restart_base=restart_base)
 
     checkpoint_now()
     template = Policy(problem, basis, np.zeros((m, K)), provenance(seed=seed, method="cegis"))
@@ -540,8 +500,7 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
             cand = learner.candidate()
         except NoCandidate as exc:
             up = [k for k in range(level + 1, len(RELAXATION))
-                  if (k != 1 or any(s.joint is not None for s in samples))
-                  and (k != 3 or weak_ok)]
+                  if k != 1 or any(s.joint is not None for s in samples)]
             if escalate and up:
                 radius = f"{exc.radius:.3g}" if math.isfinite(exc.radius) else "empty"
                 say(f"no candidate at relaxation level {level} ({RELAXATION[level]}; Chebyshev "
@@ -557,6 +516,23 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
             iterations.append(IterationStats(index, len(samples), learner.rows, radius,
                                              None, time.perf_counter() - t0, 0.0, 0.0,
                                              "no-candidate", str(exc)))
+            if escalate and retry_split and restart_base is None:
+                say(f"no candidate at relaxation level {level} ({RELAXATION[level]}) from "
+                    f"{len(samples)} samples: starting again with one decrease row per block "
+                    "everywhere (block_rows='adaptive')")
+                restart_base = len(iterations)
+                first_split, retry_split, level = True, False, 0
+                learner = new_learner()
+                t0 = time.perf_counter()
+                samples = initial_samples(problem, demonstrator, np.random.default_rng(seed),
+                                          first_split, keep_joint)
+                seconds_initial += time.perf_counter() - t0
+                for s in samples:
+                    add(s)
+                no_witness_x0.clear()
+                no_witness_notes.clear()
+                checkpoint_now()
+                continue
             checkpoint_now()
             return result(FAIL, f"no candidate: the Chebyshev radius of Theta_{index - 1} is "
                                 f"{radius:.3g} < delta = {problem.learning.min_radius:g}"
@@ -565,10 +541,12 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
                                    if level else ""))
         t_learn = time.perf_counter() - t0
         policy = template.with_theta(cand.theta)
+        run_index = index - (restart_base or 0)  # the falsifier's seeds: a fresh run's
         if takes_skip and no_witness_x0:
-            verdict = verifier(policy, seed=seed * 100_003 + index, skip=tuple(no_witness_x0))
+            verdict = verifier(policy, seed=seed * 100_003 + run_index,
+                               skip=tuple(no_witness_x0))
         else:
-            verdict = verifier(policy, seed=seed * 100_003 + index)
+            verdict = verifier(policy, seed=seed * 100_003 + run_index)
         t0 = time.perf_counter()
         if verdict.accepted:
             iterations.append(IterationStats(index, len(samples), learner.rows, cand.radius,
@@ -590,8 +568,7 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
             splits = [first_split] + ([True] if retry_split else [])
             for split in splits:  # joint rows first; then per block (see block_rows)
                 for walk in walks:
-                    witness, note = find_witness(policy, demonstrator, walk, split=split,
-                                                 rows=witness_rows())
+                    witness, note = find_witness(policy, demonstrator, walk, split=split)
                     if witness is not None:
                         break
                 if witness is not None:

@@ -183,3 +183,52 @@ def test_block_rows_that_empty_theta_escalate_to_the_joint_rows():
             assert s.joint is not None and len(s.A) == 2 + 2 * 4
             u = r.policy(np.array(s.x)[None, :])[0]
             assert np.all(np.array(s.joint[0]) @ u <= np.array(s.joint[1]) + 1e-9)
+
+
+class _ContradictoryJoint(_ContradictoryBlocks):
+    """The other way round: the joint rows at x and -x, (e_1 + e_3) . sat(u) <= -0.1 at
+    both, contradict for every linear policy at every relaxation level (sat is odd: the
+    two left sides add up to 0), while the block rows e_1 . u <= 1, e_3 . u <= 1 are met
+    by theta = 0."""
+
+    def query(self, x, split=None):
+        from types import SimpleNamespace
+
+        e = np.eye(4)
+        D, beta = (np.array([e[0], e[2]]), np.array([1.0, 1.0])) if split else \
+            (np.array([(e[0] + e[2]) / np.sqrt(2)]), np.array([-0.1]))
+        A, b = self._box(D, beta)
+        return SimpleNamespace(x=np.asarray(x, float), A=A, b=b, u_star=np.zeros(4), value=1.0)
+
+
+def test_contradictory_joint_rows_start_again_with_block_rows():
+    """block_rows="fallback" (the default): joint rows that leave no candidate at the
+    loosest level make the loop start again with block rows everywhere, from a fresh
+    initial trace and with a fresh run's falsifier seeds; "never" and escalate=False FAIL."""
+    import car
+
+    from fpl_verify.basis import Basis
+    from fpl_verify.loop import FAIL, SUCCESS, VerifierVerdict, learn
+
+    p2 = car.make_problem(2)
+    fake = _ContradictoryJoint(p2)
+    seeds = []
+
+    def accept(policy, *, seed):
+        seeds.append(seed)
+        return VerifierVerdict(True, "accepted")
+
+    for kw in (dict(block_rows="never"), dict(escalate=False)):
+        stuck = learn(p2, Basis.linear(p2), demonstrator=fake, verifier=accept, seed=3,
+                      max_iterations=5, **kw)
+        assert stuck.outcome == FAIL and "radius" in stuck.reason, kw
+    assert seeds == []
+    notes = []
+    r = learn(p2, Basis.linear(p2), demonstrator=fake, verifier=accept, seed=3,
+              max_iterations=5, report=notes.append)
+    assert r.outcome == SUCCESS, r.reason
+    assert any("starting again" in n for n in notes), notes
+    assert [s.outcome for s in r.iterations] == ["no-candidate", "accepted"]
+    assert seeds == [3 * 100_003 + 1]  # the fresh run's first seed
+    for s in r.samples:  # only the restarted run's samples, with block rows
+        assert len(s.A) == 2 + 2 * 4 and s.joint is not None

@@ -269,38 +269,3 @@ def test_no_witness_counterexamples_are_distinct_states_and_the_cause_is_named(d
     assert verifier.calls == [0, 1, 2], "each no-witness state is skipped afterwards"
     assert "3 counterexamples (distinct initial states)" in r.reason
     assert "D2" not in r.reason and "stays in U_lambda" in r.reason
-
-
-@settings(max_examples=200, deadline=None)
-@given(st.integers(1, 4), st.integers(1, 3), st.integers(0, 10_000))
-def test_weaker_decrease_is_the_demonstration_at_the_smaller_lambda(m, k, seed):
-    # learn's loosest level: each decrease row a.u <= lambda vdot - c (scaled), rebuilt
-    # from its own slack at u* with lambda' < lambda, must be exactly the row the
-    # demonstrator builds at lambda' (so every u in it still decreases V*: vdot(u) <=
-    # lambda' vdot(u*) < 0), contain the row at lambda, and keep the box rows.
-    from fpl_verify.loop import weaker_decrease
-
-    rng = np.random.default_rng(seed)
-    lo, hi = -rng.uniform(0.5, 3, m), rng.uniform(0.5, 3, m)
-    u_star = rng.uniform(lo, hi)
-    a = rng.normal(size=(k, m))
-    vdot = -rng.uniform(0.01, 5, k)  # vdot_j = c_j + a_j.u* < 0 (D2)
-    c = vdot - a @ u_star
-    lam, lam_new = rng.uniform(0.05, 0.95), None
-    lam_new = lam * rng.uniform(0.01, 1.0)
-    scale = rng.uniform(0.1, 10, k)  # the demonstrator's unit normals: any positive scale
-    rows = lambda L: (a * scale[:, None], (L * vdot - c) * scale)  # noqa: E731
-    D, beta = rows(lam)
-    A = np.vstack([D, np.eye(m), -np.eye(m)])
-    b = np.concatenate([beta, hi, -lo])
-    A2, b2 = weaker_decrease(A, b, u_star, m, lam, lam_new)
-    np.testing.assert_array_equal(A2, A)
-    np.testing.assert_allclose(b2[:k], rows(lam_new)[1], rtol=1e-9, atol=1e-9)
-    np.testing.assert_array_equal(b2[k:], b[k:])
-    U = rng.uniform(lo, hi, size=(3000, m))
-    weak = np.all(U @ A2.T <= b2 + 1e-12, axis=1)
-    strong = np.all(U @ A.T <= b + 1e-12, axis=1)
-    assert np.all(weak[strong]) and np.all(A2 @ u_star <= b2 + 1e-12)
-    assert np.all((U[weak] @ a.T + c) <= lam_new * vdot + 1e-9)
-    with pytest.raises(ValueError):
-        weaker_decrease(A, b, u_star, m, lam, min(1.0, 1.5 * lam))
