@@ -24,10 +24,12 @@ needs about 1000 iterations at K = 78.) cvxpy is skipped at K = 136 unless
            the learner's MVEs of a real learning run (the car, a checkpoint written
            by learn(checkpoint=...)): Theta from the samples (relaxation level 0) is
            grown one sample at a time over the last N samples; each step times the
-           Learner's MVE (warm: its working set starts from the rows near the last
-           MVE) against a cold mve_native on the same rows (the working set from the
-           rows nearest the start point), and prints both, their ratio, the warm
-           rows, and the distance of the centres in units of the cold ellipsoid.
+           Learner's candidate (warm: its working set starts from the rows near the
+           last MVE, its start point and radius come from the last MVE when they
+           can) against a cold Chebyshev LP + mve_native on the same rows (the
+           working set from the rows nearest the start point), and prints both,
+           their ratio, the rows of both final working sets, and the distance of
+           the centres in units of the cold ellipsoid.
            --against FILE: the cold solver is the mve.py in FILE (e.g. main's, from
            `git show main:fpl_verify/mve.py > /tmp/mve_main.py`) with the learner's
            fallbacks of that version (all rows when the working set fails).
@@ -207,10 +209,10 @@ def replay(args) -> int:
             print(f"{j + 1:7d}  no candidate ({exc})")
             break
         G, h = learner.constraints()
-        centre, _ = chebyshev(G, h)
         t0 = time.perf_counter()
+        centre, _ = chebyshev(G, h)  # the cold learner's LP, then its MVE
         cold = cold_mve(G, h, x0=centre, keep=np.arange(2 * learner.K))
-        t_cold = time.perf_counter() - t0 + (t_warm - c.ellipsoid.seconds)  # + the same LP
+        t_cold = time.perf_counter() - t0
         warm_total += t_warm
         cold_total += t_cold
         print(f"{j + 1:7d}  {G.shape[0]:5d}  {t_warm:7.2f}  {c.ellipsoid.rows_used:9d}  "

@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import linprog
 from threadpoolctl import threadpool_limits
 
 from .errors import EXIT_INCONCLUSIVE, BadInput, FplError, SolverFailure
@@ -38,7 +39,7 @@ __all__ = [
 
 _METHODS = ("native", "cvxpy", "cvxpy-SCS", "cvxpy-CLARABEL")
 # A warm MVE starts its working set from the rows within this fraction of the last
-# MVE's half-width along the row's normal (benchmarks/mve.py --warm measures it).
+# MVE's half-width along the row's normal (benchmarks/mve.py --replay measures it).
 WARM_MARGIN = 0.1
 
 
@@ -46,7 +47,9 @@ WARM_MARGIN = 0.1
 class Candidate:
     """The learner's answer for Theta_i.
 
-    theta (K,): the MVE centre; radius: the Chebyshev radius of Theta_i;
+    theta (K,): the MVE centre; radius: the Chebyshev radius of Theta_i, or a lower
+    bound of it that is at least min_radius (the MVE's smallest semi-axis) when the
+    learner could skip the Chebyshev LP (see Learner.candidate);
     log_volume: log det E of the MVE (its log volume up to the constant log of
     the unit ball's volume); seconds: time of the LP and the MVE together;
     rows: the constraints added so far (Theta_0's 2K box rows not counted);
@@ -66,6 +69,11 @@ class Candidate:
         theta = np.array(self.theta, dtype=float)
         theta.setflags(write=False)
         object.__setattr__(self, "theta", theta)
+
+
+def _inner_radius(ell: Ellipsoid) -> float:
+    """The smallest semi-axis of the ellipsoid: a ball of this radius lies in it."""
+    return float(np.linalg.svd(ell.shape, compute_uv=False).min())
 
 
 class NoCandidate(FplError):
@@ -209,10 +217,25 @@ class Learner:
             return self._cached
         t0 = time.perf_counter()
         G, h = self.constraints()
-        center, radius = chebyshev(G, h)
-        if center is None or not radius >= self.min_radius:
-            raise NoCandidate(radius, self._rows, self.min_radius)
-        ell = self._mve(G, h, center)
+        # The LP's answers, an interior point and whether a ball of radius min_radius
+        # fits, are had more cheaply after an MVE: a point of the last MVE (inside the
+        # last, larger polytope) that meets the new rows strictly, and the new MVE's
+        # smallest semi-axis (a ball that fits). The LP runs when either is missing.
+        ell = None
+        start = self._interior_from_last(G, h)
+        if start is not None:
+            try:
+                ell = self._mve(G, h, start)
+            except SolverFailure:
+                ell = None
+        # (the native MVE is shrunk to lie in Theta_i exactly; cvxpy's only to its tolerance)
+        radius = _inner_radius(ell) if ell is not None and ell.method == "native" else 0.0
+        if not radius >= self.min_radius:
+            center, radius = chebyshev(G, h)
+            if center is None or not radius >= self.min_radius:
+                raise NoCandidate(radius, self._rows, self.min_radius)
+            if ell is None:
+                ell = self._mve(G, h, center)
         if ell.method == "native":
             self._last = (ell, G.shape[0])
         theta = ell.center
@@ -234,6 +257,36 @@ class Learner:
             ellipsoid=ell,
         )
         return self._cached
+
+    def _interior_from_last(self, G, h) -> np.ndarray | None:
+        """A point strictly inside Theta_i from the last MVE {c + E s : ||s|| <= 1}, or None.
+
+        Theta_i is the last polytope cut by the rows added since, and the open ellipsoid
+        lies in the last polytope's interior, so c + E s with ||s|| < 1 meeting every new
+        row strictly is interior. A small LP in s: the largest t with (E g).s + t ||E g||
+        <= h - g.c for the new rows and |s_k| + t <= 1/sqrt(K) (a cube in the unit ball).
+        """
+        if self._last is None:
+            return None
+        ell, n_old = self._last
+        Gn, hn = G[n_old:], h[n_old:]
+        if len(Gn) == 0:
+            return np.array(ell.center)
+        EG = Gn @ ell.shape
+        norms = np.linalg.norm(EG, axis=1)
+        K = self.K
+        eye = np.eye(K)
+        A_ub = np.vstack([np.hstack([EG, norms[:, None]]),
+                          np.hstack([eye, np.ones((K, 1))]), np.hstack([-eye, np.ones((K, 1))])])
+        b_ub = np.concatenate([hn - Gn @ ell.center, np.full(2 * K, 1.0 / math.sqrt(K))])
+        cost = np.zeros(K + 1)
+        cost[-1] = -1.0
+        res = linprog(cost, A_ub=A_ub, b_ub=b_ub, bounds=[(None, None)] * K + [(0, None)],
+                      method="highs")
+        if res.status != 0 or res.x is None or not res.x[-1] > 0:
+            return None
+        x = ell.center + ell.shape @ res.x[:K]
+        return x if np.all(h - G @ x > 0) else None  # checked, not assumed
 
     def _warm_rows(self, G, h) -> np.ndarray | None:
         """The rows to start the MVE's working set with: those the last MVE (of a larger

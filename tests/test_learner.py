@@ -395,3 +395,35 @@ def test_learner_accepts_zero_rows_that_hold():
     L.add([0.0, 0.0], -1e-9)  # 0 <= -1e-9 fails: empty
     with pytest.raises(NoCandidate):
         L.candidate()
+
+
+def test_learner_skips_the_lp_only_when_its_answer_is_known(monkeypatch):
+    # After an MVE the learner finds an interior point from it and reads "a ball of
+    # radius min_radius fits" off the new MVE's smallest semi-axis, skipping the
+    # Chebyshev LP: the centres must be a cold learner's, and a polytope thinner than
+    # 2 min_radius must still FAIL (the LP decides whenever the semi-axis is too small).
+    import fpl_verify.learner as learner_module
+
+    calls = []
+    real = learner_module.chebyshev
+    monkeypatch.setattr(learner_module, "chebyshev", lambda G, h: calls.append(1) or real(G, h))
+    K = 6
+    rng = np.random.default_rng(21)
+    A, b = random_polytope(K, 30, 21)
+    warm = Learner(K, theta_bound=5.0, min_radius=1e-3)
+    warm.add(A[2 * K:], b[2 * K:])
+    for _ in range(12):
+        c = warm.candidate()
+        cold = Learner(K, theta_bound=5.0, min_radius=1e-3)
+        cold.add(*warm.constraints(include_box=False))
+        ref = cold.candidate()
+        assert centre_distance(ref.ellipsoid, c.ellipsoid) < 1e-6
+        assert 1e-3 <= c.radius <= ref.radius + 1e-12
+        g = rng.normal(size=K)
+        warm.add(g, g @ c.theta)  # a cut through the centre
+    assert len(calls) < 12 + 12  # the warm learner skipped some of its LPs
+    g = rng.normal(size=K)
+    theta = warm.candidate().theta
+    warm.add(np.vstack([g, -g]), np.array([g @ theta + 1e-4, -(g @ theta) + 1e-4]))
+    with pytest.raises(NoCandidate):
+        warm.candidate()  # a slab of width 2e-4 / |g| < 2 min_radius
