@@ -77,7 +77,9 @@ class IterationStats:
     index: int
     samples: int
     rows: int
-    radius: float  # Chebyshev radius of Theta_{i-1} (0 if it is empty)
+    # Chebyshev radius of Theta_{i-1} (0 if it is empty), or a lower bound >= delta when
+    # the learner skipped its LP (Candidate.radius)
+    radius: float
     log_volume: float | None  # log det of the MVE of Theta_{i-1}; None when there is no MVE
     seconds_learner: float
     seconds_verifier: float
