@@ -77,7 +77,9 @@ class IterationStats:
     index: int
     samples: int
     rows: int
-    radius: float  # Chebyshev radius of Theta_{i-1} (0 if it is empty)
+    # Chebyshev radius of Theta_{i-1} (0 if it is empty), or a lower bound >= delta when
+    # the learner skipped its LP (Candidate.radius)
+    radius: float
     log_volume: float | None  # log det of the MVE of Theta_{i-1}; None when there is no MVE
     seconds_learner: float
     seconds_verifier: float
@@ -322,7 +324,8 @@ def _basis_key(basis: Basis) -> dict:
 
 
 def save_checkpoint(path: Path, *, problem, basis: Basis, seed: int, samples: Sequence[Sample],
-                    iterations: Sequence[IterationStats], settings: dict, level: int = 0) -> None:
+                    iterations: Sequence[IterationStats], settings: dict, level: int = 0,
+                    restart_base: int | None = None) -> None:
     write_json_atomic(path, {
         "format": CHECKPOINT_FORMAT,
         "problem_sha256": _problem_hash(problem),
@@ -331,6 +334,7 @@ def save_checkpoint(path: Path, *, problem, basis: Basis, seed: int, samples: Se
         "settings": settings,
         "samples": [asdict(s) for s in samples],
         "relaxation_level": level,
+        "restart_base": restart_base,
         "iterations": [asdict(s) for s in iterations],
         "provenance": provenance(),
     })
@@ -359,6 +363,11 @@ def load_checkpoint(path: Path, *, problem, basis: Basis, seed: int):
         level = d.get("relaxation_level", 0)
         if isinstance(level, bool) or level not in range(len(RELAXATION)):
             raise ValueError(f"relaxation level {level!r}")
+        restart_base = d.get("restart_base")
+        if restart_base is not None and (isinstance(restart_base, bool) or
+                                         not isinstance(restart_base, int) or
+                                         not 0 <= restart_base <= len(iterations)):
+            raise ValueError(f"restart_base {restart_base!r}")
     except (KeyError, TypeError, ValueError) as exc:
         raise BadInput(f"malformed checkpoint ({exc})", file=where, path="$.samples") from None
     n, m = problem.n, problem.m
@@ -367,7 +376,7 @@ def load_checkpoint(path: Path, *, problem, basis: Basis, seed: int):
         if len(s.x) != n or any(len(r) != m for r in s.A + joint[0]) or len(s.A) != len(s.b) \
                 or len(joint[0]) != len(joint[1]):
             raise BadInput("sample has the wrong dimensions", file=where, path=f"$.samples[{i}]")
-    return samples, iterations, level
+    return samples, iterations, level, restart_base
 
 
 # --- the loop --------------------------------------------------------------------------
@@ -406,7 +415,12 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     joint V* falls while one block runs away), again with one decrease row per block;
     "always" uses the block rows everywhere, "never" the joint row only. "adaptive" uses
     the block rows everywhere. Each sample's rows contain u* either way
-    (demonstrator.Demonstrator._decrease_rows).
+    (demonstrator.Demonstrator._decrease_rows). With "fallback" and ``escalate``, a run
+    whose joint rows leave no candidate even at the loosest level starts again from a
+    new initial trace with the block rows everywhere ("adaptive"; its iterations are
+    counted after the failed ones, which are recorded as one "no-candidate" iteration,
+    its falsifier seeds are those of a fresh run; the joint-row samples are set aside:
+    the block rows imply the joint rows, so keeping them would keep the contradiction).
 
     ``escalate``: where Theta has no candidate (its Chebyshev radius is below delta),
     rebuild it from every sample at the next relaxation level (RELAXATION) and go on,
@@ -422,6 +436,7 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     retry_split = blocks and block_rows == "fallback"
     keep_joint = blocks and block_rows in ("fallback", "adaptive", "always")
     level = 0  # index into RELAXATION
+    restart_base: int | None = None  # iterations before the restart with block rows
     from .learner import Learner, NoCandidate, sample_constraints
 
     say = report or (lambda _msg: None)
@@ -436,8 +451,10 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     iterations: list[IterationStats] = []
     seconds_initial = 0.0
     if resume and checkpoint is not None and Path(checkpoint).exists():
-        samples, iterations, level = load_checkpoint(Path(checkpoint), problem=problem,
-                                                     basis=basis, seed=seed)
+        samples, iterations, level, restart_base = load_checkpoint(
+            Path(checkpoint), problem=problem, basis=basis, seed=seed)
+        if restart_base is not None:  # resumed after the restart: block rows everywhere
+            first_split, retry_split = True, False
         say(f"resumed from {checkpoint}: {len(samples)} samples, {len(iterations)} iterations")
     else:
         rng = np.random.default_rng(seed)
@@ -458,7 +475,7 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
         if checkpoint is not None:
             save_checkpoint(Path(checkpoint), problem=problem, basis=basis, seed=seed,
                             samples=samples, iterations=iterations, settings=settings or {},
-                            level=level)
+                            level=level, restart_base=restart_base)
 
     checkpoint_now()
     template = Policy(problem, basis, np.zeros((m, K)), provenance(seed=seed, method="cegis"))
@@ -501,6 +518,23 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
             iterations.append(IterationStats(index, len(samples), learner.rows, radius,
                                              None, time.perf_counter() - t0, 0.0, 0.0,
                                              "no-candidate", str(exc)))
+            if escalate and retry_split and restart_base is None:
+                say(f"no candidate at relaxation level {level} ({RELAXATION[level]}) from "
+                    f"{len(samples)} samples: starting again with one decrease row per block "
+                    "everywhere (block_rows='adaptive')")
+                restart_base = len(iterations)
+                first_split, retry_split, level = True, False, 0
+                learner = new_learner()
+                t0 = time.perf_counter()
+                samples = initial_samples(problem, demonstrator, np.random.default_rng(seed),
+                                          first_split, keep_joint)
+                seconds_initial += time.perf_counter() - t0
+                for s in samples:
+                    add(s)
+                no_witness_x0.clear()
+                no_witness_notes.clear()
+                checkpoint_now()
+                continue
             checkpoint_now()
             return result(FAIL, f"no candidate: the Chebyshev radius of Theta_{index - 1} is "
                                 f"{radius:.3g} < delta = {problem.learning.min_radius:g}"
@@ -509,10 +543,12 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
                                    if level else ""))
         t_learn = time.perf_counter() - t0
         policy = template.with_theta(cand.theta)
+        run_index = index - (restart_base or 0)  # the falsifier's seeds: a fresh run's
         if takes_skip and no_witness_x0:
-            verdict = verifier(policy, seed=seed * 100_003 + index, skip=tuple(no_witness_x0))
+            verdict = verifier(policy, seed=seed * 100_003 + run_index,
+                               skip=tuple(no_witness_x0))
         else:
-            verdict = verifier(policy, seed=seed * 100_003 + index)
+            verdict = verifier(policy, seed=seed * 100_003 + run_index)
         t0 = time.perf_counter()
         if verdict.accepted:
             iterations.append(IterationStats(index, len(samples), learner.rows, cand.radius,
