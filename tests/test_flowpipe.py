@@ -179,14 +179,21 @@ def _flow_record(policy, lo, hi, settings=None, horizon=None, target=None):
 def _assert_contains(policy, lo, hi, rows, n_points=25, seed=0, tol=1e-9):
     """DOP853 (rtol 1e-12) traces from random points and the corners of [lo, hi] lie in
     the enclosure at every step end."""
-    from fpl_verify.verifier import closed_loop_rhs
-
-    f = closed_loop_rhs(policy)
     n = len(lo)
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     rng = np.random.default_rng(seed)
     corners = np.array(np.meshgrid(*zip(lo, hi))).reshape(n, -1).T
     starts = np.vstack([corners, lo + rng.random((n_points, n)) * (hi - lo)])
+    _assert_traces_inside(policy, starts, rows, tol)
+
+
+def _assert_traces_inside(policy, starts, rows, tol=1e-9):
+    """DOP853 (rtol 1e-12) traces from ``starts`` lie in the recorded hulls ``rows`` at
+    every step end."""
+    from fpl_verify.verifier import closed_loop_rhs
+
+    f = closed_loop_rhs(policy)
+    n = starts.shape[1]
     times = rows[:, 0]
     for x0 in starts:
         sol = solve_ivp(lambda t, x: f(x[None, :])[0], (0.0, times[-1]), x0, t_eval=times,
@@ -427,6 +434,63 @@ def test_the_chord_taylor_step_holds_car_traces_from_a_straddling_set(examples_d
     _assert_contains(policy, x - r, x + r, rows, n_points=20)
 
 
+def _in_set(sets, s, xs, margin=0.0):
+    """Which points xs lie in set s ({c + B r}, r in [Rlo, Rhi] shrunk by ``margin`` of
+    its width; floating point, for tests)."""
+    r = np.linalg.solve(sets.B[s], (xs - sets.C[s]).T).T
+    pad = margin * (sets.Rhi[s] - sets.Rlo[s])
+    return np.all((r >= sets.Rlo[s] + pad) & (r <= sets.Rhi[s] - pad), axis=1)
+
+
+def test_a_normal_split_holds_the_set_halves_its_raw_range_and_its_halves_hold_traces(
+        examples_dir):
+    """The split in u2's switching-surface normal coordinate of a car set that straddles
+    u2's bound: every sampled point of the set lies in one half, each half's raw range
+    (its linear part: the car's policy is affine) is half the set's, where halving the
+    best frame direction leaves 3/4 of it or more, and DOP853 traces from points of
+    each half stay in that half's enclosures at every step end."""
+    from fpl_verify.files import load_policy
+
+    policy = load_policy(examples_dir / "car.learned.policy.json")
+    st = fp.TaylorSettings()
+    loop = fp.TaylorLoop.of(policy, st.order)
+    x = np.array([0.2, 0.1, -0.3, -0.04])
+    r = np.array([0.01, 0.01, 0.005, 0.005])
+    sets = fp.Sets.of_boxes([(x - r, x + r)], st.step)
+    n = len(x)
+    a, b = fp.split_set(loop, sets, 0, n + 1)
+    g = policy.theta[1, 1:]
+    width = [float(np.abs(g @ h.B[0]) @ (h.Rhi[0] - h.Rlo[0])) for h in (sets, a, b)]
+    assert width[1] <= 0.5 * width[0] * (1 + 1e-9) and width[2] <= 0.5 * width[0] * (1 + 1e-9)
+    k = fp.split_axis(sets, 0, np.ones(n))  # a frame split halves one share of the range
+    terms = np.abs(g) * 2 * r
+    assert terms.sum() - terms.max() / 2 >= 0.75 * width[0] * (1 - 1e-9), (k, terms)
+    rng = np.random.default_rng(3)
+    corners = np.array(np.meshgrid(*zip(x - r, x + r))).reshape(n, -1).T
+    pts = np.vstack([corners, x - r + rng.random((4000, n)) * 2 * r])
+    assert np.all(_in_set(a, 0, pts, -1e-9) | _in_set(b, 0, pts, -1e-9))  # the union
+    for half in (a, b):
+        inside = pts[_in_set(half, 0, pts, 1e-6)]  # before the flow moves the set
+        assert len(inside) >= 100
+        status, kinds, rec = fp.flow(loop, half, st, Target.box(policy.problem.goal_set),
+                                     policy.problem.domain, 1.0, may_split=[False],
+                                     record=4000)
+        rows = rec[0][~np.isnan(rec[0][:, 0])]
+        assert len(rows) >= 5, (status, kinds)
+        _assert_traces_inside(policy, inside[:15], rows)
+
+
+def test_a_normal_split_code_beyond_the_inputs_is_refused(examples_dir):
+    from fpl_verify.files import load_policy
+
+    policy = load_policy(examples_dir / "car.learned.policy.json")
+    loop = fp.TaylorLoop.of(policy, 3)
+    sets = fp.Sets.of_boxes([([0.0] * 4, [0.1] * 4)], 0.1)
+    for k in (4 + loop.m, 4 + loop.m + 7):
+        with pytest.raises(ValueError):
+            fp.split_set(loop, sets, 0, k)
+
+
 def test_taylor_settings_record_the_straddling_step():
     st = fp.TaylorSettings()
     assert st.straddle == fp.CHORD_TAYLOR
@@ -434,8 +498,11 @@ def test_taylor_settings_record_the_straddling_step():
     old = st.to_json()
     old.pop("straddle")
     old.pop("straddle_split")
+    old.pop("straddle_normal")
     assert fp.TaylorSettings.from_json(old).straddle == fp.FIRST_ORDER  # older files
+    assert fp.TaylorSettings.from_json(old).straddle_normal == 0
     for bad in ({"straddle": 2}, {"straddle": 0.5}, {"straddle": True},
+                {"straddle_normal": 2}, {"straddle_normal": 0.5},
                 {"straddle_split": -1.0}, {"straddle_split": float("nan")}):
         with pytest.raises((ValueError, TypeError)):
             fp.TaylorSettings.from_json(st.to_json() | bad)

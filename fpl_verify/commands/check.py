@@ -62,6 +62,8 @@ def configure(p) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--progress", action="store_true",
+                   help="progress on stderr even with --json")
 
 
 def _check_args(args) -> None:
@@ -94,7 +96,7 @@ def run(args) -> int:
                       reach_step=args.reach_step, reach_boxes=args.reach_boxes,
                       workers=args.workers, confirm=args.confirm, seed=args.seed,
                       certificate=args.certificate, reach_engine=args.reach_engine,
-                      progress=not (args.quiet or args.json))
+                      progress=not args.quiet and (args.progress or not args.json))
     except (SolverTimeout, InternalError) as exc:  # no verdict: exit 4, said on stdout
         if not isinstance(exc.result, api.Verdict):
             raise

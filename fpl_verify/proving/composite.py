@@ -341,7 +341,7 @@ class CompositeResult:
             d["cells"] = len(self.cover.leaves)
             d["flowpipes"] = self.cover.integrations
             d["unproven"] = [{"lo": list(lo), "hi": list(hi), "why": w}
-                             for lo, hi, w in self.cover.unproven[:100]]
+                             for lo, hi, w in self.cover.unproven[:1024]]
         return d
 
     def summary(self) -> str:

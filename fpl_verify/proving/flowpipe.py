@@ -295,7 +295,11 @@ class TaylorSettings:
     along one path; straddle: the step where an input straddles a bound (FIRST_ORDER, or
     CHORD_TAYLOR for input-affine loops; a file without it means FIRST_ORDER);
     straddle_split: in a search, a set whose own raw range straddles with a chord
-    disturbance above this fraction of the input's range splits (0: never)."""
+    disturbance above this fraction of the input's range splits (0: never);
+    straddle_normal: such a split is made in the switching surface's normal coordinate
+    (1) or along the frame direction contributing most to the raw value (0; a file
+    without it). Only the search reads the last two: a re-check takes the splits from
+    the file's split trees."""
 
     order: int = 3  # measured: benchmarks/results/reach.md (fewest leaves, fastest on duffing)
     step: float = 0.1
@@ -310,6 +314,7 @@ class TaylorSettings:
     max_splits: int = 40
     straddle: int = CHORD_TAYLOR
     straddle_split: float = 0.03
+    straddle_normal: int = 0  # 1 measured worse on the car (composite_car_cover.md)
 
     @property
     def engine(self) -> str:
@@ -322,19 +327,22 @@ class TaylorSettings:
                 "tolerance": self.tolerance,
                 "growth": self.growth, "max_steps": self.max_steps,
                 "max_splits": self.max_splits, "straddle": self.straddle,
-                "straddle_split": self.straddle_split}
+                "straddle_split": self.straddle_split, "straddle_normal": self.straddle_normal}
 
     @classmethod
     def from_json(cls, d: dict) -> TaylorSettings:
         """ValueError naming what is wrong (types and ranges; the schema checked keys).
         A file without ``straddle`` was written before the chord-Taylor step: its
         straddling steps are the first-order ones (FIRST_ORDER)."""
-        s = cls(**({"straddle": FIRST_ORDER, "straddle_split": 0.0} | dict(d)))
-        ints = ("order", "max_steps", "max_splits", "straddle")
+        s = cls(**({"straddle": FIRST_ORDER, "straddle_split": 0.0, "straddle_normal": 0}
+                   | dict(d)))
+        ints = ("order", "max_steps", "max_splits", "straddle", "straddle_normal")
         for k, v in s.to_json().items():
             if isinstance(v, bool) or not isinstance(v, (int, float)) or \
                     (k in ints and not isinstance(v, int)) or not math.isfinite(v):
                 raise ValueError(f"setting {k} = {v!r} is not a {'whole ' if k in ints else ''}number")
+        if s.straddle_normal not in (0, 1):
+            raise ValueError(f"straddle_normal {s.straddle_normal} is neither 0 nor 1")
         if s.straddle not in (FIRST_ORDER, CHORD_TAYLOR):
             raise ValueError(f"straddle {s.straddle} is neither {FIRST_ORDER} (first order) "
                              f"nor {CHORD_TAYLOR} (chord-Taylor)")
@@ -535,6 +543,35 @@ class Sets:
         return a, b
 
 
+def split_set(loop: TaylorLoop, sets: Sets, s: int, k: int) -> tuple[Sets, Sets]:
+    """The two halves of set s for split code k (a split tree's axis): k < n, along the
+    frame direction r_k (Sets.split); n <= k < n + m, in input k - n's switching-surface
+    normal coordinate: the set re-framed by the runtime's normal_frame (an enclosure of
+    the same set, any frame is sound), then halved along that coordinate. ValueError if
+    k names neither or the set cannot be split so."""
+    n = sets.C.shape[1]
+    if 0 <= k < n:
+        return sets.split(s, k)
+    j = k - n
+    if not 0 <= j < loop.m or not loop.raw_smooth:
+        raise ValueError(f"split axis {k} is neither a state index nor n + an input index")
+    from ..interval_kernel import to_nearest
+
+    rt = runtime()
+    one = sets.take([s])
+    Bn = np.empty((n, n))
+    slo = np.empty(n)
+    shi = np.empty(n)
+    with to_nearest():
+        axis = int(rt.normal_frame(loop.codes, loop.cls, loop.chs, loop.lens, loop.vends,
+                                   loop.outs, loop.gouts, j, one.C[0], one.B[0], one.Rlo[0],
+                                   one.Rhi[0], Bn, slo, shi))
+    if axis < 0:
+        raise ValueError("the set cannot be re-framed along the switching surface")
+    one.B[0], one.Rlo[0], one.Rhi[0] = Bn, slo, shi
+    return one.split(0, axis)
+
+
 def split_axis(sets: Sets, s: int, scale: np.ndarray) -> int:
     """The frame direction to split: the longest edge of the parallelepiped in the
     domain's scale."""
@@ -578,7 +615,8 @@ def flow(loop: TaylorLoop, sets: Sets, settings: TaylorSettings, target: Target,
 
         raise SolverFailure(f"reach: {exc}") from None
     try:
-        rt.flow_batch(*loop.tape_args(), int(st.straddle), float(st.straddle_split), dlo,
+        rt.flow_batch(*loop.tape_args(), int(st.straddle), float(st.straddle_split),
+                      bool(st.straddle_normal), dlo,
                       dhi, scale,
                       *_target_args(target, n),
                       float(horizon), st.step, st.kink_step, st.min_step, st.split_width,
@@ -625,36 +663,59 @@ def _preorder(node) -> list:
     return [[int(node.steps), int(node.axis)]] + _preorder(node.kids[0]) + _preorder(node.kids[1])
 
 
+CHUNK = 1024  # sets per compiled call
+BATCH = 32 * CHUNK  # sets per round of a search (its memory: about BATCH x the trees' depth)
+
+
 def search(loop: TaylorLoop, cells, settings: TaylorSettings, target: Target, domain,
            horizon: float, *, max_nodes: int = MAX_NODES, deadline: float | None = None,
-           threads=None, progress=None) -> list[CellResult]:
+           threads=None, progress=None, batch: int = BATCH) -> list[CellResult]:
     """From every cell (lo, hi) of a cover of I: flowpipes into the target, splitting a set
     where it grows too wide (and, while it is wide, where a step fails) and continuing from
-    where it is; each round is one compiled call over every live set. A cell whose set
-    fails (or the budget: ``deadline`` in time.monotonic(), ``max_nodes``) is not proved."""
+    where it is. The live sets are a stack: each round is one compiled run over at most
+    ``batch`` sets from its top (the halves of the latest splits: depth first, so the sets
+    in flight stay about ``batch`` times the tree's depth). A cell whose set fails (or the
+    budget: ``deadline`` in time.monotonic(), ``max_nodes``) is not proved."""
     import time
 
     dlo, dhi = np.array(domain.lo, float), np.array(domain.hi, float)
     scale = np.maximum(dhi - dlo, 1e-300)
+    n = len(dlo)
     roots = [_Node(i, 0, 1.0) for i in range(len(cells))]
-    live = list(roots)
-    sets = Sets.of_boxes(cells, settings.step)
+    # the stack: blocks of (nodes, their sets at the nodes' start), the top block last
+    stack = [(list(roots), Sets.of_boxes(cells, settings.step))] if cells else []
+    vol = np.array([float(np.prod(np.subtract(c[1], c[0]))) for c in cells])
+    total = float(vol.sum()) or 1.0
+    proven = 0.0  # the volume of the leaves that reached the target
     why = [""] * len(cells)
     where: list = [None] * len(cells)
     dead = np.zeros(len(cells), bool)
     steps = np.zeros((len(cells), 3), np.int64)  # per cell: smooth, first-order, chord-Taylor
     nodes = len(roots)
     rounds = 0
-    while live:
+    said = -math.inf  # when the last progress line was given
+    began = time.monotonic()
+    while stack:
         if deadline is not None and time.monotonic() > deadline:
-            for nd in live:
-                if not dead[nd.cell]:
-                    dead[nd.cell] = True
-                    why[nd.cell] = "time budget spent"
+            for live, _ in stack:
+                for nd in live:
+                    if not dead[nd.cell]:
+                        dead[nd.cell] = True
+                        why[nd.cell] = "time budget spent"
             break
+        live, sets = stack.pop()
+        keep = [s for s, nd in enumerate(live) if not dead[nd.cell]]
+        if len(keep) < len(live):
+            live, sets = [live[s] for s in keep], sets.take(keep)
+        if not live:
+            continue
+        if len(live) > batch:  # the rest stays below, as it is
+            cut = len(live) - batch
+            stack.append((live[:cut], sets.take(range(cut))))
+            live, sets = live[cut:], sets.take(range(cut, len(live)))
         may = np.array([nd.depth < settings.max_splits for nd in live])
         start = sets.take(range(len(live)))  # every live node's set at its start
-        status = np.full(len(live), HORIZON, np.int64)
+        status = np.full(len(live), -1, np.int64)  # -1: not run (the budget ran out)
         axes = np.full(len(live), -1, np.int64)
         kinds = np.zeros((len(live), 3), np.int64)
         for a in range(0, len(live), CHUNK):  # the budget is checked between chunks
@@ -672,8 +733,13 @@ def search(loop: TaylorLoop, cells, settings: TaylorSettings, target: Target, do
             code = int(status[s])
             if dead[nd.cell]:
                 continue
+            if code < 0:  # not run: back on the stack from its start
+                parts.append(start.take([s]))
+                nxt.append(nd)
+                continue
             if code == REACHED and sets.T[s] <= horizon:
                 nd.status, nd.time = REACHED, float(sets.T[s])
+                proven += nd.share * vol[nd.cell]
                 continue
             # a set that grew too wide splits where it is; one whose step failed is split
             # at its node's start (it may have been wide there already)
@@ -684,9 +750,15 @@ def search(loop: TaylorLoop, cells, settings: TaylorSettings, target: Target, do
             if splittable:
                 k = int(axes[s]) if code == SPLIT and axes[s] >= 0 else split_axis(at, s, scale)
                 try:
-                    a, b = at.split(s, k)
+                    a, b = split_set(loop, at, s, k)
                 except ValueError:
-                    splittable = False
+                    try:  # a normal split that cannot be made: the longest edge instead
+                        if k < n:
+                            raise
+                        k = split_axis(at, s, scale)
+                        a, b = at.split(s, k)
+                    except ValueError:
+                        splittable = False
             if not splittable:
                 dead[nd.cell] = True
                 text = STATUS_TEXT.get(code, "failed") if code != REACHED else "horizon"
@@ -705,13 +777,14 @@ def search(loop: TaylorLoop, cells, settings: TaylorSettings, target: Target, do
             nodes += 2
             parts += [a, b]
             nxt += list(nd.kids)
-        live = [nd for nd in nxt if not dead[nd.cell]]
-        parts = [p for p, nd in zip(parts, nxt) if not dead[nd.cell]]
-        if progress:
-            progress(f"reach: round {rounds}, {len(live)} sets in flight, {nodes} nodes")
-        if not live:
-            break
-        sets = Sets.concat(parts)
+        keep = [s for s, nd in enumerate(nxt) if not dead[nd.cell]]
+        if keep:
+            stack.append(([nxt[s] for s in keep], Sets.concat([parts[s] for s in keep])))
+        if progress and (time.monotonic() - said >= 5.0 or not stack):
+            said = time.monotonic()
+            flying = sum(len(b[0]) for b in stack)
+            progress(f"reach: round {rounds}, {proven / total:.2%} of I's volume proven, "
+                     f"{flying} sets in flight, {nodes} nodes, {said - began:.0f} s")
     out = []
     for i, root in enumerate(roots):
         _relative_steps(root, 0)
@@ -725,7 +798,6 @@ def search(loop: TaylorLoop, cells, settings: TaylorSettings, target: Target, do
     return out
 
 
-CHUNK = 1024  # sets per compiled call
 SLICE = 2000  # steps per set and compiled call in a re-check (the timeout is checked between)
 
 
@@ -833,13 +905,14 @@ def replay(loop: TaylorLoop, cells, trees, settings: TaylorSettings, target: Tar
                 continue
             if code == PAUSED and node != "L":
                 k = node[1]
-                if k >= sets.C.shape[1]:
-                    ok[cell], why[cell] = False, f"split axis {k} is not a state index"
+                if k >= sets.C.shape[1] + loop.m:
+                    ok[cell], why[cell] = False, (f"split axis {k} is neither a state index "
+                                                  "nor n + an input index")
                     continue
                 try:
-                    a, b = sets.split(s, k)
-                except ValueError:
-                    ok[cell], why[cell] = False, "a recorded split of a set too thin to split"
+                    a, b = split_set(loop, sets, s, k)
+                except ValueError as exc:
+                    ok[cell], why[cell] = False, f"a recorded split failed: {exc}"
                     continue
                 second = _subtree_end(tree, pos + 1)
                 parts += [a, b]
@@ -934,7 +1007,8 @@ def prove(policy, *, settings: TaylorSettings = TaylorSettings(), max_leaves: in
             + "] .. [" + ", ".join(f"{v:.4g}" for v in first.failed_at[1]) + "]")
         return result(reach.UNKNOWN, f"{len(bad)} of {len(res)} cells not proved: {first.why}"
                       f"{box} ({frac:.1%} of I's volume proved)", frac=frac,
-                      failures=[(c.lo, c.hi, c.why, c.failed_at) for c in bad])
+                      failures=[(c.lo, c.hi, f"{c.why} ({c.fraction:.1%} of the cell proven)",
+                                 c.failed_at) for c in bad])
     tree: list = []
     it = iter(res)
     leaves = []

@@ -538,11 +538,12 @@ def chord_taylor(codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, kb, dlo
 
 @numba.njit(**JIT)
 def straddle_axis(codes, cls, chs, lens, vends, outs, gouts, pxl, pxh, c, Bs, rlo, rhi, Ulo,
-                  Uhi, ssplit, b1l, b1h, rl, rh, fl):
+                  Uhi, ssplit, normal, b1l, b1h, rl, rh, fl):
     """Where the set itself (raw values in [pxl, pxh]) straddles a bound so widely that the chord's
     disturbance exceeds ``ssplit`` of the input's range: the frame direction that
-    contributes most to that input's raw value over the set (a search splits there; any
-    choice is sound, a re-check takes it from the file); -1 otherwise."""
+    contributes most to that input's raw value over the set, or (``normal``) n + j for
+    input j: split in the switching surface's normal coordinate (normal_frame). A search
+    splits there; any choice is sound, a re-check takes it from the file. -1 otherwise."""
     n = c.shape[0]
     worst = -1
     most = ssplit
@@ -559,6 +560,8 @@ def straddle_axis(codes, cls, chs, lens, vends, outs, gouts, pxl, pxh, c, Bs, rl
             worst = j
     if worst < 0:
         return -1
+    if normal:
+        return n + worst
     for i in range(n):
         b1l[0, i] = c[i]
         b1h[0, i] = c[i]
@@ -575,6 +578,88 @@ def straddle_axis(codes, cls, chs, lens, vends, outs, gouts, pxl, pxh, c, Bs, rl
         if w > score:
             score = w
             best = k
+    return best
+
+
+@numba.njit(**JIT)
+def normal_frame(codes, cls, chs, lens, vends, outs, gouts, j, c, B, rlo, rhi, Bn, slo, shi):
+    """The set {c + B r : r in [rlo, rhi]} in a frame one of whose coordinates is input j's
+    raw value linearised at c (the switching surface's normal coordinate), so that a split
+    there halves the raw range's linear part at once (a split along r_k halves only
+    r_k's share of it). With a = grad pi_j(c) B (midpoints; any doubles are sound) and k
+    the direction of the largest |a_k| w_k: s = N r, N = I with row k replaced by a;
+    Bn <- B N^-1 (doubles: its other columns lie in the surface's tangent plane), and
+    [slo, shi] <- an outward enclosure of inv(Bn) B [r] (inv(Bn) enclosed by the Neumann
+    series around Y = fl(inv(Bn)): ||inv(Bn) - Y|| <= ||Y|| delta / (1 - delta), delta >=
+    ||I - Y Bn||_inf), so {c + Bn s : s in [slo, shi]} holds the set. Returns k, or -1
+    (the gradient is not defined or vanishes, or Bn is too ill-conditioned)."""
+    n = c.shape[0]
+    L = codes.shape[1]
+    rl = np.empty((L, 1))
+    rh = np.empty((L, 1))
+    fl = np.empty(1, np.int64)
+    b1 = np.empty((1, n))
+    for i in range(n):
+        b1[0, i] = c[i]
+    if not run_tape(codes, cls, chs, lens, vends, 1, True, b1, b1, rl, rh, fl):
+        return -1
+    a = np.zeros(n)
+    for k in range(n):
+        for i in range(n):
+            g = gouts[1, j, i]
+            a[k] += (0.5 * rl[g, 0] + 0.5 * rh[g, 0]) * B[i, k]
+    best = -1
+    score = 0.0
+    for k in range(n):
+        w = abs(a[k]) * (rhi[k] - rlo[k])
+        if w > score:
+            score = w
+            best = k
+    if best < 0 or not (abs(a[best]) > 0.0 and abs(a[best]) < INF):
+        return -1
+    for i in range(n):
+        for k in range(n):
+            Bn[i, k] = B[i, k] / a[best] if k == best else B[i, k] - (a[k] / a[best]) * B[i, best]
+            if not abs(Bn[i, k]) < INF:
+                return -1
+    Y = np.linalg.inv(Bn)
+    delta = 0.0
+    for i in range(n):
+        row = 0.0
+        for q in range(n):
+            lo = 1.0 if i == q else 0.0
+            hi = lo
+            for k in range(n):
+                pl, ph = imul(Y[i, k], Y[i, k], Bn[k, q], Bn[k, q])
+                lo = dn(lo - ph)
+                hi = up(hi - pl)
+            row = up(row + max(abs(lo), abs(hi)))
+        delta = max(delta, row)
+    if not delta < 0.5:
+        return -1
+    norm = 0.0
+    for i in range(n):
+        row = 0.0
+        for q in range(n):
+            row = up(row + abs(Y[i, q]))
+        norm = max(norm, row)
+    if not norm < INF:
+        return -1
+    e = up(up(norm * delta) / dn(1.0 - delta))
+    Il = np.empty((n, n))
+    Ih = np.empty((n, n))
+    for i in range(n):
+        for q in range(n):
+            Il[i, q] = dn(Y[i, q] - e)
+            Ih[i, q] = up(Y[i, q] + e)
+    Bp = B.copy()
+    Ml = np.empty((n, n))
+    Mh = np.empty((n, n))
+    imatmat(Il, Ih, Bp, Bp, Ml, Mh)
+    imatvec(Ml, Mh, rlo, rhi, slo, shi)
+    for i in range(n):
+        if not finite(slo[i], shi[i]):
+            return -1
     return best
 
 
@@ -644,7 +729,7 @@ def imatmat(Al, Ah, Bl, Bh, Cl, Ch):
 
 @numba.njit(**JIT)
 def flow_one(s, codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, affine, kb, rawgrad, straddle,
-             ssplit, dlo, dhi, scale,
+             ssplit, snormal, dlo, dhi, scale,
              tkind, tlo, thi, tm, tP, tlevel, horizon, hmax, kink_h, hmin, split_w, max_w,
              split_g, tol, grow, max_steps, C, B, Rlo, Rhi, T, H, budget, may_split, status, nsteps,
              kinds, rec, axis):
@@ -754,7 +839,7 @@ def flow_one(s, codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, affine, 
                 codes, cls, chs, lens, vends, outs, gouts, rawgrad, c, Bs, rlo, rhi, xlo, xhi,
                 elo, ehi, h, False, pxl, pxh, rl, rh, fl):
             k = straddle_axis(codes, cls, chs, lens, vends, outs, gouts, pxl, pxh, c, Bs, rlo,
-                              rhi, Ulo, Uhi, ssplit, b1l, b1h, rl, rh, fl)
+                              rhi, Ulo, Uhi, ssplit, snormal, b1l, b1h, rl, rh, fl)
             if k >= 0:
                 axis[s] = k
                 code = SPLIT
@@ -1110,14 +1195,14 @@ def flow_one(s, codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, affine, 
 
 @numba.njit(parallel=True, nogil=True, error_model="numpy", cache=CACHE)
 def flow_batch(codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, affine, kb, rawgrad, straddle,
-               ssplit, dlo, dhi, scale,
+               ssplit, snormal, dlo, dhi, scale,
                tkind, tlo, thi, tm, tP, tlevel, horizon, hmax, kink_h, hmin, split_w, max_w,
                split_g, tol, grow, max_steps, C, B, Rlo, Rhi, T, H, budget, may_split, status, nsteps,
                kinds, rec, axis):
     """flow_one over every set, in parallel (numba threads)."""
     for s in numba.prange(C.shape[0]):
         flow_one(s, codes, cls, chs, lens, vends, outs, gouts, p, Ulo, Uhi, affine, kb, rawgrad, straddle,
-                 ssplit, dlo, dhi, scale,
+                 ssplit, snormal, dlo, dhi, scale,
                  tkind, tlo, thi, tm, tP, tlevel, horizon, hmax, kink_h, hmin, split_w,
                  max_w, split_g, tol, grow, max_steps, C, B, Rlo, Rhi, T, H, budget, may_split,
                  status, nsteps, kinds, rec, axis)
