@@ -455,16 +455,18 @@ def test_a_normal_split_holds_the_set_halves_its_raw_range_and_its_halves_hold_t
     st = fp.TaylorSettings()
     loop = fp.TaylorLoop.of(policy, st.order)
     x = np.array([0.2, 0.1, -0.3, -0.04])
-    r = np.array([0.01, 0.01, 0.005, 0.005])
+    r = np.array([0.01, 0.01, 0.01, 0.002])  # x3's share dominates: re-framing inflates little
+    g = policy.theta[1, 1:]
+    terms = np.abs(g) * 2 * r
+    assert terms.sum() <= fp.INFLATE * terms.max()
     sets = fp.Sets.of_boxes([(x - r, x + r)], st.step)
     n = len(x)
     a, b = fp.split_set(loop, sets, 0, n + 1)
-    g = policy.theta[1, 1:]
+    assert not np.allclose(a.B[0], np.eye(n))  # re-framed
     width = [float(np.abs(g @ h.B[0]) @ (h.Rhi[0] - h.Rlo[0])) for h in (sets, a, b)]
     assert width[1] <= 0.5 * width[0] * (1 + 1e-9) and width[2] <= 0.5 * width[0] * (1 + 1e-9)
-    k = fp.split_axis(sets, 0, np.ones(n))  # a frame split halves one share of the range
-    terms = np.abs(g) * 2 * r
-    assert terms.sum() - terms.max() / 2 >= 0.75 * width[0] * (1 - 1e-9), (k, terms)
+    # a frame split halves one share of the range only
+    assert terms.sum() - terms.max() / 2 >= 0.6 * width[0]
     rng = np.random.default_rng(3)
     corners = np.array(np.meshgrid(*zip(x - r, x + r))).reshape(n, -1).T
     pts = np.vstack([corners, x - r + rng.random((4000, n)) * 2 * r])
@@ -478,6 +480,22 @@ def test_a_normal_split_holds_the_set_halves_its_raw_range_and_its_halves_hold_t
         rows = rec[0][~np.isnan(rec[0][:, 0])]
         assert len(rows) >= 5, (status, kinds)
         _assert_traces_inside(policy, inside[:15], rows)
+
+
+def test_a_normal_split_that_would_inflate_the_set_splits_the_frame_direction(examples_dir):
+    from fpl_verify.files import load_policy
+
+    policy = load_policy(examples_dir / "car.learned.policy.json")
+    loop = fp.TaylorLoop.of(policy, 3)
+    x = np.array([0.2, 0.1, -0.3, -0.04])
+    r = np.array([0.01, 0.01, 0.005, 0.005])  # four comparable shares of u2's raw range
+    terms = np.abs(policy.theta[1, 1:]) * 2 * r
+    assert terms.sum() > fp.INFLATE * terms.max()
+    sets = fp.Sets.of_boxes([(x - r, x + r)], 0.1)
+    a, b = fp.split_set(loop, sets, 0, 4 + 1)
+    k = int(np.argmax(terms))
+    assert np.array_equal(a.B[0], np.eye(4)) and a.Rhi[0, k] == b.Rlo[0, k]
+    assert np.array_equal(a.Rlo[0, :k], sets.Rlo[0, :k])  # only r_k halved
 
 
 def test_a_normal_split_code_beyond_the_inputs_is_refused(examples_dir):

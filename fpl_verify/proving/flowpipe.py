@@ -543,6 +543,9 @@ class Sets:
         return a, b
 
 
+INFLATE = 1.5  # a normal split re-frames a set only if that grows its volume at most so
+
+
 def split_set(loop: TaylorLoop, sets: Sets, s: int, k: int) -> tuple[Sets, Sets]:
     """The two halves of set s for split code k (a split tree's axis): k < n, along the
     frame direction r_k (Sets.split); n <= k < n + m, in input k - n's switching-surface
@@ -565,9 +568,11 @@ def split_set(loop: TaylorLoop, sets: Sets, s: int, k: int) -> tuple[Sets, Sets]
     with to_nearest():
         axis = int(rt.normal_frame(loop.codes, loop.cls, loop.chs, loop.lens, loop.vends,
                                    loop.outs, loop.gouts, j, one.C[0], one.B[0], one.Rlo[0],
-                                   one.Rhi[0], Bn, slo, shi))
+                                   one.Rhi[0], INFLATE, Bn, slo, shi))
     if axis < 0:
         raise ValueError("the set cannot be re-framed along the switching surface")
+    if axis >= n:  # re-framing would inflate the set: the frame direction instead
+        return one.split(0, axis - n)
     one.B[0], one.Rlo[0], one.Rhi[0] = Bn, slo, shi
     return one.split(0, axis)
 

@@ -582,7 +582,8 @@ def straddle_axis(codes, cls, chs, lens, vends, outs, gouts, pxl, pxh, c, Bs, rl
 
 
 @numba.njit(**JIT)
-def normal_frame(codes, cls, chs, lens, vends, outs, gouts, j, c, B, rlo, rhi, Bn, slo, shi):
+def normal_frame(codes, cls, chs, lens, vends, outs, gouts, j, c, B, rlo, rhi, inflate, Bn, slo,
+                 shi):
     """The set {c + B r : r in [rlo, rhi]} in a frame one of whose coordinates is input j's
     raw value linearised at c (the switching surface's normal coordinate), so that a split
     there halves the raw range's linear part at once (a split along r_k halves only
@@ -591,8 +592,10 @@ def normal_frame(codes, cls, chs, lens, vends, outs, gouts, j, c, B, rlo, rhi, B
     Bn <- B N^-1 (doubles: its other columns lie in the surface's tangent plane), and
     [slo, shi] <- an outward enclosure of inv(Bn) B [r] (inv(Bn) enclosed by the Neumann
     series around Y = fl(inv(Bn)): ||inv(Bn) - Y|| <= ||Y|| delta / (1 - delta), delta >=
-    ||I - Y Bn||_inf), so {c + Bn s : s in [slo, shi]} holds the set. Returns k, or -1
-    (the gradient is not defined or vanishes, or Bn is too ill-conditioned)."""
+    ||I - Y Bn||_inf), so {c + Bn s : s in [slo, shi]} holds the set. Returns k; n + k
+    (not re-framed) when sum_i |a_i| w_i > inflate |a_k| w_k (the re-framed set would be
+    that many times the set's volume); -1 if the gradient is not defined or vanishes, or
+    Bn is too ill-conditioned."""
     n = c.shape[0]
     L = codes.shape[1]
     rl = np.empty((L, 1))
@@ -617,6 +620,12 @@ def normal_frame(codes, cls, chs, lens, vends, outs, gouts, j, c, B, rlo, rhi, B
             best = k
     if best < 0 or not (abs(a[best]) > 0.0 and abs(a[best]) < INF):
         return -1
+    total = 0.0
+    for k in range(n):
+        total += abs(a[k]) * (rhi[k] - rlo[k])
+    if not total <= inflate * score:
+        # the re-framed set's volume is total / score times the set's: split r_best instead
+        return n + best
     for i in range(n):
         for k in range(n):
             Bn[i, k] = B[i, k] / a[best] if k == best else B[i, k] - (a[k] / a[best]) * B[i, best]
