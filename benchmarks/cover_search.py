@@ -50,6 +50,7 @@ def main() -> None:
     ap.add_argument("--parts", type=int, default=256)
     ap.add_argument("--nodes", type=int, default=2_000_000)
     ap.add_argument("--omega", default=str(ROOT / "out" / "omega.json"))
+    ap.add_argument("--wide", action="store_true", help="breadth-first rounds (search deep=False)")
     ap.add_argument("settings", nargs="*", help="TaylorSettings fields, NAME=VALUE")
     args = ap.parse_args()
     fields = fp.TaylorSettings.__dataclass_fields__
@@ -67,6 +68,7 @@ def main() -> None:
     t0 = time.monotonic()
     res = fp.search(loop, cells, st, target, pr.domain, float(pr.horizon) - t_omega,
                     deadline=t0 + args.seconds, threads=2, max_nodes=args.nodes,
+                    deep=not args.wide,
                     progress=lambda s: print(f"{s} ({time.monotonic() - t0:.0f} s)", flush=True))
     vol = np.array([np.prod(np.subtract(c.hi, c.lo)) for c in res])
     frac = float(np.dot(vol, [c.fraction for c in res]) / vol.sum())

@@ -674,12 +674,14 @@ BATCH = 256 * CHUNK  # sets per round of a search (its memory: about BATCH x the
 
 def search(loop: TaylorLoop, cells, settings: TaylorSettings, target: Target, domain,
            horizon: float, *, max_nodes: int = MAX_NODES, deadline: float | None = None,
-           threads=None, progress=None, batch: int = BATCH) -> list[CellResult]:
+           threads=None, progress=None, batch: int = BATCH,
+           deep: bool = True) -> list[CellResult]:
     """From every cell (lo, hi) of a cover of I: flowpipes into the target, splitting a set
     where it grows too wide (and, while it is wide, where a step fails) and continuing from
     where it is. The live sets are a stack: each round is one compiled run over at most
     ``batch`` sets from its top (the halves of the latest splits: depth first, so the sets
-    in flight stay about ``batch`` times the tree's depth). A cell whose set fails (or the
+    in flight stay about ``batch`` times the tree's depth), or (``deep`` False) from its
+    bottom (breadth first: the largest shares of I first). A cell whose set fails (or the
     budget: ``deadline`` in time.monotonic(), ``max_nodes``) is not proved."""
     import time
 
@@ -708,16 +710,19 @@ def search(loop: TaylorLoop, cells, settings: TaylorSettings, target: Target, do
                         dead[nd.cell] = True
                         why[nd.cell] = "time budget spent"
             break
-        live, sets = stack.pop()
+        live, sets = stack.pop() if deep else stack.pop(0)
         keep = [s for s, nd in enumerate(live) if not dead[nd.cell]]
         if len(keep) < len(live):
             live, sets = [live[s] for s in keep], sets.take(keep)
         if not live:
             continue
-        if len(live) > batch:  # the rest stays below, as it is
+        if len(live) > batch and deep:  # the rest stays below, as it is
             cut = len(live) - batch
             stack.append((live[:cut], sets.take(range(cut))))
             live, sets = live[cut:], sets.take(range(cut, len(live)))
+        elif len(live) > batch:  # the rest stays first in line
+            stack.insert(0, (live[batch:], sets.take(range(batch, len(live)))))
+            live, sets = live[:batch], sets.take(range(batch))
         may = np.array([nd.depth < settings.max_splits for nd in live])
         start = sets.take(range(len(live)))  # every live node's set at its start
         status = np.full(len(live), -1, np.int64)  # -1: not run (the budget ran out)
