@@ -384,6 +384,22 @@ def test_a_taylor_engine_composite_file_rechecks_and_forged_split_trees_do_not(t
         e["leaves"][deep[0]]["splits"] = ["L"]
 
     assert _forged(taylor_proof, unsplit).verdict == "NOT VERIFIED"
+    # a split in the switching surface's normal coordinate (axis n + j for input j: 2
+    # here; the search makes them with straddle_normal=1) is replayed like any split, its
+    # enclosures recomputed; a code naming no input is not verified
+    tree = d["leaves"][deep[0]]["splits"]
+    p = next(k for k, node in enumerate(tree) if node != "L")
+
+    def axis(code):
+        def edit(e):
+            e["leaves"][deep[0]]["splits"][p][1] = code
+        return edit
+
+    out = _forged(taylor_proof, axis(2))
+    assert out.verdict in (VERIFIED, "NOT VERIFIED") and "neither" not in out.reason, out
+    for code in (3, 7):
+        out = _forged(taylor_proof, axis(code))
+        assert out.verdict == "NOT VERIFIED" and "neither a state index" in out.reason, out
     assert _forged(taylor_proof, lambda e: e.update(engine="taylor3")).verdict == "REFUSED"
     assert _forged(taylor_proof, lambda e: e["leaves"].pop()).verdict == "REFUSED"
     assert _forged(taylor_proof, lambda e: e.pop("engine")).verdict == "REFUSED"
