@@ -27,7 +27,7 @@ from scipy.optimize import linprog
 from threadpoolctl import threadpool_limits
 
 from .errors import EXIT_INCONCLUSIVE, BadInput, FplError, SolverFailure
-from .mve import Ellipsoid, chebyshev, mve_cvxpy, mve_native
+from .mve import MAX_SYSTEM_ROWS, Ellipsoid, chebyshev, dikin, mve_cvxpy, mve_native
 
 __all__ = [
     "Candidate",
@@ -41,6 +41,8 @@ _METHODS = ("native", "cvxpy", "cvxpy-SCS", "cvxpy-CLARABEL")
 # A warm MVE starts its working set from the rows within this fraction of the last
 # MVE's half-width along the row's normal (benchmarks/mve.py --replay measures it).
 WARM_MARGIN = 0.1
+# Ellipsoids that lie inside Theta_i exactly (cvxpy's only to its tolerance).
+_INSCRIBED = ("native", "dikin")
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,7 +56,9 @@ class Candidate:
     the unit ball's volume); seconds: time of the LP and the MVE together;
     rows: the constraints added so far (Theta_0's 2K box rows not counted);
     method: the MVE solver that produced theta ("native", or "cvxpy-SCS" also
-    when the native solver failed and the reference took over); ellipsoid: the MVE.
+    when the native solver failed and the reference took over; "dikin" when Theta_i
+    has more rows than the MVE's Newton system takes, mve.MAX_SYSTEM_ROWS: then theta
+    is the analytic centre and the ellipsoid its Dikin ellipsoid); ellipsoid: the MVE.
     """
 
     theta: np.ndarray
@@ -228,15 +232,14 @@ class Learner:
                 ell = self._mve(G, h, start)
             except SolverFailure:
                 ell = None
-        # (the native MVE is shrunk to lie in Theta_i exactly; cvxpy's only to its tolerance)
-        radius = _inner_radius(ell) if ell is not None and ell.method == "native" else 0.0
+        radius = _inner_radius(ell) if ell is not None and ell.method in _INSCRIBED else 0.0
         if not radius >= self.min_radius:
             center, radius = chebyshev(G, h)
             if center is None or not radius >= self.min_radius:
                 raise NoCandidate(radius, self._rows, self.min_radius)
             if ell is None:
                 ell = self._mve(G, h, center)
-        if ell.method == "native":
+        if ell.method in _INSCRIBED:
             self._last = (ell, G.shape[0])
         theta = ell.center
         # The centre lies inside the ellipsoid, which lies inside Theta_i: check it.
@@ -324,6 +327,10 @@ class Learner:
             try:
                 return mve_native(G, h, **attempts[-1])
             except SolverFailure as native_error:
+                if G.shape[0] > MAX_SYSTEM_ROWS:
+                    # Too many rows for the MVE's Newton system (and for cvxpy's cone
+                    # program, m K^2 nonzeros): the analytic centre's Dikin ellipsoid.
+                    return dikin(G, h, x0=center)
                 try:
                     return mve_cvxpy(G, h, solver="SCS")
                 except SolverFailure as exc:

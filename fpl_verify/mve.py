@@ -68,10 +68,18 @@ _WS_FACTOR = 5.0
 _DROP = 0.25
 # Stop when the merit max(gap / K, residual) has not halved for this many iterations.
 _STALL = 25
+# The largest working set whose m x m Newton system is solved: 4,000 rows are 128 MB per
+# matrix and about a second per Cholesky. Measured on Table I's 4 cars affine row (seed 1,
+# after Theta was rebuilt at relaxation level 2): a working set of 18,122 rows held
+# 10.5 GB and took minutes per iteration. A working set that would pass it raises
+# SolverFailure; the learner then takes the Dikin ellipsoid at the analytic centre.
+MAX_SYSTEM_ROWS = 4000
 
 __all__ = [
     "Ellipsoid",
+    "MAX_SYSTEM_ROWS",
     "chebyshev",
+    "dikin",
     "mve_cvxpy",
     "mve_native",
     "normalise_rows",
@@ -402,6 +410,39 @@ def analytic_centre(A, b, x0, *, max_iter: int = 100, tol: float = 1e-8) -> np.n
     return x
 
 
+def dikin(A, b, *, x0=None) -> Ellipsoid:
+    """The Dikin ellipsoid at the analytic centre c of {x : A x <= b}, with s = b - A c:
+    {x : sum_i (a_i'(x - c) / s_i)^2 <= 1}.
+
+    Inscribed: every term of the sum is at most 1, so |a_i'(x - c)| <= s_i (its half-width
+    along row i is s_i times the row's leverage, at most 1); it is then scaled until it
+    touches the nearest row, less 1e-12 (inside exactly, as the native MVE). The analytic
+    centre is the centre of the analytic-centre cutting-plane method (Goffin and Vial), the
+    learner's centre when the MVE's m x m Newton system would pass MAX_SYSTEM_ROWS: its
+    Newton steps are QRs of (m, K). method "dikin"; gap nan (no bound on the MVE's log det).
+    """
+    t0 = time.perf_counter()
+    A, b = _check_system(A, b)
+    K = A.shape[1]
+    An, bn, _, feasible = normalise_rows(A, b)
+    if not feasible or An.shape[0] <= K:
+        raise SolverFailure("Dikin ellipsoid: the polytope is empty or unbounded")
+    c = analytic_centre(An, bn, _start(An, bn, x0))
+    s = bn - An @ c
+    if not np.all(s > 0):
+        raise SolverFailure("Dikin ellipsoid: the analytic centre left the polytope")
+    R = np.linalg.qr(An / s[:, None], mode="r")
+    d = np.abs(np.diag(R))
+    if not np.all(d > 0) or not np.all(np.isfinite(R)):
+        raise SolverFailure("Dikin ellipsoid: the rows do not bound the polytope")
+    E = _shape(R)
+    hw = np.linalg.norm(An @ E, axis=1)
+    f = float(np.min(s / hw)) * (1.0 - 1e-12)
+    return Ellipsoid(center=c, shape=E * f, log_det=-float(np.sum(np.log(d))) + K * math.log(f),
+                     iterations=0, method="dikin", seconds=time.perf_counter() - t0,
+                     rows_used=An.shape[0])
+
+
 def _start(An, bn, x0):
     if x0 is not None:
         x0 = np.asarray(x0, float).reshape(-1)
@@ -529,6 +570,9 @@ def _solve(An, bn, start, forced, full_rows, tol, max_iter, first=None):
     sticky = forced.copy()  # rows never dropped again: forced, or dropped once and re-added
     was_dropped = np.zeros(m, bool)
     for _round in range(50):
+        if len(work) > MAX_SYSTEM_ROWS:
+            raise SolverFailure(f"MVE: a working set of {len(work)} rows, more than the "
+                                f"{MAX_SYSTEM_ROWS} of the largest Newton system solved")
         out = _ipm(An[work], bn[work], start, tol, max_iter)
         iterations += out.iterations
         if not out.converged and not (out.gap <= 1e-6 * K and out.residual <= 1e-6):

@@ -17,7 +17,7 @@ from fpl_verify.learner import (
     iteration_bound,
     sample_constraints,
 )
-from fpl_verify.mve import chebyshev, mve_cvxpy, mve_native, normalise_rows
+from fpl_verify.mve import analytic_centre, chebyshev, dikin, mve_cvxpy, mve_native, normalise_rows
 
 
 def box(lo, hi):
@@ -370,6 +370,70 @@ def test_learner_falls_back_to_cvxpy_when_native_fails(monkeypatch):
     assert c.method == "cvxpy-SCS"
     G, h = L.constraints()
     assert np.all(G @ c.theta < h)
+
+
+def test_the_dikin_ellipsoid_is_inscribed_at_the_analytic_centre():
+    A, b = random_polytope(5, 60, seed=4)
+    ell = dikin(A, b)
+    An, bn, _, _ = normalise_rows(A, b)
+    assert ell.method == "dikin"
+    assert np.all(ell.margins(A, b) >= 0)  # inside every row exactly
+    assert np.min(ell.margins(An, bn)) < 1e-6  # and touches one: it is not shrunk further
+    # The analytic centre: the barrier's gradient sum_i a_i / s_i vanishes there.
+    s = bn - An @ ell.center
+    assert np.linalg.norm((An / s[:, None]).sum(axis=0)) < 1e-3
+    np.testing.assert_allclose(ell.center, analytic_centre(An, bn, np.zeros(5)), atol=1e-6)
+    # The ellipsoid's points that reach the boundary are where a row's leverage is 1;
+    # sampled points of its surface stay inside.
+    rng = np.random.default_rng(0)
+    S = rng.normal(size=(2000, 5))
+    S /= np.linalg.norm(S, axis=1)[:, None]
+    X = ell.center + S @ ell.shape.T
+    assert np.all(A @ X.T <= b[:, None] + 1e-12)
+    # It is smaller than the MVE (the MVE has the largest volume of all inscribed ones).
+    assert ell.log_det < mve_native(A, b).log_det
+    with pytest.raises(SolverFailure):
+        dikin(np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]), -np.ones(4))  # empty
+
+
+def test_a_working_set_past_the_newton_system_limit_is_refused(monkeypatch):
+    import fpl_verify.mve as mve_module
+
+    monkeypatch.setattr(mve_module, "MAX_SYSTEM_ROWS", 30)
+    A, b = random_polytope(4, 80, seed=2)
+    with pytest.raises(SolverFailure, match="working set of"):
+        mve_native(A, b, full_rows=A.shape[0])
+    mve_native(A, b, full_rows=20)  # a working set that stays small still solves
+
+
+def test_the_learner_takes_the_dikin_centre_where_theta_has_too_many_rows(monkeypatch):
+    import fpl_verify.learner as learner_module
+    import fpl_verify.mve as mve_module
+
+    K = 4
+    L = Learner(K, theta_bound=2.0, min_radius=1e-3)
+    A, b = random_polytope(K, 80, seed=5)
+    L.add(A[2 * K:], b[2 * K:])
+    native = L.candidate()
+    assert native.method == "native"
+    # The same rows with the limit below them: every MVE attempt refuses, none runs cvxpy.
+    monkeypatch.setattr(mve_module, "MAX_SYSTEM_ROWS", 20)
+    monkeypatch.setattr(learner_module, "MAX_SYSTEM_ROWS", 20)
+    monkeypatch.setattr(learner_module, "mve_cvxpy", lambda *a, **k: pytest.fail("cvxpy ran"))
+    L2 = Learner(K, theta_bound=2.0, min_radius=1e-3)
+    L2.add(A[2 * K:], b[2 * K:])
+    c = L2.candidate()
+    assert c.method == "dikin"
+    G, h = L2.constraints()
+    assert np.all(G @ c.theta < h) and np.all(c.ellipsoid.margins(G, h) >= 0)
+    assert c.radius >= 1e-3
+    # Both are central: the centres lie inside each other's ellipsoid scaled by 2.
+    assert native.ellipsoid.contains(native.theta + 0.5 * (c.theta - native.theta))
+    # The next candidate starts warm from the Dikin ellipsoid and stays inside Theta.
+    L2.add(np.eye(K)[:1], np.array([c.theta[0] - 0.05]))
+    c2 = L2.candidate()
+    G, h = L2.constraints()
+    assert c2.method == "dikin" and np.all(G @ c2.theta < h)
 
 
 def test_learning_loop_solves_converge_quickly():
