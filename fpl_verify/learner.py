@@ -27,7 +27,15 @@ from scipy.optimize import linprog
 from threadpoolctl import threadpool_limits
 
 from .errors import EXIT_INCONCLUSIVE, BadInput, FplError, SolverFailure
-from .mve import MAX_SYSTEM_ROWS, Ellipsoid, chebyshev, dikin, mve_cvxpy, mve_native
+from .mve import (
+    MAX_SYSTEM_ROWS,
+    Ellipsoid,
+    TooManyRows,
+    chebyshev,
+    dikin,
+    mve_cvxpy,
+    mve_native,
+)
 
 __all__ = [
     "Candidate",
@@ -319,24 +327,27 @@ class Learner:
                         dict(x0=center, full_rows=G.shape[0]),
                         dict(full_rows=G.shape[0]),
                         dict(full_rows=G.shape[0], tol=1e-8)]
-            for kw in attempts[:-1]:
+            native_error: SolverFailure | None = None
+            for kw in attempts:
                 try:
                     return mve_native(G, h, **kw)
-                except SolverFailure:
-                    pass
-            try:
-                return mve_native(G, h, **attempts[-1])
-            except SolverFailure as native_error:
-                if G.shape[0] > MAX_SYSTEM_ROWS:
-                    # Too many rows for the MVE's Newton system (and for cvxpy's cone
-                    # program, m K^2 nonzeros): the analytic centre's Dikin ellipsoid.
-                    return dikin(G, h, x0=center)
-                try:
-                    return mve_cvxpy(G, h, solver="SCS")
+                except TooManyRows as exc:
+                    # the later starts grow their working sets by the same rule, from
+                    # fewer rows: they would pay as much to end the same way
+                    native_error = exc
+                    break
                 except SolverFailure as exc:
-                    raise SolverFailure(
-                        f"learner: native MVE failed ({native_error}); so did cvxpy ({exc})"
-                    ) from None
+                    native_error = exc
+            if G.shape[0] > MAX_SYSTEM_ROWS:
+                # Too many rows for the MVE's Newton system (and for cvxpy's cone
+                # program, m K^2 nonzeros): the analytic centre's Dikin ellipsoid.
+                return dikin(G, h, x0=center)
+            try:
+                return mve_cvxpy(G, h, solver="SCS")
+            except SolverFailure as exc:
+                raise SolverFailure(
+                    f"learner: native MVE failed ({native_error}); so did cvxpy ({exc})"
+                ) from None
         solver = "SCS" if self.method == "cvxpy" else self.method.split("-", 1)[1]
         return mve_cvxpy(G, h, solver=solver)
 

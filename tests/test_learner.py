@@ -420,10 +420,18 @@ def test_the_learner_takes_the_dikin_centre_where_theta_has_too_many_rows(monkey
     monkeypatch.setattr(mve_module, "MAX_SYSTEM_ROWS", 20)
     monkeypatch.setattr(learner_module, "MAX_SYSTEM_ROWS", 20)
     monkeypatch.setattr(learner_module, "mve_cvxpy", lambda *a, **k: pytest.fail("cvxpy ran"))
+    calls = []
+
+    def counted(*args, **kwargs):
+        calls.append(kwargs)
+        return mve_native(*args, **kwargs)
+
+    monkeypatch.setattr(learner_module, "mve_native", counted)
     L2 = Learner(K, theta_bound=2.0, min_radius=1e-3)
     L2.add(A[2 * K:], b[2 * K:])
     c = L2.candidate()
     assert c.method == "dikin"
+    assert len(calls) == 1  # the first start that passes the limit ends the MVE attempts
     G, h = L2.constraints()
     assert np.all(G @ c.theta < h) and np.all(c.ellipsoid.margins(G, h) >= 0)
     assert c.radius >= 1e-3
