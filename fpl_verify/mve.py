@@ -75,8 +75,14 @@ _STALL = 25
 # SolverFailure; the learner then takes the Dikin ellipsoid at the analytic centre.
 MAX_SYSTEM_ROWS = 4000
 
+
+class TooManyRows(SolverFailure):
+    """The MVE's working set would pass MAX_SYSTEM_ROWS."""
+
+
 __all__ = [
     "Ellipsoid",
+    "TooManyRows",
     "MAX_SYSTEM_ROWS",
     "chebyshev",
     "dikin",
@@ -571,8 +577,8 @@ def _solve(An, bn, start, forced, full_rows, tol, max_iter, first=None):
     was_dropped = np.zeros(m, bool)
     for _round in range(50):
         if len(work) > MAX_SYSTEM_ROWS:
-            raise SolverFailure(f"MVE: a working set of {len(work)} rows, more than the "
-                                f"{MAX_SYSTEM_ROWS} of the largest Newton system solved")
+            raise TooManyRows(f"MVE: a working set of {len(work)} rows, more than the "
+                              f"{MAX_SYSTEM_ROWS} of the largest Newton system solved")
         out = _ipm(An[work], bn[work], start, tol, max_iter)
         iterations += out.iterations
         if not out.converged and not (out.gap <= 1e-6 * K and out.residual <= 1e-6):
