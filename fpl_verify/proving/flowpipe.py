@@ -669,7 +669,7 @@ def _preorder(node) -> list:
 
 
 CHUNK = 1024  # sets per compiled call
-BATCH = 256 * CHUNK  # sets per round of a search (its memory: about BATCH x the trees' depth)
+BATCH = 2048 * CHUNK  # sets per round of a search (its memory: about BATCH x the trees' depth)
 
 
 def search(loop: TaylorLoop, cells, settings: TaylorSettings, target: Target, domain,
