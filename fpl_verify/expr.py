@@ -196,7 +196,8 @@ def _bounded(e: sp.Expr, col: int, distributed: bool = False) -> sp.Expr:
     for t in terms:
         c = t.as_coeff_Mul()[0] if t.is_Mul else t
         if not _in_range(c):
-            raise BadInput(f"constant near column {col + 1} is out of range")
+            raise BadInput(f"constant near column {col + 1} is out of range (its magnitude "
+                           "or its exact fraction's numerator or denominator beyond 1e300)")
     return e
 
 

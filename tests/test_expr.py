@@ -6,7 +6,7 @@ from fractions import Fraction
 
 import pytest
 import sympy as sp
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from fpl_verify.errors import BadInput
@@ -99,7 +99,13 @@ def _expressions(draw, depth=0):
 @settings(max_examples=150, deadline=None)
 @given(_expressions())
 def test_round_trip(text):
-    e = parse(text, SYMS)
+    try:
+        e = parse(text, SYMS)
+    except BadInput as exc:
+        # The grammar's documented limit: an exact constant whose fraction needs more than
+        # 300 digits is refused, e.g. (3e-2)^24 (3e-2 is the double's exact fraction).
+        assert "out of range" in str(exc), (text, str(exc))
+        assume(False)
     back = parse(to_text(e), SYMS)
     if back == e:
         return
