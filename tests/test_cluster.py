@@ -58,9 +58,17 @@ def dask_cluster():
     from distributed import LocalCluster
 
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
-        with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                          dashboard_address=":0") as c:
+        c = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                         dashboard_address=":0")
+        try:
             yield c
+        finally:
+            try:
+                c.close()
+            except KeyError:
+                # distributed's close can race its own worker-status watcher (seen in CI:
+                # KeyError for a worker address already removed); the tests are done by then
+                pass
 
 
 @pytest.fixture
