@@ -416,6 +416,15 @@ def analytic_centre(A, b, x0, *, max_iter: int = 100, tol: float = 1e-8) -> np.n
     return x
 
 
+def _bounded_rows(A, b, who: str):
+    """The normalised rows (An, bn, index) of a polytope that can bound a K-ellipsoid."""
+    A, b = _check_system(A, b)
+    An, bn, index, feasible = normalise_rows(A, b)
+    if not feasible or An.shape[0] <= A.shape[1]:
+        raise SolverFailure(f"{who}: the polytope is empty or unbounded")
+    return An, bn, index
+
+
 def dikin(A, b, *, x0=None) -> Ellipsoid:
     """The Dikin ellipsoid at the analytic centre c of {x : A x <= b}, with s = b - A c:
     {x : sum_i (a_i'(x - c) / s_i)^2 <= 1}.
@@ -428,11 +437,8 @@ def dikin(A, b, *, x0=None) -> Ellipsoid:
     Newton steps are QRs of (m, K). method "dikin"; gap nan (no bound on the MVE's log det).
     """
     t0 = time.perf_counter()
-    A, b = _check_system(A, b)
-    K = A.shape[1]
-    An, bn, _, feasible = normalise_rows(A, b)
-    if not feasible or An.shape[0] <= K:
-        raise SolverFailure("Dikin ellipsoid: the polytope is empty or unbounded")
+    An, bn, _ = _bounded_rows(A, b, "Dikin ellipsoid")
+    K = An.shape[1]
     c = analytic_centre(An, bn, _start(An, bn, x0))
     s = bn - An @ c
     if not np.all(s > 0):
@@ -643,11 +649,8 @@ def mve_cvxpy(A, b, *, solver: str = "SCS", eps: float = 1e-9, max_iters: int = 
     import cvxpy as cp
 
     t0 = time.perf_counter()
-    A, b = _check_system(A, b)
-    K = A.shape[1]
-    An, bn, _, feasible = normalise_rows(A, b)
-    if not feasible or An.shape[0] <= K:
-        raise SolverFailure("MVE: the polytope is empty or unbounded")
+    An, bn, _ = _bounded_rows(A, b, "MVE")
+    K = An.shape[1]
     xa = analytic_centre(An, bn, _start(An, bn, None))
     sa = bn - An @ xa
     R = np.linalg.qr(An / sa[:, None], mode="r")
