@@ -55,7 +55,7 @@ def run_row(cars: int, kind: str, args) -> dict:
     t0 = time.perf_counter()
     r = learn(problem, basis, demonstrator=demonstrator, verifier=verifier, seed=args.seed,
               max_iterations=args.max_iter, max_seconds=args.max_seconds,
-              block_rows=args.block_rows,
+              block_rows=args.block_rows, saturation_rows=args.saturation_rows,
               report=(lambda msg: print(f"  [{cars}{kind[0]}] {msg}", flush=True))
               if args.verbose else None)
     total = time.perf_counter() - t0
@@ -71,6 +71,8 @@ def run_row(cars: int, kind: str, args) -> dict:
         "load": [round(load_before, 1), round(load_after, 1)],
         "no_witness": sum(s.outcome == "no-witness" for s in r.iterations),
         "block_rows": args.block_rows, "counterexamples": args.counterexamples,
+        "saturation_rows": args.saturation_rows, "rows": r.iterations[-1].rows
+        if r.iterations else 0,
     }
     if r.outcome == "SUCCESS" and r.policy is not None and args.check:
         row["check"] = independent_check(r.policy, cars, kind, args)
@@ -83,7 +85,8 @@ def independent_check(policy, cars: int, kind: str, args) -> dict:
 
     from fpl_verify.files import save_policy
 
-    name = f"car{cars}_{kind}_seed{args.seed}_{args.block_rows}.policy.json"
+    name = (f"car{cars}_{kind}_seed{args.seed}_{args.block_rows}"
+            f"{'_allrows' if args.saturation_rows == 'all' else ''}.policy.json")
     out = HERE / "results" / "table1_policies" / name
     out.parent.mkdir(parents=True, exist_ok=True)
     save_policy(policy, out)
@@ -175,6 +178,9 @@ def main() -> None:
     ap.add_argument("--block-rows", default="fallback",
                     choices=("fallback", "always", "never", "adaptive"),
                     help="decrease rows per independent car (see fpl_verify.loop.learn)")
+    ap.add_argument("--saturation-rows", default="lazy", choices=("lazy", "all"),
+                    help="a sample's saturation-relaxed rows: as the learner's centres need "
+                         "them (lazy, the default) or all 2^p of them (all)")
     ap.add_argument("--counterexamples", type=int, default=1,
                     help="counterexamples (distinct x0) the falsifier returns per candidate, "
                          "one witness each")

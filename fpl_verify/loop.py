@@ -34,6 +34,7 @@ from .files import provenance, read_json, sha256_json, write_json_atomic
 
 SUCCESS, FAIL, BUDGET = "SUCCESS", "FAIL", "BUDGET"
 BLOCK_ROWS = ("fallback", "always", "never", "adaptive")  # learn(block_rows=...)
+SATURATION_ROWS = ("lazy", "all")  # learn(saturation_rows=...)
 # learn's relaxation levels of a sample's rows on theta, loosest last (see learn)
 RELAXATION = ("as demonstrated", "the joint decrease row where a sample has block rows",
               "every input relaxed at the bound its decrease rows prefer")
@@ -161,6 +162,143 @@ class LoopResult:
 # --- compatibility constraints on theta (Theorem 1), saturation-aware ---------------
 
 
+@dataclass(frozen=True, eq=False)
+class SaturationRows:
+    """Theorem 1's compatibility set of one sample on the raw policy value r, in max form.
+
+    R = {r : sum_i c_ji(r_i) <= beta_j for every decrease row j, and the kept box rows},
+    with c_ji(r_i) = max(a_ji r_i, a_ji bound_i) where input i is relaxed on the side
+    row j prefers (a "piece" of row j), else a_ji r_i (see compatibility_rows for why
+    r in R implies sat_U(r) in U_j). Each row j with p pieces is the intersection of 2^p
+    linear rows, one per choice of term in each max (a ``mask``: True takes the bound).
+    :meth:`all_rows` lists them all (up to 2^8 per row at 4 cars); :meth:`violated`
+    returns, for a given r, the one linear row per decrease row that r violates, if any:
+    the row of the active terms, max attained, so it is violated exactly when R's row j
+    is. The learner can start from :meth:`start_rows` and add violated rows as its
+    centres need them (learn(saturation_rows="lazy")): the polytope stays a superset
+    of the exact Theta_i, so a FAIL on it is a FAIL on Theta_i, and a centre that meets
+    every sample's R exactly is compatible with every demonstration.
+    """
+
+    D: np.ndarray  # (k, m) decrease rows
+    beta: np.ndarray  # (k,)
+    side: np.ndarray  # (m,) +1: relaxed at hi (upper row dropped), -1 at lo, 0 not relaxed
+    bound: np.ndarray  # (m,) hi where side > 0, lo elsewhere
+    box_A: np.ndarray  # the box rows kept: (q, m)
+    box_b: np.ndarray  # (q,)
+    u_star: np.ndarray | None = None
+
+    def __post_init__(self):
+        for name in ("D", "beta", "side", "bound", "box_A", "box_b", "u_star"):
+            v = getattr(self, name)
+            if v is not None:
+                v = np.array(v)
+                v.setflags(write=False)
+                object.__setattr__(self, name, v)
+
+    @property
+    def k(self) -> int:
+        return len(self.D)
+
+    def pieces(self, j: int) -> np.ndarray:
+        """The relaxed inputs row j prefers (its max terms)."""
+        return np.flatnonzero(self.side * self.D[j] < 0)
+
+    def row(self, j: int, mask) -> tuple[np.ndarray, float]:
+        """The linear row of decrease row j that takes the bound term where mask is True."""
+        a = self.D[j]
+        row, rhs = a.copy(), float(self.beta[j])
+        for i, use_bound in zip(self.pieces(j), mask):
+            if use_bound:  # the saturated piece a_ji * bound_i
+                row[i] = 0.0
+                rhs -= a[i] * self.bound[i]
+        return row, rhs
+
+    def all_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        rows, rhs = [], []
+        for j in range(self.k):
+            for mask in itertools.product((False, True), repeat=len(self.pieces(j))):
+                row, r = self.row(j, mask)
+                rows.append(row)
+                rhs.append(r)
+        return np.vstack([np.array(rows).reshape(-1, self.D.shape[1]), self.box_A]), \
+            np.concatenate([rhs, self.box_b])
+
+    def active_mask(self, j: int, r: np.ndarray) -> tuple[bool, ...]:
+        """The mask of row j's max terms attained at r (ties: the raw term)."""
+        a, P = self.D[j], self.pieces(j)
+        return tuple(bool(a[i] * self.bound[i] > a[i] * r[i]) for i in P)
+
+    def start_masks(self) -> list[tuple[int, tuple[bool, ...]]]:
+        """One linear row per decrease row: the one active at u* (its raw terms where u*
+        is inside the box), or the raw terms where u* is not known."""
+        if self.u_star is None:
+            return [(j, (False,) * len(self.pieces(j))) for j in range(self.k)]
+        return [(j, self.active_mask(j, self.u_star)) for j in range(self.k)]
+
+    def violated(self, r: np.ndarray, tol: float = 0.0) -> list[tuple[int, tuple[bool, ...]]]:
+        """(j, mask) of every decrease row j whose max-form left side exceeds beta_j + tol
+        at r, with the mask of the terms attained there (that linear row is violated too)."""
+        r = np.asarray(r, float)
+        terms = self.D * r[None, :]
+        P = self.side[None, :] * self.D < 0
+        lhs = np.where(P, np.maximum(terms, self.D * self.bound[None, :]), terms).sum(axis=1)
+        return [(j, self.active_mask(j, r)) for j in np.flatnonzero(lhs > self.beta + tol)]
+
+    def contains(self, r: np.ndarray, tol: float = 1e-12) -> bool:
+        r = np.asarray(r, float)
+        return not self.violated(r, tol) and bool(np.all(self.box_A @ r <= self.box_b + tol))
+
+
+def saturation_set(A: np.ndarray, b: np.ndarray, m: int, *, u_star: np.ndarray | None = None,
+                    max_relaxed: int | None = None, tol: float = 1e-6,
+                    relax: str = "bound") -> SaturationRows:
+    """The set R of :func:`compatibility_rows` in max form (see SaturationRows)."""
+    if relax not in ("bound", "preferred"):
+        raise ValueError(f"relax must be 'bound' or 'preferred', not {relax!r}")
+    A, b = np.asarray(A, float), np.asarray(b, float)
+    k = len(A) - 2 * m
+    if k < 1:
+        raise ValueError(f"U_j needs a decrease row and 2m box rows, got {len(A)} rows")
+    D, beta = A[:k], b[:k]
+    hi, lo = b[k:k + m], -b[k + m:k + 2 * m]
+    side = np.zeros(m, int)
+    if u_star is not None or relax == "preferred":
+        u_star = None if u_star is None else np.asarray(u_star, float)
+        weight = {}
+        for i in range(m):
+            col = D[:, i]
+            if relax == "preferred" and np.any(col != 0) and (np.all(col <= 0) or np.all(col >= 0)):
+                weight[i] = (1, float(np.max(-col))) if np.any(col < 0) else (-1, float(np.max(col)))
+                continue
+            if u_star is None:
+                continue
+            if abs(u_star[i] - hi[i]) <= tol and np.any(D[:, i] < 0):
+                side_i, w = 1, float(np.max(-D[:, i]))
+            elif abs(u_star[i] - lo[i]) <= tol and np.any(D[:, i] > 0):
+                side_i, w = -1, float(np.max(D[:, i]))
+            else:
+                continue
+            weight[i] = (side_i, w)
+        chosen = sorted(weight, key=lambda i: -weight[i][1])
+        if max_relaxed is not None:
+            chosen = chosen[:max_relaxed]
+        for i in chosen:
+            side[i] = weight[i][0]
+    bound = np.where(side > 0, hi, lo)
+    eye = np.eye(m)
+    box_rows, box_rhs = [], []
+    for i in range(m):
+        if side[i] <= 0:
+            box_rows.append(eye[i])
+            box_rhs.append(hi[i])
+        if side[i] >= 0:
+            box_rows.append(-eye[i])
+            box_rhs.append(-lo[i])
+    return SaturationRows(D, beta, side, bound, np.array(box_rows).reshape(-1, m),
+                          np.array(box_rhs), u_star)
+
+
 def compatibility_rows(A: np.ndarray, b: np.ndarray, m: int, *, u_star: np.ndarray | None = None,
                        max_relaxed: int | None = None, tol: float = 1e-6,
                        relax: str = "bound") -> tuple[np.ndarray, np.ndarray]:
@@ -187,61 +325,88 @@ def compatibility_rows(A: np.ndarray, b: np.ndarray, m: int, *, u_star: np.ndarr
     side (all a_ji <= 0, some < 0: hi; or mirrored: lo), wherever u* is: the argument
     above does not use u*, so R is again convex, contains the set of relax="bound" and
     implies sat(r) in U_j; it is larger (weaker cuts, fewer contradictions).
+    All 2^|S_j| rows are listed here; :class:`SaturationRows` gives them one at a time.
     """
-    if relax not in ("bound", "preferred"):
-        raise ValueError(f"relax must be 'bound' or 'preferred', not {relax!r}")
-    A, b = np.asarray(A, float), np.asarray(b, float)
-    k = len(A) - 2 * m
-    if k < 1:
-        raise ValueError(f"U_j needs a decrease row and 2m box rows, got {len(A)} rows")
-    D, beta = A[:k], b[:k]
-    hi, lo = b[k:k + m], -b[k + m:k + 2 * m]
-    # side[i] = +1: input i relaxed at hi (its upper row dropped), -1 at lo, 0 not relaxed
-    side = np.zeros(m, int)
-    if u_star is not None or relax == "preferred":
-        u_star = None if u_star is None else np.asarray(u_star, float)
-        weight = {}
-        for i in range(m):
-            col = D[:, i]
-            if relax == "preferred" and np.any(col != 0) and (np.all(col <= 0) or np.all(col >= 0)):
-                weight[i] = (1, float(np.max(-col))) if np.any(col < 0) else (-1, float(np.max(col)))
-                continue
-            if u_star is None:
-                continue
-            if abs(u_star[i] - hi[i]) <= tol and np.any(D[:, i] < 0):
-                side_i, w = 1, float(np.max(-D[:, i]))
-            elif abs(u_star[i] - lo[i]) <= tol and np.any(D[:, i] > 0):
-                side_i, w = -1, float(np.max(D[:, i]))
-            else:
-                continue
-            weight[i] = (side_i, w)
-        chosen = sorted(weight, key=lambda i: -weight[i][1])
-        if max_relaxed is not None:
-            chosen = chosen[:max_relaxed]
-        for i in chosen:
-            side[i] = weight[i][0]
-    bound = np.where(side > 0, hi, lo)
-    rows, rhs = [], []
-    for j in range(k):
-        a = D[j]
-        pieces = [i for i in range(m) if side[i] * a[i] < 0]  # relaxed, and row j prefers it
-        for mask in itertools.product((False, True), repeat=len(pieces)):
-            row, r = a.copy(), beta[j]
-            for i, use_bound in zip(pieces, mask):
-                if use_bound:  # the saturated piece a_ji * bound_i
-                    row[i] = 0.0
-                    r -= a[i] * bound[i]
-            rows.append(row)
-            rhs.append(r)
-    eye = np.eye(m)
-    for i in range(m):
-        if side[i] <= 0:
-            rows.append(eye[i])
-            rhs.append(hi[i])
-        if side[i] >= 0:
-            rows.append(-eye[i])
-            rhs.append(-lo[i])
-    return np.array(rows), np.array(rhs)
+    return saturation_set(A, b, m, u_star=u_star, max_relaxed=max_relaxed, tol=tol,
+                           relax=relax).all_rows()
+
+
+class ThetaRows:
+    """Theta_i as the learner holds it: every sample's saturation set on theta (mutable).
+
+    :meth:`add` takes a sample's SaturationRows and Phi(x_j) (r = Phi(x_j) theta);
+    ``lazy=False`` hands the learner all 2^p linear rows of each decrease row,
+    ``lazy=True`` the box rows and the one row active at u*, and :meth:`candidate` then
+    adds the rows its MVE crosses, until the MVE lies inside every sample's whole set.
+    An ellipsoid of maximum volume in a superset that lies in the set is the set's own
+    MVE, so the candidate is the one of ``lazy=False`` (up to the solver's tolerance)
+    while the learner holds only the rows near it; and the held polytope is a superset
+    of Theta_i, so its NoCandidate (FAIL) holds for Theta_i too. (The Dikin fallback
+    past mve.MAX_SYSTEM_ROWS depends on redundant rows: there the two differ.)
+    """
+
+    # a row enters when the MVE crosses it by more than this fraction of its half-width
+    # (the native MVE's own test for its working set)
+    CROSS = 1e-7
+
+    def __init__(self, learner, *, lazy: bool = True):
+        self.learner = learner
+        self.lazy = lazy
+        # per sample: its (j, mask) labels, every linear row on theta, and which are held
+        self._samples: list[tuple[list, np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def add(self, rows: SaturationRows, Phi: np.ndarray, masks=()) -> None:
+        """``masks``: (j, mask) rows to hold from the start (a checkpoint's pieces);
+        those that do not fit this set (another relaxation level) are ignored."""
+        from .learner import sample_constraints
+
+        G, h = sample_constraints(*rows.all_rows(), Phi)
+        labels = [(j, mask) for j in range(rows.k)
+                  for mask in itertools.product((False, True), repeat=len(rows.pieces(j)))]
+        held = np.zeros(len(h), bool)
+        held[len(labels):] = True  # the box rows
+        if self.lazy:
+            where = {lab: i for i, lab in enumerate(labels)}
+            for lab in list(rows.start_masks()) + [(j, tuple(mk)) for j, mk in masks]:
+                if lab in where:
+                    held[where[lab]] = True
+        else:
+            held[:] = True
+        self.learner.add(G[held], h[held])
+        self._samples.append((labels, G, h, held))
+
+    def candidate(self):
+        """The learner's MVE centre, once its MVE lies in every sample's whole set."""
+        cand = self.learner.candidate()
+        while self.lazy:
+            ell = cand.ellipsoid
+            new_G, new_h = [], []
+            for _, G, h, held in self._samples:
+                free = np.flatnonzero(~held)
+                if len(free) == 0:
+                    continue
+                hw = ell.half_widths(G[free])
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    excess = (hw - (h[free] - G[free] @ ell.center)) / hw
+                cross = free[excess > self.CROSS]
+                if len(cross):
+                    held[cross] = True
+                    new_G.append(G[cross])
+                    new_h.append(h[cross])
+            if not new_G:
+                break
+            self.learner.add(np.vstack(new_G), np.concatenate(new_h))
+            cand = self.learner.candidate()
+        return cand
+
+    @property
+    def rows(self) -> int:
+        return self.learner.rows
+
+    def pieces(self) -> list[list[tuple[int, tuple[bool, ...]]]]:
+        """Per sample, the (decrease row, mask) rows held (for a checkpoint)."""
+        return [[labels[i] for i in np.flatnonzero(held[:len(labels)])]
+                for labels, _, _, held in self._samples]
 
 
 # --- witness generation ----------------------------------------------------------------
@@ -325,7 +490,9 @@ def _basis_key(basis: Basis) -> dict:
 
 def save_checkpoint(path: Path, *, problem, basis: Basis, seed: int, samples: Sequence[Sample],
                     iterations: Sequence[IterationStats], settings: dict, level: int = 0,
-                    restart_base: int | None = None) -> None:
+                    restart_base: int | None = None, pieces: Sequence = ()) -> None:
+    """``pieces``: per sample, the (decrease row, mask) saturation rows the learner holds
+    (learn(saturation_rows="lazy")), so that a resumed run rebuilds the same polytope."""
     write_json_atomic(path, {
         "format": CHECKPOINT_FORMAT,
         "problem_sha256": _problem_hash(problem),
@@ -335,6 +502,8 @@ def save_checkpoint(path: Path, *, problem, basis: Basis, seed: int, samples: Se
         "samples": [asdict(s) for s in samples],
         "relaxation_level": level,
         "restart_base": restart_base,
+        "saturation_pieces": [[[int(j), [bool(v) for v in mask]] for j, mask in p]
+                              for p in pieces],
         "iterations": [asdict(s) for s in iterations],
         "provenance": provenance(),
     })
@@ -368,6 +537,17 @@ def load_checkpoint(path: Path, *, problem, basis: Basis, seed: int):
                                          not isinstance(restart_base, int) or
                                          not 0 <= restart_base <= len(iterations)):
             raise ValueError(f"restart_base {restart_base!r}")
+        pieces = []
+        for p in d.get("saturation_pieces", []):
+            entry = []
+            for j, mask in p:
+                if isinstance(j, bool) or not isinstance(j, int) or j < 0 or \
+                        not all(isinstance(v, bool) for v in mask):
+                    raise ValueError(f"saturation piece {[j, mask]!r}")
+                entry.append((j, tuple(mask)))
+            pieces.append(entry)
+        if len(pieces) > len(samples):
+            raise ValueError("more saturation pieces than samples")
     except (KeyError, TypeError, ValueError) as exc:
         raise BadInput(f"malformed checkpoint ({exc})", file=where, path="$.samples") from None
     n, m = problem.n, problem.m
@@ -376,7 +556,7 @@ def load_checkpoint(path: Path, *, problem, basis: Basis, seed: int):
         if len(s.x) != n or any(len(r) != m for r in s.A + joint[0]) or len(s.A) != len(s.b) \
                 or len(joint[0]) != len(joint[1]):
             raise BadInput("sample has the wrong dimensions", file=where, path=f"$.samples[{i}]")
-    return samples, iterations, level, restart_base
+    return samples, iterations, level, restart_base, pieces
 
 
 # --- the loop --------------------------------------------------------------------------
@@ -406,7 +586,8 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
           max_iterations: int = 200, max_seconds: float = math.inf, max_no_witness: int = 3,
           checkpoint: Path | None = None, resume: bool = False, learner_method: str = "native",
           report: Callable[[str], None] | None = None, settings: dict | None = None,
-          block_rows: str = "fallback", escalate: bool = True) -> LoopResult:
+          block_rows: str = "fallback", escalate: bool = True,
+          saturation_rows: str = "lazy") -> LoopResult:
     """Run the counterexample-guided loop; see the module docstring for the outcomes.
 
     ``block_rows`` (a demonstrator whose problem splits into independent blocks, see
@@ -428,16 +609,28 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     still imply sat_U(pi(x_j)) in U_lambda(x_j) (Theorem 1), so every candidate is still
     compatible with every demonstration, and a witness still cuts off the candidate
     (Theorem 2); FAIL then means no candidate even at the loosest level.
+
+    ``saturation_rows``: a sample's saturation-relaxed rows (compatibility_rows) are,
+    per decrease row, 2^p linear rows for p relaxed inputs (264 rows per sample at 4
+    cars with every input relaxed). "all" adds them all; "lazy" (the default) adds the
+    one active at u* and, after each MVE centre, the ones the centre violates (one per
+    violated decrease row per sample, SaturationRows.violated) until the centre meets
+    every sample's set exactly: a cutting-plane view of the same Theta_i. The learner's
+    polytope is then a superset of Theta_i, so a FAIL there is a FAIL of Theta_i, and
+    every candidate handed to the verifier is compatible with every demonstration.
     """
     if block_rows not in BLOCK_ROWS:
         raise BadInput(f"block_rows must be one of {', '.join(BLOCK_ROWS)}, not {block_rows!r}")
+    if saturation_rows not in SATURATION_ROWS:
+        raise BadInput(f"saturation_rows must be one of {', '.join(SATURATION_ROWS)}, "
+                       f"not {saturation_rows!r}")
     blocks = len(getattr(demonstrator, "blocks", ())) > 1
     first_split = (block_rows in ("always", "adaptive")) if blocks else None
     retry_split = blocks and block_rows == "fallback"
     keep_joint = blocks and block_rows in ("fallback", "adaptive", "always")
     level = 0  # index into RELAXATION
     restart_base: int | None = None  # iterations before the restart with block rows
-    from .learner import Learner, NoCandidate, sample_constraints
+    from .learner import Learner, NoCandidate
 
     say = report or (lambda _msg: None)
     t_start = time.perf_counter()
@@ -446,12 +639,13 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
         return Learner(m * K, theta_bound=problem.learning.theta_bound,
                        min_radius=problem.learning.min_radius, method=learner_method)
 
-    learner = new_learner()
+    theta_rows = ThetaRows(new_learner(), lazy=saturation_rows == "lazy")
     samples: list[Sample] = []
     iterations: list[IterationStats] = []
+    restored: list = []  # a checkpoint's saturation rows per sample (ThetaRows.pieces)
     seconds_initial = 0.0
     if resume and checkpoint is not None and Path(checkpoint).exists():
-        samples, iterations, level, restart_base = load_checkpoint(
+        samples, iterations, level, restart_base, restored = load_checkpoint(
             Path(checkpoint), problem=problem, basis=basis, seed=seed)
         if restart_base is not None:  # resumed after the restart: block rows everywhere
             first_split, retry_split = True, False
@@ -462,20 +656,26 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
         samples = initial_samples(problem, demonstrator, rng, first_split, keep_joint)
         seconds_initial = time.perf_counter() - t0
         say(f"initial MPC trace: {len(samples)} demonstrations")
-    def add(s: Sample) -> None:
+    def add(s: Sample, masks=()) -> None:
         A, b = (s.joint or (s.A, s.b)) if level >= 1 else (s.A, s.b)
-        A, b = compatibility_rows(np.array(A), np.array(b), m, u_star=np.array(s.u_star),
-                                  relax="preferred" if level >= 2 else "bound")
-        learner.add(*sample_constraints(A, b, basis.block_features(np.array(s.x), m)))
+        theta_rows.add(saturation_set(np.array(A), np.array(b), m, u_star=np.array(s.u_star),
+                                      relax="preferred" if level >= 2 else "bound"),
+                       basis.block_features(np.array(s.x), m), masks)
 
-    for s in samples:
-        add(s)
+    def rebuild(masks=()):
+        nonlocal theta_rows
+        theta_rows = ThetaRows(new_learner(), lazy=saturation_rows == "lazy")
+        for i, s in enumerate(samples):
+            add(s, masks[i] if i < len(masks) else ())
+
+    rebuild(restored)
 
     def checkpoint_now():
         if checkpoint is not None:
             save_checkpoint(Path(checkpoint), problem=problem, basis=basis, seed=seed,
                             samples=samples, iterations=iterations, settings=settings or {},
-                            level=level, restart_base=restart_base)
+                            level=level, restart_base=restart_base,
+                            pieces=theta_rows.pieces())
 
     checkpoint_now()
     template = Policy(problem, basis, np.zeros((m, K)), provenance(seed=seed, method="cegis"))
@@ -499,7 +699,7 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
             return result(BUDGET, f"stopped after {max_seconds:.0f} s")
         t0 = time.perf_counter()
         try:
-            cand = learner.candidate()
+            cand = theta_rows.candidate()
         except NoCandidate as exc:
             up = [k for k in range(level + 1, len(RELAXATION))
                   if k != 1 or any(s.joint is not None for s in samples)]
@@ -509,13 +709,11 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
                     f"radius: {radius}): Theta rebuilt from the {len(samples)} samples at "
                     f"level {up[0]} ({RELAXATION[up[0]]})")
                 level = up[0]
-                learner = new_learner()
-                for s in samples:
-                    add(s)
+                rebuild()
                 checkpoint_now()
                 continue
             radius = exc.radius if math.isfinite(exc.radius) else 0.0
-            iterations.append(IterationStats(index, len(samples), learner.rows, radius,
+            iterations.append(IterationStats(index, len(samples), theta_rows.rows, radius,
                                              None, time.perf_counter() - t0, 0.0, 0.0,
                                              "no-candidate", str(exc)))
             if escalate and retry_split and restart_base is None:
@@ -524,13 +722,11 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
                     "everywhere (block_rows='adaptive')")
                 restart_base = len(iterations)
                 first_split, retry_split, level = True, False, 0
-                learner = new_learner()
                 t0 = time.perf_counter()
                 samples = initial_samples(problem, demonstrator, np.random.default_rng(seed),
                                           first_split, keep_joint)
                 seconds_initial += time.perf_counter() - t0
-                for s in samples:
-                    add(s)
+                rebuild()
                 no_witness_x0.clear()
                 no_witness_notes.clear()
                 checkpoint_now()
@@ -551,7 +747,7 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
             verdict = verifier(policy, seed=seed * 100_003 + run_index)
         t0 = time.perf_counter()
         if verdict.accepted:
-            iterations.append(IterationStats(index, len(samples), learner.rows, cand.radius,
+            iterations.append(IterationStats(index, len(samples), theta_rows.rows, cand.radius,
                                              cand.log_volume, t_learn, verdict.seconds, 0.0,
                                              "accepted", verdict.summary))
             checkpoint_now()
@@ -587,7 +783,7 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
             if x0 is not None and not any(np.array_equal(x0, y) for y in no_witness_x0):
                 no_witness_x0.append(np.asarray(x0, float))
             no_witness_notes.append(note)
-            iterations.append(IterationStats(index, len(samples), learner.rows, cand.radius,
+            iterations.append(IterationStats(index, len(samples), theta_rows.rows, cand.radius,
                                              cand.log_volume, t_learn, verdict.seconds, t_wit,
                                              "no-witness", f"{verdict.summary}; {note}"))
             checkpoint_now()
@@ -608,7 +804,7 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
             add(s)
         note = found[0][1] + (f" (and {len(found) - 1} more witnesses, one per counterexample)"
                               if len(found) > 1 else "")
-        iterations.append(IterationStats(index, len(samples), learner.rows, cand.radius,
+        iterations.append(IterationStats(index, len(samples), theta_rows.rows, cand.radius,
                                          cand.log_volume, t_learn, verdict.seconds, t_wit,
                                          "counterexample", f"{verdict.summary}; {note}"))
         checkpoint_now()

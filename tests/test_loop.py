@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fpl_verify.loop import compatibility_rows
+from fpl_verify.loop import ThetaRows, compatibility_rows, saturation_set
 
 
 def _box_polytope(a, beta, lo, hi):
@@ -269,3 +269,121 @@ def test_no_witness_counterexamples_are_distinct_states_and_the_cause_is_named(d
     assert verifier.calls == [0, 1, 2], "each no-witness state is skipped afterwards"
     assert "3 counterexamples (distinct initial states)" in r.reason
     assert "D2" not in r.reason and "stays in U_lambda" in r.reason
+
+
+# --- the saturation sets one row at a time (learn(saturation_rows="lazy")) ------------
+
+
+def _random_saturation_set(rng, m, k, relax):
+    lo, hi = -rng.uniform(0.5, 3, m), rng.uniform(0.5, 3, m)
+    D = rng.normal(size=(k, m))
+    D[rng.random((k, m)) < 0.3] = 0.0
+    if rng.random() < 0.5:
+        D = np.abs(D) * np.sign(rng.normal(size=m))
+    u_star = np.where(rng.random(m) < 0.7, np.where(D[0] < 0, hi, lo), rng.uniform(lo, hi))
+    beta = D @ u_star + rng.uniform(0, 1, k)
+    A = np.vstack([D, np.eye(m), -np.eye(m)])
+    b = np.concatenate([beta, hi, -lo])
+    return saturation_set(A, b, m, u_star=u_star, relax=relax), lo, hi, u_star
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.integers(1, 6), st.integers(1, 3), st.sampled_from(["bound", "preferred"]),
+       st.integers(0, 10_000))
+def test_max_form_is_the_set_of_all_its_linear_rows(m, k, relax, seed):
+    # contains() (the max form) agrees with the 2^p listed rows everywhere; violated()
+    # names a listed row that r violates; the rows active at u* hold at u*
+    rng = np.random.default_rng(seed)
+    S, lo, hi, u_star = _random_saturation_set(rng, m, k, relax)
+    R_A, R_b = S.all_rows()
+    R = rng.uniform(lo - 4, hi + 4, size=(600, m))
+    for r in R:
+        listed = bool(np.all(R_A @ r <= R_b + 1e-12))
+        assert S.contains(r) == listed
+        for j, mask in S.violated(r):
+            row, rhs = S.row(j, mask)
+            assert row @ r > rhs
+    for j, mask in S.start_masks():
+        row, rhs = S.row(j, mask)
+        assert row @ u_star <= rhs + 1e-9
+
+
+def _theta_rows_problem(lazy, contradict=False):
+    """Eight inputs, one state, r = theta (Phi = I): 12 samples whose single decrease
+    row prefers every input's upper bound (u* at it: 2^8 linear rows each)."""
+    from fpl_verify.learner import Learner
+
+    m = 8
+    rng = np.random.default_rng(3)
+    rows = ThetaRows(Learner(m, theta_bound=10.0, min_radius=1e-3), lazy=lazy)
+    sets = []
+    for _ in range(12):
+        a = -rng.uniform(0.2, 2.0, m)
+        lo, hi = -np.ones(m), np.ones(m)
+        best = hi
+        if contradict and len(sets) % 2:  # every other sample prefers the lower bounds
+            a, best = -a, lo
+        beta = float(a @ best) + rng.uniform(0.05, 0.3)
+        A = np.vstack([a, np.eye(m), -np.eye(m)])
+        b = np.concatenate([[beta], hi, -lo])
+        S = saturation_set(A, b, m, u_star=best)
+        sets.append(S)
+        rows.add(S, np.eye(m))
+    return rows, sets
+
+
+def test_lazy_theta_rows_give_the_same_centre_with_fewer_rows():
+    lazy, sets = _theta_rows_problem(True)
+    full, _ = _theta_rows_problem(False)
+    c_lazy, c_full = lazy.candidate(), full.candidate()
+    for S in sets:
+        assert S.contains(c_lazy.theta) and S.contains(c_full.theta)
+        # and so sat(theta) meets the sample's decrease row (Theorem 1)
+        sat = np.clip(c_lazy.theta, -1, 1)
+        assert S.D[0] @ sat <= S.beta[0] + 1e-9
+    assert full.rows == 12 * (2**8 + 8)
+    assert lazy.rows < full.rows / 3
+    # the MVE of the rows held is inscribed in the whole sets: it is their MVE
+    np.testing.assert_allclose(c_lazy.theta, c_full.theta, atol=1e-6)
+    assert abs(c_lazy.log_volume - c_full.log_volume) < 1e-6
+    assert all(len(p) >= 1 for p in lazy.pieces())
+
+
+def test_lazy_theta_rows_fail_where_the_exact_sets_leave_no_candidate():
+    # each sample alone has candidates (sat(r) near hi, or near lo); together none
+    from fpl_verify.learner import Learner, NoCandidate
+
+    for S in _theta_rows_problem(True, contradict=True)[1][:2]:
+        one = ThetaRows(Learner(8, theta_bound=10.0, min_radius=1e-3))
+        one.add(S, np.eye(8))
+        assert S.contains(one.candidate().theta)
+    for lazy in (True, False):
+        rows, _ = _theta_rows_problem(lazy, contradict=True)
+        with pytest.raises(NoCandidate):
+            rows.candidate()
+
+
+def test_checkpoint_keeps_the_saturation_rows_and_refuses_malformed_ones(tmp_path, car_problem):
+    from fpl_verify.basis import Basis
+    from fpl_verify.errors import BadInput
+    from fpl_verify.loop import Sample, load_checkpoint, save_checkpoint
+
+    basis = Basis.linear(car_problem)
+    m, n = car_problem.m, car_problem.n
+    A = tuple(tuple(r) for r in np.vstack([-np.ones((1, m)), np.eye(m), -np.eye(m)]))
+    sample = Sample((0.5,) * n, A, (-1.0, 1, 1, 1, 1), (1.0, 1.0), 2.0, "witness")
+    path = tmp_path / "ckpt.json"
+    pieces = [[(0, (True, False)), (0, (False, False))]]
+    save_checkpoint(path, problem=car_problem, basis=basis, seed=1, samples=[sample],
+                    iterations=[], settings={}, pieces=pieces)
+    samples, _, level, _, restored = load_checkpoint(path, problem=car_problem, basis=basis,
+                                                     seed=1)
+    assert samples == [sample] and level == 0
+    assert restored == pieces
+    d = json.loads(path.read_text())
+    for bad in ([[["0", [True]]]], [[[True, [True]]]], [[[0, [1, 0]]]], [[[-1, []]]],
+                [[[0, [True]]], [[0, [True]]]], [[[0]]], [7]):
+        d["saturation_pieces"] = bad
+        path.write_text(json.dumps(d))
+        with pytest.raises(BadInput, match="malformed checkpoint"):
+            load_checkpoint(path, problem=car_problem, basis=basis, seed=1)
