@@ -171,13 +171,10 @@ class SaturationRows:
     row j prefers (a "piece" of row j), else a_ji r_i (see compatibility_rows for why
     r in R implies sat_U(r) in U_j). Each row j with p pieces is the intersection of 2^p
     linear rows, one per choice of term in each max (a ``mask``: True takes the bound).
-    :meth:`all_rows` lists them all (up to 2^8 per row at 4 cars); :meth:`violated`
-    returns, for a given r, the one linear row per decrease row that r violates, if any:
-    the row of the active terms, max attained, so it is violated exactly when R's row j
-    is. The learner can start from :meth:`start_rows` and add violated rows as its
-    centres need them (learn(saturation_rows="lazy")): the polytope stays a superset
-    of the exact Theta_i, so a FAIL on it is a FAIL on Theta_i, and a centre that meets
-    every sample's R exactly is compatible with every demonstration.
+    :meth:`all_rows` lists them all (up to 2^8 per row at 4 cars; ThetaRows hands the
+    learner only those its MVE comes near); :meth:`violated` returns, for a given r, the
+    one linear row per decrease row that r violates, if any: the row of the terms
+    attained, so it is violated exactly when R's row j is (:meth:`contains`).
     """
 
     D: np.ndarray  # (k, m) decrease rows
@@ -612,12 +609,10 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
 
     ``saturation_rows``: a sample's saturation-relaxed rows (compatibility_rows) are,
     per decrease row, 2^p linear rows for p relaxed inputs (264 rows per sample at 4
-    cars with every input relaxed). "all" adds them all; "lazy" (the default) adds the
-    one active at u* and, after each MVE centre, the ones the centre violates (one per
-    violated decrease row per sample, SaturationRows.violated) until the centre meets
-    every sample's set exactly: a cutting-plane view of the same Theta_i. The learner's
-    polytope is then a superset of Theta_i, so a FAIL there is a FAIL of Theta_i, and
-    every candidate handed to the verifier is compatible with every demonstration.
+    cars with every input relaxed). "all" hands the learner them all; "lazy" (the
+    default) the box rows and the row active at u*, then the rows each MVE crosses
+    until the MVE lies in every sample's whole set (ThetaRows): the same candidate from
+    a fraction of the rows; a FAIL on the rows held is a FAIL of Theta_i.
     """
     if block_rows not in BLOCK_ROWS:
         raise BadInput(f"block_rows must be one of {', '.join(BLOCK_ROWS)}, not {block_rows!r}")
