@@ -33,6 +33,11 @@ needs about 1000 iterations at K = 78.) cvxpy is skipped at K = 136 unless
            --against FILE: the cold solver is the mve.py in FILE (e.g. main's, from
            `git show main:fpl_verify/mve.py > /tmp/mve_main.py`) with the learner's
            fallbacks of that version (all rows when the working set fails).
+           --saturation-rows: instead, the learner with the rows its MVE needs
+           (loop.ThetaRows, lazy, learn's default) against the learner with all 2^p
+           rows of every saturated decrease row, both grown one sample at a time and
+           warm, as the loop grows them; rows held, seconds, their ratio, the
+           distance of the centres and the log det difference.
 """
 
 from __future__ import annotations
@@ -88,7 +93,11 @@ def main() -> int:
     ap.add_argument("--basis", choices=("linear", "affine"), default="linear")
     ap.add_argument("--last", type=int, default=5, help="--replay: samples replayed")
     ap.add_argument("--against", metavar="FILE", help="--replay: an mve.py for the cold solver")
+    ap.add_argument("--saturation-rows", action="store_true",
+                    help="--replay: lazy saturation rows against all of them")
     args = ap.parse_args()
+    if args.replay and args.saturation_rows:
+        return replay_saturation_rows(args)
     if args.replay:
         return replay(args)
 
@@ -221,6 +230,59 @@ def replay(args) -> int:
               f"{c.ellipsoid.log_det - cold.log_det:11.2e}", flush=True)
     print(f"total: warm {warm_total:.1f} s, cold {cold_total:.1f} s, "
           f"ratio {cold_total / max(warm_total, 1e-9):.1f}x")
+    return 0
+
+
+def replay_saturation_rows(args) -> int:
+    import json
+
+    sys.path.insert(0, str(ROOT / "examples"))
+    import car
+
+    from fpl_verify.basis import Basis
+    from fpl_verify.loop import ThetaRows, saturation_set
+
+    problem = car.make_problem(args.cars)
+    basis = Basis.affine(problem) if args.basis == "affine" else Basis.linear(problem)
+    m = problem.m
+    samples = json.loads(Path(args.replay).read_text())["samples"]
+    modes = {name: ThetaRows(Learner(m * basis.size, theta_bound=problem.learning.theta_bound,
+                                     min_radius=problem.learning.min_radius), lazy=lazy)
+             for name, lazy in (("lazy", True), ("all", False))}
+
+    def add(s) -> None:
+        rows = saturation_set(np.array(s["A"]), np.array(s["b"]), m, u_star=np.array(s["u_star"]))
+        Phi = basis.block_features(np.array(s["x"]), m)
+        for t in modes.values():
+            t.add(rows, Phi)
+
+    first = max(1, len(samples) - args.last)
+    for s in samples[:first]:
+        add(s)
+    for t in modes.values():
+        t.candidate()
+    print(f"{len(samples)} samples, K = {m * basis.size}; replaying samples "
+          f"{first + 1}..{len(samples)}")
+    print("samples  lazy_rows  lazy_s  all_rows   all_s  all/lazy  centre_dist  logdet_diff")
+    total = {"lazy": 0.0, "all": 0.0}
+    for j in range(first, len(samples)):
+        add(samples[j])
+        c, sec = {}, {}
+        try:
+            for name, t in modes.items():
+                t0 = time.perf_counter()
+                c[name] = t.candidate()
+                sec[name] = time.perf_counter() - t0
+                total[name] += sec[name]
+        except NoCandidate as exc:
+            print(f"{j + 1:7d}  no candidate ({exc})")
+            break
+        print(f"{j + 1:7d}  {modes['lazy'].rows:9d}  {sec['lazy']:6.2f}  {modes['all'].rows:8d}  "
+              f"{sec['all']:6.2f}  {sec['all'] / sec['lazy']:7.1f}x  "
+              f"{centre_distance(c['all'].ellipsoid, c['lazy'].ellipsoid):11.2e}  "
+              f"{c['lazy'].log_volume - c['all'].log_volume:11.2e}", flush=True)
+    print(f"total: lazy {total['lazy']:.1f} s, all {total['all']:.1f} s, "
+          f"ratio {total['all'] / max(total['lazy'], 1e-9):.1f}x")
     return 0
 
 
