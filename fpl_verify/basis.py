@@ -99,20 +99,23 @@ class Basis:
 
         return numpy_function((self.states,), self.terms)
 
+    @cached_property
+    def _plan(self) -> tuple[tuple[int, int, np.ndarray], ...]:
+        """(term j, power p, the monomials' columns with t_j^p) for features()."""
+        E = np.array(self.exponents, dtype=int)  # (K, n_terms)
+        return tuple((j, p, cols) for j in range(E.shape[1]) for p in range(1, self.degree + 1)
+                     if len(cols := np.flatnonzero(E[:, j] == p)))
+
     def features(self, X: np.ndarray) -> np.ndarray:
         """phi(x) for a batch: X (B, n) -> (B, K)."""
         X = np.atleast_2d(np.asarray(X, float))
         B = X.shape[0]
-        T = np.stack(
-            [np.broadcast_to(np.asarray(c, float), (B,)) for c in self._term_fn(X.T)], axis=1
-        )
-        E = np.array(self.exponents, dtype=float)  # (K, n_terms)
+        T = np.empty((B, len(self.terms)))
+        for j, c in enumerate(self._term_fn(X.T)):
+            T[:, j] = c  # a term constant in x broadcasts
         out = np.ones((B, len(self.exponents)))
-        for j in range(T.shape[1]):
-            for p in range(1, self.degree + 1):
-                mask = E[:, j] == p
-                if mask.any():
-                    out[:, mask] *= (T[:, j] ** p)[:, None]
+        for j, p, cols in self._plan:
+            out[:, cols] *= (T[:, j] if p == 1 else T[:, j] ** p)[:, None]
         return out
 
     def block_features(self, x: np.ndarray, m: int) -> np.ndarray:

@@ -7,8 +7,9 @@ in three phases and returns the first counterexample it finds:
 1. ``corner`` / ``face``: the 2^n corners of I (a random subset of 2^16 of them
    past n = 16), then the centre and random points of each of its 2n faces.
    Random sampling alone hid MPC failures at the corners of I (DESIGN.md).
-2. ``random``: ``samples`` uniform states of I, simulated in chunks of
-   ``chunk`` states so memory stays bounded; the first failing sample in
+2. ``random``: ``samples`` uniform states of I, simulated in chunks of at
+   most ``chunk`` states so memory stays bounded (the first of FIRST_CHUNK,
+   each next one twice as large, so an early failure is cheap); the first failing sample in
    sampling order is returned, so the answer does not depend on the chunk
    size or the number of threads.
 3. ``adversarial``: from the ``searches`` random states with the largest
@@ -54,6 +55,11 @@ from .simulate import (
 )
 
 DEFAULT_CHUNK = 1 << 16  # states per kernel call: 65536 x n doubles, a few MB
+# The first kernel call of a phase takes this many states, each next one twice as many up
+# to the chunk: a candidate that fails early in sampling order (most candidates of a
+# learning run) is rejected after a few thousand runs, not a whole chunk's. The states
+# and their order are the same for every schedule.
+FIRST_CHUNK = 1 << 11
 MAX_CORNERS = 1 << 16
 FACE_POINTS = 32  # random points per face of I, besides its centre
 SOURCES = ("corner", "face", "random", "adversarial")
@@ -454,8 +460,8 @@ def falsify(policy: Policy, *, samples: int = 10**6, searches: int = 8, iteratio
         pool_cost, pool_x = [], []
         for source, X in (("corner", corners), ("face", faces)):
             ts = time.perf_counter()
-            for a in range(0, len(X), chunk):
-                Xc = X[a : a + chunk]
+            for a, b in _chunks(len(X), chunk):
+                Xc = X[a:b]
                 r = run(Xc)
                 bar.update(len(Xc), source)
                 failed = np.flatnonzero(r.status != REACHED)
@@ -472,9 +478,9 @@ def falsify(policy: Policy, *, samples: int = 10**6, searches: int = 8, iteratio
         worst_idx = np.empty(0, np.int64)
         worst_x = np.empty((0, problem.n))
         done = 0
-        while done < samples:
-            k = min(chunk, samples - done)
-            Xc = I.sample(rng_random, k)
+        for a, b in _chunks(samples, chunk):
+            k = b - a
+            Xc = I.sample(rng_random, k)  # the same stream of states for any schedule
             r = run(Xc)
             bar.update(k, "random")
             failed = np.flatnonzero(r.status != REACHED)
@@ -513,6 +519,16 @@ def falsify(policy: Policy, *, samples: int = 10**6, searches: int = 8, iteratio
                     return result(cx)
         phases.append(("adversarial", time.perf_counter() - ts))
     return result(None)
+
+
+def _chunks(total: int, chunk: int):
+    """(start, end) of the kernel calls over ``total`` states: FIRST_CHUNK states first
+    (at most ``chunk``), then twice as many each time, up to ``chunk``."""
+    a, size = 0, min(chunk, FIRST_CHUNK)
+    while a < total:
+        b = min(total, a + size)
+        yield a, b
+        a, size = b, min(chunk, 2 * size)
 
 
 # --- a baseline policy -------------------------------------------------------------------------

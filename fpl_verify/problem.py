@@ -336,8 +336,10 @@ class Problem:
         X = np.atleast_2d(np.asarray(X, float))
         U = np.atleast_2d(np.asarray(U, float))
         cols = self._numpy_rhs(X.T, U.T)
-        B = max(X.shape[0], U.shape[0])
-        return np.stack([np.broadcast_to(np.asarray(c, float), (B,)) for c in cols], axis=1)
+        out = np.empty((max(X.shape[0], U.shape[0]), len(cols)))
+        for i, c in enumerate(cols):
+            out[:, i] = c  # an equation constant in x and u broadcasts
+        return out
 
     @cached_property
     def casadi_rhs(self):
