@@ -383,9 +383,12 @@ class ThetaRows:
                 if len(free) == 0:
                     continue
                 hw = ell.half_widths(G[free])
+                slack = h[free] - G[free] @ ell.center
                 with np.errstate(divide="ignore", invalid="ignore"):
-                    excess = (hw - (h[free] - G[free] @ ell.center)) / hw
-                cross = free[excess > self.CROSS]
+                    excess = (hw - slack) / hw
+                # a zero row (hw = 0: Phi(x_j) is 0 there, or every term at its bound)
+                # is 0 <= h: held if it fails, so that an empty set is seen as empty
+                cross = free[(excess > self.CROSS) | ((hw == 0) & (slack < 0))]
                 if len(cross):
                     held[cross] = True
                     new_G.append(G[cross])

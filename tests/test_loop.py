@@ -387,3 +387,25 @@ def test_checkpoint_keeps_the_saturation_rows_and_refuses_malformed_ones(tmp_pat
         path.write_text(json.dumps(d))
         with pytest.raises(BadInput, match="malformed checkpoint"):
             load_checkpoint(path, problem=car_problem, basis=basis, seed=1)
+
+
+def test_lazy_theta_rows_see_a_sample_no_theta_can_meet():
+    # a linear policy at x = 0 outputs r = 0 whatever theta is (Phi = 0): a sample whose
+    # set excludes r = 0 leaves no candidate, with all rows and with the rows held. Here
+    # the row that excludes it is not the one active at u*: input 1's box is [-2, -1], so
+    # sat(0) = -1 and the decrease row -u1 - u2 <= 0.5 fails at sat(0) = (-1, 0).
+    from fpl_verify.learner import Learner, NoCandidate
+
+    m = 2
+    a = np.array([-1.0, -1.0])
+    lo, hi = np.array([-2.0, -1.0]), np.array([-1.0, 1.0])
+    A = np.vstack([a, np.eye(m), -np.eye(m)])
+    b = np.concatenate([[0.5], hi, -lo])
+    S = saturation_set(A, b, m, u_star=np.array([-1.0, 1.0]))
+    assert not S.contains(np.zeros(m))
+    assert np.all(np.clip(np.zeros(m), lo, hi) @ a > 0.5)
+    for lazy in (True, False):
+        rows = ThetaRows(Learner(4, theta_bound=10.0, min_radius=1e-3), lazy=lazy)
+        rows.add(S, np.zeros((m, 4)))
+        with pytest.raises(NoCandidate):
+            rows.candidate()
