@@ -477,7 +477,6 @@ def falsify(policy: Policy, *, samples: int = 10**6, searches: int = 8, iteratio
         worst_cost = np.empty(0)
         worst_idx = np.empty(0, np.int64)
         worst_x = np.empty((0, problem.n))
-        done = 0
         for a, b in _chunks(samples, chunk):
             k = b - a
             Xc = I.sample(rng_random, k)  # the same stream of states for any schedule
@@ -490,11 +489,10 @@ def falsify(policy: Policy, *, samples: int = 10**6, searches: int = 8, iteratio
                 return result(cx)
             if searches:
                 cost = np.concatenate([worst_cost, r.cost])
-                idx = np.concatenate([worst_idx, done + np.arange(k)])
+                idx = np.concatenate([worst_idx, a + np.arange(k)])
                 xs = np.vstack([worst_x, Xc])
                 order = np.lexsort((idx, -cost))[:searches]
                 worst_cost, worst_idx, worst_x = cost[order], idx[order], xs[order]
-            done += k
         phases.append(("random", time.perf_counter() - ts))
     # 3. adversarial searches from the worst random states (then corners/faces if too few)
     if searches:

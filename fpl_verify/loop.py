@@ -183,15 +183,12 @@ class SaturationRows:
     bound: np.ndarray  # (m,) hi where side > 0, lo elsewhere
     box_A: np.ndarray  # the box rows kept: (q, m)
     box_b: np.ndarray  # (q,)
-    u_star: np.ndarray | None = None
 
     def __post_init__(self):
-        for name in ("D", "beta", "side", "bound", "box_A", "box_b", "u_star"):
-            v = getattr(self, name)
-            if v is not None:
-                v = np.array(v)
-                v.setflags(write=False)
-                object.__setattr__(self, name, v)
+        for name in ("D", "beta", "side", "bound", "box_A", "box_b"):
+            v = np.array(getattr(self, name))
+            v.setflags(write=False)
+            object.__setattr__(self, name, v)
 
     @property
     def k(self) -> int:
@@ -211,15 +208,16 @@ class SaturationRows:
                 rhs -= a[i] * self.bound[i]
         return row, rhs
 
+    def masks(self) -> list[tuple[int, tuple[bool, ...]]]:
+        """(j, mask) of every linear decrease row, in the order of :meth:`all_rows`."""
+        return [(j, mask) for j in range(self.k)
+                for mask in itertools.product((False, True), repeat=len(self.pieces(j)))]
+
     def all_rows(self) -> tuple[np.ndarray, np.ndarray]:
-        rows, rhs = [], []
-        for j in range(self.k):
-            for mask in itertools.product((False, True), repeat=len(self.pieces(j))):
-                row, r = self.row(j, mask)
-                rows.append(row)
-                rhs.append(r)
-        return np.vstack([np.array(rows).reshape(-1, self.D.shape[1]), self.box_A]), \
-            np.concatenate([rhs, self.box_b])
+        """Every linear decrease row (in the order of :meth:`masks`), then the box rows."""
+        rows = [self.row(j, mask) for j, mask in self.masks()]
+        return np.vstack([np.array([r for r, _ in rows]).reshape(-1, self.D.shape[1]),
+                          self.box_A]), np.concatenate([[h for _, h in rows], self.box_b])
 
     def active_mask(self, j: int, r: np.ndarray) -> tuple[bool, ...]:
         """The mask of row j's max terms attained at r (ties: the raw term)."""
@@ -227,11 +225,10 @@ class SaturationRows:
         return tuple(bool(a[i] * self.bound[i] > a[i] * r[i]) for i in P)
 
     def start_masks(self) -> list[tuple[int, tuple[bool, ...]]]:
-        """One linear row per decrease row: the one active at u* (its raw terms where u*
-        is inside the box), or the raw terms where u* is not known."""
-        if self.u_star is None:
-            return [(j, (False,) * len(self.pieces(j))) for j in range(self.k)]
-        return [(j, self.active_mask(j, self.u_star)) for j in range(self.k)]
+        """One linear row per decrease row: its raw terms (the paper's row on r). It is
+        the one active at any u in the box, u* included: a piece's bound is the side its
+        row prefers, so a_ji bound_i <= a_ji u_i."""
+        return [(j, (False,) * len(self.pieces(j))) for j in range(self.k)]
 
     def violated(self, r: np.ndarray, tol: float = 0.0) -> list[tuple[int, tuple[bool, ...]]]:
         """(j, mask) of every decrease row j whose max-form left side exceeds beta_j + tol
@@ -293,7 +290,7 @@ def saturation_set(A: np.ndarray, b: np.ndarray, m: int, *, u_star: np.ndarray |
             box_rows.append(-eye[i])
             box_rhs.append(-lo[i])
     return SaturationRows(D, beta, side, bound, np.array(box_rows).reshape(-1, m),
-                          np.array(box_rhs), u_star)
+                          np.array(box_rhs))
 
 
 def compatibility_rows(A: np.ndarray, b: np.ndarray, m: int, *, u_star: np.ndarray | None = None,
@@ -333,8 +330,9 @@ class ThetaRows:
 
     :meth:`add` takes a sample's SaturationRows and Phi(x_j) (r = Phi(x_j) theta);
     ``lazy=False`` hands the learner all 2^p linear rows of each decrease row,
-    ``lazy=True`` the box rows and the one row active at u*, and :meth:`candidate` then
-    adds the rows its MVE crosses, until the MVE lies inside every sample's whole set.
+    ``lazy=True`` the box rows and each decrease row's raw-term row (the one active at
+    u*), and :meth:`candidate` then adds the rows its MVE crosses, until the MVE lies
+    inside every sample's whole set.
     An ellipsoid of maximum volume in a superset that lies in the set is the set's own
     MVE, so the candidate is the one of ``lazy=False`` (up to the solver's tolerance)
     while the learner holds only the rows near it; and the held polytope is a superset
@@ -358,8 +356,7 @@ class ThetaRows:
         from .learner import sample_constraints
 
         G, h = sample_constraints(*rows.all_rows(), Phi)
-        labels = [(j, mask) for j in range(rows.k)
-                  for mask in itertools.product((False, True), repeat=len(rows.pieces(j)))]
+        labels = rows.masks()
         held = np.zeros(len(h), bool)
         held[len(labels):] = True  # the box rows
         if self.lazy:
@@ -613,7 +610,7 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
     ``saturation_rows``: a sample's saturation-relaxed rows (compatibility_rows) are,
     per decrease row, 2^p linear rows for p relaxed inputs (264 rows per sample at 4
     cars with every input relaxed). "all" hands the learner them all; "lazy" (the
-    default) the box rows and the row active at u*, then the rows each MVE crosses
+    default) the box rows and the raw-term row (active at u*), then the rows each MVE crosses
     until the MVE lies in every sample's whole set (ThetaRows): the same candidate from
     a fraction of the rows; a FAIL on the rows held is a FAIL of Theta_i.
     """
@@ -637,7 +634,7 @@ def learn(problem, basis: Basis, *, demonstrator, verifier: Verifier, seed: int 
         return Learner(m * K, theta_bound=problem.learning.theta_bound,
                        min_radius=problem.learning.min_radius, method=learner_method)
 
-    theta_rows = ThetaRows(new_learner(), lazy=saturation_rows == "lazy")
+    theta_rows: ThetaRows  # built from the samples by rebuild() below
     samples: list[Sample] = []
     iterations: list[IterationStats] = []
     restored: list = []  # a checkpoint's saturation rows per sample (ThetaRows.pieces)
